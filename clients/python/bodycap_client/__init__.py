@@ -1,0 +1,1 @@
+"""bodycap-client: talk to a bodycap server without importing any of it."""

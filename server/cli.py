@@ -1,0 +1,45 @@
+"""The ``bodycap`` command line: the composition root.
+
+Each sub-command lives in its own module, which exposes ``register(subparsers)``; this file
+only lists them.  Modules are imported lazily so one broken or heavy command never stops the
+others from starting.  This is the only module of ``server`` allowed to import ``api``
+(through the command modules it loads).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# (module, help) — each module defines register(subparsers) adding its own sub-parser(s)
+COMMAND_MODULES: list[str] = [
+    "server.commands.demo",
+    "server.commands.bench",
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="bodycap", description="Inertial body-capture server (two-stage EKF per segment)."
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,100 @@
+"""Messages the server shows to the outside world, as pydantic models.
+
+These models are the single source of the schema of everything the server publishes: the
+skeleton frame (zenoh ``bodycap/<suit>/pose``, WebSocket, SSE, REST), the per-segment
+orientation message, the suit status (zenoh ``bodycap/<suit>/status`` queryable and
+``GET /api/v1/suits``) and the calibration report.  The HTTP layer (``api/``) imports them
+from here; this module must never import ``api``, zenoh or any filter code.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, Field
+
+SegmentStatusName = Literal["ok", "stale", "uncalibrated", "missing"]
+CalibrationPose = Literal["n-pose", "t-pose", "heading-reset"]
+
+NAME_PATTERN = r"^[a-z0-9_-]+$"
+
+
+class SegmentPose(BaseModel):
+    """One segment in a skeleton frame."""
+
+    orientation: list[float] = Field(
+        min_length=4, max_length=4,
+        description="segment-to-earth unit quaternion [w, x, y, z] (ENU), after calibration",
+    )
+    position: list[float] = Field(
+        min_length=3, max_length=3,
+        description="position of the segment's proximal joint, metres, earth frame, root at the pelvis",
+    )
+    status: SegmentStatusName = Field(description="ok | stale | uncalibrated | missing")
+
+
+class JointAngles(BaseModel):
+    """Angles of one joint, in degrees, in a named decomposition."""
+
+    convention: str = Field(description="the decomposition, e.g. 'ZXY intrinsic (ISB knee)'")
+    names: list[str] = Field(description="the name of each angle, in order")
+    degrees: list[float] = Field(description="angle values, degrees, same order as names")
+
+
+class SkeletonFrame(BaseModel):
+    """One skeleton frame of one suit."""
+
+    suit: str = Field(pattern=NAME_PATTERN)
+    seq: int = Field(ge=0, description="frame sequence number, per suit, starting at 0")
+    time: float = Field(description="server time of the frame, seconds since the Unix epoch")
+    segments: dict[str, SegmentPose]
+    joints: dict[str, JointAngles] = Field(default_factory=dict)
+
+
+class SegmentOrientation(BaseModel):
+    """Latest orientation of one segment (zenoh ``bodycap/<suit>/orientation/<segment>``)."""
+
+    suit: str
+    segment: str
+    time: float = Field(description="server time of the estimate, s since the Unix epoch")
+    orientation: list[float] = Field(min_length=4, max_length=4, description="[w, x, y, z]")
+    status: SegmentStatusName
+
+
+class SegmentStats(BaseModel):
+    """Live statistics of one segment."""
+
+    name: str
+    status: SegmentStatusName
+    sample_rate_hz: float = Field(description="measured rate of valid samples over the last seconds")
+    samples: int = Field(description="valid samples fused since the segment appeared")
+    drops: dict[str, int] = Field(default_factory=dict, description="dropped payloads/samples by reason")
+    latency_ms: float | None = Field(default=None, description="median receive-to-fused latency")
+    clock_offset_s: float | None = Field(default=None, description="node clock to server clock offset")
+    clock_drift_ppm: float | None = Field(default=None)
+    calibrated: bool = False
+
+
+class SuitStatus(BaseModel):
+    """A suit with its segments and calibration state."""
+
+    suit: str
+    body_model: str
+    height_m: float
+    frame_rate_hz: float
+    frames: int
+    calibration: str | None = Field(default=None, description="pose of the last calibration, if any")
+    segments: list[SegmentStats]
+
+
+class SegmentCalibrationQuality(BaseModel):
+    segment: str
+    residual_tilt_deg: float
+    stillness_dps: float = Field(description="mean gyroscope norm over the window, degrees/s")
+
+
+class CalibrationReport(BaseModel):
+    suit: str
+    pose: CalibrationPose
+    time: float
+    segments: list[SegmentCalibrationQuality]
