@@ -52,3 +52,87 @@ class RuntimeView(Protocol):
 
     def metrics(self) -> dict[str, float | dict[str, float]]:
         """Counters and gauges for ``/metrics``: name → value, or name → {label: value}."""
+
+
+# --- Sessions (recording) -------------------------------------------------------------------
+# The recorder (``server.recorder.Recorder``) implements :class:`SessionStore`; the API serves it
+# through ``api.sessions.sessions_router(store)``.  Session ids are the MCAP file's stem,
+# ``<suit>_<UTC start, YYYYmmddTHHMMSSZ>[-n]``; every method validates ids itself (no path
+# traversal) and raises :class:`UnknownSession` for an id that is not a session.
+
+from pathlib import Path  # noqa: E402  (imports kept beside the protocol they serve)
+from typing import Literal  # noqa: E402
+
+from pydantic import BaseModel, Field  # noqa: E402
+
+SessionState = Literal["recording", "stopping", "finished", "truncated", "failed"]
+
+
+class SessionLabels(BaseModel):
+    """User labels of a session (stored as MCAP metadata ``bodycap.labels``)."""
+
+    subject: str | None = Field(default=None, max_length=200)
+    trial: str | None = Field(default=None, max_length=200)
+    notes: str | None = Field(default=None, max_length=10_000)
+
+
+class SessionInfo(BaseModel):
+    """One recorded (or recording) session."""
+
+    id: str
+    suit: str
+    state: SessionState = Field(
+        description="recording | stopping | finished | truncated (no summary: run "
+        "`bodycap sessions recover`) | failed (recording stopped on an error)"
+    )
+    start_time: float = Field(description="s since the Unix epoch (UTC)")
+    end_time: float | None = Field(default=None, description="time of the last message, s")
+    duration_s: float = 0.0
+    size_bytes: int = 0
+    messages: int = 0
+    raw_samples: int = Field(default=0, description="IMU samples recorded (all segments)")
+    segments: list[str] = Field(default_factory=list)
+    labels: SessionLabels = Field(default_factory=SessionLabels)
+    error: str | None = None
+
+
+class UnknownSession(KeyError):
+    """No session has this id (or the id is not a valid session id)."""
+
+
+class SessionBusy(RuntimeError):
+    """The operation needs a finished session (e.g. delete while recording); ``str`` says why."""
+
+
+class SessionStore(Protocol):
+    """Recorded sessions: list, read, label, start, stop, delete.
+
+    Thread-safe; methods return quickly (the recording itself runs on the recorder's thread).
+    """
+
+    def list_sessions(self) -> list[SessionInfo]:
+        """Every session in the sessions directory (and those recording), newest first."""
+
+    def get_session(self, session_id: str) -> SessionInfo:
+        """One session; raises UnknownSession."""
+
+    def label_session(self, session_id: str, labels: SessionLabels) -> SessionInfo:
+        """Set the labels given (fields left ``None`` keep their value); raises UnknownSession."""
+
+    def start_session(self, suit: str, labels: SessionLabels | None = None) -> SessionInfo:
+        """Start a new session for ``suit`` (ending its current one); raises ValueError for a bad suit."""
+
+    def stop_session(self, session_id: str) -> SessionInfo:
+        """End a recording session; raises UnknownSession."""
+
+    def delete_session(self, session_id: str) -> None:
+        """Delete a finished session's file; raises UnknownSession or SessionBusy."""
+
+    def session_path(self, session_id: str) -> Path:
+        """The MCAP file of a session (inside the sessions directory); raises UnknownSession."""
+
+    def session_analysis(self, session_id: str) -> dict:
+        """Analytics summary (per joint range of motion, per segment data quality)."""
+
+    def recording_status(self) -> dict:
+        """Recorder health: recording or not, error, queue depth, drops (for status/metrics)."""
