@@ -1,0 +1,284 @@
+"""Raw sample batch codec (docs/wire-format.md): encode, decode and per-node stream checks.
+
+``decode_batch`` turns one zenoh payload into a :class:`Batch` or raises :class:`WireError` with
+a short ``reason`` code; it parses the samples with a single ``numpy.frombuffer`` over a
+structured dtype (no per-sample Python loop).  :class:`StreamChecker` compares consecutive
+batches of one node (sequence numbers, timestamps, clock id).
+
+This module must never raise anything but ``WireError`` from ``decode_batch`` whatever the
+payload, never pass a non-finite gyroscope/accelerometer value on, and never import zenoh,
+the filters or ``api``: it is pure data handling shared by the server and the IMU nodes.
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from dataclasses import dataclass
+
+import numpy as np
+
+MAGIC = b"BCAP"
+VERSION = 1
+FLAG_MAG = 0x01
+HEADER = struct.Struct("<4sBBHIQ")  # magic, version, flags, count, clock_id, seq
+HEADER_SIZE = HEADER.size  # 20
+CRC_SIZE = 4
+MAX_SAMPLES = 1024
+
+DTYPE_MAG = np.dtype([("t_us", "<i8"), ("gyr", "<f4", (3,)), ("acc", "<f4", (3,)), ("mag", "<f4", (3,))])
+DTYPE_NO_MAG = np.dtype([("t_us", "<i8"), ("gyr", "<f4", (3,)), ("acc", "<f4", (3,))])
+MAX_PAYLOAD = HEADER_SIZE + MAX_SAMPLES * DTYPE_MAG.itemsize + CRC_SIZE  # 45 080
+
+_U32 = 1 << 32
+_U64 = 1 << 64
+_I64_MIN, _I64_MAX = -(1 << 63), (1 << 63) - 1
+
+#: every reason ``decode_batch`` can give, in the order the checks run
+REASONS = (
+    "bad_type",
+    "truncated",
+    "bad_magic",
+    "bad_version",
+    "bad_flags",
+    "bad_count",
+    "too_large",
+    "bad_crc",
+    "time_backwards",
+    "non_finite",
+)
+
+
+class WireError(ValueError):
+    """A payload that is not a valid batch; ``.reason`` is a short snake_case code (REASONS)."""
+
+    def __init__(self, reason: str, detail: str):
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+@dataclass
+class Batch:
+    """One decoded batch.
+
+    ``t_us`` int64 (n,), ``gyr``/``acc`` float64 (n,3), ``mag`` float64 (n,3) or ``None`` when the
+    batch carries no magnetometer (an all-NaN row = no reading for that sample).  ``count`` is the
+    number of samples on the wire; ``dropped`` of them had a non-finite gyr/acc and were removed
+    (n = count - dropped); ``mag_blanked`` mag rows were invalid and replaced by NaN.
+    """
+
+    clock_id: int
+    seq: int
+    t_us: np.ndarray
+    gyr: np.ndarray
+    acc: np.ndarray
+    mag: np.ndarray | None
+    count: int = -1
+    dropped: int = 0
+    mag_blanked: int = 0
+
+    def __post_init__(self) -> None:
+        if self.count < 0:
+            self.count = len(self.t_us) + self.dropped
+
+    def __len__(self) -> int:
+        return len(self.t_us)
+
+    @property
+    def next_seq(self) -> int:
+        """Sequence number the node's next batch should start with."""
+        return (self.seq + self.count) % _U64
+
+    def encode(self) -> bytes:
+        """The batch as a payload (the samples it holds; dropped ones are gone)."""
+        return encode_batch(self.clock_id, self.seq, self.t_us, self.gyr, self.acc, self.mag)
+
+
+def _xyz(name: str, values, n: int) -> np.ndarray:
+    arr = np.asarray(values, dtype=np.float64)
+    if arr.shape != (n, 3):
+        raise ValueError(f"{name} must have shape ({n}, 3), got {arr.shape}")
+    return arr
+
+
+def _timestamps(t_us) -> np.ndarray:
+    """``t_us`` as int64 (n,), or ValueError if it is not one-dimensional integers within int64."""
+    try:
+        t_in = np.asarray(t_us)
+    except (OverflowError, TypeError, ValueError) as err:
+        raise ValueError(f"t_us must be integers within int64: {err}") from err
+    if t_in.ndim != 1:
+        raise ValueError(f"t_us must be one-dimensional, got shape {t_in.shape}")
+    kind = t_in.dtype.kind
+    if kind == "f" and not np.all(np.isfinite(t_in) & (t_in == np.round(t_in))):
+        raise ValueError("t_us must be whole microseconds")
+    if kind == "O" and all(isinstance(v, (int, np.integer)) for v in t_in):
+        values = [int(v) for v in t_in]  # Python ints beyond int64/uint64 land here
+    elif kind in "iuf":
+        values = [int(t_in.min()), int(t_in.max())] if t_in.size else []
+    else:
+        raise ValueError(f"t_us must be integers, got dtype {t_in.dtype}")
+    if values and (min(values) < _I64_MIN or max(values) > _I64_MAX):
+        raise ValueError("t_us must fit in int64")
+    return np.array(values, dtype=np.int64) if kind == "O" else t_in.astype(np.int64)
+
+
+def encode_batch(clock_id: int, seq: int, t_us, gyr, acc, mag=None) -> bytes:
+    """Serialise one batch (docs/wire-format.md); raises ValueError for what the format cannot carry.
+
+    Values are rounded to float32 (beyond its range they become ±inf, which the decoder drops).
+    NaN and non-increasing timestamps are written as given: the decoder judges payloads.
+    """
+    if not (0 <= int(clock_id) < _U32):
+        raise ValueError(f"clock_id {clock_id} is outside uint32")
+    if not (0 <= int(seq) < _U64):
+        raise ValueError(f"seq {seq} is outside uint64")
+    t_in = _timestamps(t_us)
+    n = t_in.shape[0]
+    if not (1 <= n <= MAX_SAMPLES):
+        raise ValueError(f"a batch holds 1 to {MAX_SAMPLES} samples, got {n}")
+    gyr = _xyz("gyr", gyr, n)
+    acc = _xyz("acc", acc, n)
+    has_mag = mag is not None
+    out = np.empty(n, dtype=DTYPE_MAG if has_mag else DTYPE_NO_MAG)
+    out["t_us"] = t_in
+    with np.errstate(over="ignore", invalid="ignore"):
+        out["gyr"] = gyr
+        out["acc"] = acc
+        if has_mag:
+            out["mag"] = _xyz("mag", mag, n)
+    head = HEADER.pack(MAGIC, VERSION, FLAG_MAG if has_mag else 0, n, int(clock_id), int(seq))
+    body = head + out.tobytes()
+    return body + struct.pack("<I", zlib.crc32(body))
+
+
+def decode_batch(payload) -> Batch:
+    """Parse and validate one payload; raises :class:`WireError` (never anything else)."""
+    try:
+        view = memoryview(payload).cast("B")
+    except (TypeError, ValueError) as err:
+        raise WireError("bad_type", f"payload must be bytes-like, got {type(payload).__name__}") from err
+    size = view.nbytes
+    if size < HEADER_SIZE + CRC_SIZE:
+        raise WireError("truncated", f"{size} bytes is shorter than the {HEADER_SIZE + CRC_SIZE}-byte minimum")
+    magic, version, flags, count, clock_id, seq = HEADER.unpack_from(view, 0)
+    if magic != MAGIC:
+        raise WireError("bad_magic", f"magic {magic!r} is not {MAGIC!r}")
+    if version != VERSION:
+        raise WireError("bad_version", f"version {version} is not supported (this decoder knows {VERSION})")
+    if flags & ~FLAG_MAG:
+        raise WireError("bad_flags", f"reserved flag bits set in 0x{flags:02x}")
+    if count == 0:
+        raise WireError("bad_count", "count is 0")
+    if count > MAX_SAMPLES:
+        raise WireError("too_large", f"count {count} exceeds the maximum of {MAX_SAMPLES}")
+    dtype = DTYPE_MAG if flags & FLAG_MAG else DTYPE_NO_MAG
+    expected = HEADER_SIZE + count * dtype.itemsize + CRC_SIZE
+    if size < expected:
+        raise WireError("truncated", f"{size} bytes, count {count} needs {expected}")
+    if size > expected:
+        raise WireError("bad_count", f"{size} bytes, count {count} needs exactly {expected}")
+    (crc,) = struct.unpack_from("<I", view, expected - CRC_SIZE)
+    if zlib.crc32(view[: expected - CRC_SIZE]) != crc:
+        raise WireError("bad_crc", "CRC-32 mismatch: payload corrupted")
+
+    samples = np.frombuffer(view, dtype=dtype, count=count, offset=HEADER_SIZE)
+    t_us = samples["t_us"].astype(np.int64)
+    if count > 1 and not np.all(t_us[1:] > t_us[:-1]):
+        i = int(np.argmin(t_us[1:] > t_us[:-1]))
+        raise WireError("time_backwards", f"t_us[{i + 1}]={t_us[i + 1]} is not after t_us[{i}]={t_us[i]}")
+    gyr = samples["gyr"].astype(np.float64)
+    acc = samples["acc"].astype(np.float64)
+    good = np.isfinite(gyr).all(axis=1) & np.isfinite(acc).all(axis=1)
+    kept = int(good.sum())
+    if kept == 0:
+        raise WireError("non_finite", f"all {count} samples have a non-finite gyroscope or accelerometer value")
+    mag = None
+    mag_blanked = 0
+    if dtype is DTYPE_MAG:
+        mag = samples["mag"].astype(np.float64)
+        nan_rows = np.isnan(mag).all(axis=1)
+        bad_mag = ~(np.isfinite(mag).all(axis=1) | nan_rows)
+        mag[bad_mag] = np.nan
+        mag_blanked = int(bad_mag[good].sum())
+    if kept < count:
+        t_us, gyr, acc = t_us[good], gyr[good], acc[good]
+        if mag is not None:
+            mag = mag[good]
+    return Batch(clock_id, seq, t_us, gyr, acc, mag, count=count, dropped=count - kept, mag_blanked=mag_blanked)
+
+
+class StreamChecker:
+    """Checks consecutive batches of one node (docs/wire-format.md, "Stream checks").
+
+    ``check(batch)`` returns the problems found; ``should_drop(problems)`` says whether the batch
+    must be dropped (``seq_repeat``, ``time_backwards``).  A dropped batch leaves the state alone;
+    after ``resync_after`` consecutive dropped batches that continue one another the checker adopts
+    that stream (problem ``resync``), so a node restarted without a new clock id recovers.
+    """
+
+    DROP = frozenset({"seq_repeat", "time_backwards"})
+
+    def __init__(self, resync_after: int = 10):
+        self.resync_after = resync_after
+        self.clock_id: int | None = None
+        self.next_seq: int | None = None
+        self.last_t_us: int | None = None
+        self.gap_samples = 0
+        self.counts: dict[str, int] = {}
+        self._rejected_run = 0
+        self._candidate: tuple[int, int] | None = None  # (next_seq, last_t_us) of the dropped run
+
+    @classmethod
+    def should_drop(cls, problems: list[str]) -> bool:
+        return any(p in cls.DROP for p in problems)
+
+    def check(self, batch: Batch) -> list[str]:
+        problems: list[str] = []
+        if batch.dropped:
+            problems.append("non_finite")
+        if len(batch) == 0:  # only reachable with a hand-built Batch
+            return problems
+        first_t, last_t = int(batch.t_us[0]), int(batch.t_us[-1])
+        if self.clock_id is None or batch.clock_id != self.clock_id:
+            if self.clock_id is not None:
+                problems.append("clock_change")
+            return self._accept(batch, problems, last_t)
+        delta = (batch.seq - self.next_seq) % _U64
+        drop = "seq_repeat" if delta >= 1 << 63 else "time_backwards" if first_t <= self.last_t_us else None
+        if drop:  # one drop reason per batch, so counts per reason add up to dropped batches
+            problems.append(drop)
+            if self._continues_candidate(batch, first_t):
+                self._rejected_run += 1
+            else:
+                self._rejected_run = 1
+            self._candidate = (batch.next_seq, last_t)
+            if self._rejected_run >= self.resync_after:
+                problems[-1] = "resync"
+                return self._accept(batch, problems, last_t)
+            self._count(problems)
+            return problems
+        if delta:
+            problems.append("seq_gap")
+            self.gap_samples += delta
+        return self._accept(batch, problems, last_t)
+
+    def _continues_candidate(self, batch: Batch, first_t: int) -> bool:
+        if self._candidate is None:
+            return False
+        cand_seq, cand_t = self._candidate
+        return (batch.seq - cand_seq) % _U64 < 1 << 63 and first_t > cand_t
+
+    def _accept(self, batch: Batch, problems: list[str], last_t: int) -> list[str]:
+        self.clock_id = batch.clock_id
+        self.next_seq = batch.next_seq
+        self.last_t_us = last_t
+        self._rejected_run = 0
+        self._candidate = None
+        self._count(problems)
+        return problems
+
+    def _count(self, problems: list[str]) -> None:
+        for p in problems:
+            self.counts[p] = self.counts.get(p, 0) + 1
