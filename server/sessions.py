@@ -1,0 +1,442 @@
+"""Reading the sessions directory: list, inspect, relabel, recover and load session files.
+
+Works on files the recorder (``server.recorder``) finished, on files still being written and on
+files a crash left without a summary ("truncated").  Reading never modifies a file in place:
+``relabel`` and ``recover`` write a complete new file and only then replace or place it.
+This module must never talk to zenoh or import the API.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator, Mapping
+
+import numpy as np
+from mcap.records import Attachment, Channel, Chunk, Footer, Header, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from server import session_format as fmt
+from server.interface import SessionInfo, SessionLabels, UnknownSession
+
+MAGIC = b"\x89MCAP0\r\n"
+
+
+# ------------------------------------------------------------------------------------------
+# Paths and ids
+# ------------------------------------------------------------------------------------------
+
+def session_path(sessions_dir: Path, session_id: str) -> Path:
+    """The file of ``session_id`` inside ``sessions_dir``; UnknownSession for anything else."""
+    if not fmt.valid_session_id(session_id):
+        raise UnknownSession(f"invalid session id {session_id!r}")
+    root = Path(sessions_dir).resolve()
+    path = (root / f"{session_id}.mcap").resolve()
+    if path.parent != root or not path.is_file():
+        raise UnknownSession(f"no session {session_id!r} in {sessions_dir}")
+    return path
+
+
+def is_complete(path: Path) -> bool:
+    """True when the file ends with the MCAP magic (has a footer and summary)."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            if f.tell() < 2 * len(MAGIC):
+                return False
+            f.seek(-len(MAGIC), os.SEEK_END)
+            return f.read(len(MAGIC)) == MAGIC
+    except OSError:
+        return False
+
+
+# ------------------------------------------------------------------------------------------
+# Records, robust to truncation
+# ------------------------------------------------------------------------------------------
+
+@dataclass
+class ScanResult:
+    complete: bool = False
+    error: str | None = None
+    good_bytes: int = 0  # offset after the last complete record read
+
+
+def iter_records(path: Path, result: ScanResult | None = None, *, emit_chunks: bool = False) -> Iterator[Any]:
+    """Every complete record of a (possibly truncated) MCAP file, in file order.
+
+    Stops quietly at the first incomplete or corrupt record; ``result`` tells how it ended.
+    """
+    result = result if result is not None else ScanResult()
+    with open(path, "rb") as f:
+        reader = StreamReader(f, emit_chunks=emit_chunks, validate_crcs=False)
+        it = reader.records
+        while True:
+            try:
+                record = next(it)
+            except StopIteration:
+                result.complete = True
+                return
+            except Exception as exc:  # noqa: BLE001 — truncated or corrupt tail: stop here
+                result.error = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+                return
+            result.good_bytes = f.tell()
+            yield record
+            if isinstance(record, Footer):
+                result.complete = True
+
+
+def iter_messages(path: Path, topics: set[str] | None = None,
+                  prefixes: tuple[str, ...] = ()) -> Iterator[tuple[str, Message]]:
+    """``(topic, message)`` in file order (= arrival order), for complete or truncated files."""
+    channels: dict[int, str] = {}
+    for record in iter_records(path):
+        if isinstance(record, Channel):
+            channels[record.id] = record.topic
+        elif isinstance(record, Message):
+            topic = channels.get(record.channel_id)
+            if topic is None:
+                continue
+            if (topics is None and not prefixes) or (topics and topic in topics) or \
+                    (prefixes and topic.startswith(prefixes)):
+                yield topic, record
+
+
+def read_metadata(path: Path) -> dict[str, dict[str, str]]:
+    """Metadata name → record; when a name was written several times the last one wins."""
+    out: dict[str, dict[str, str]] = {}
+    for record in iter_records(path, emit_chunks=True):
+        if isinstance(record, Metadata):
+            out[record.name] = dict(record.metadata)
+    return out
+
+
+# ------------------------------------------------------------------------------------------
+# Session info (cached by file size and mtime)
+# ------------------------------------------------------------------------------------------
+
+_cache: dict[Path, tuple[tuple[int, int], SessionInfo]] = {}
+_cache_lock = threading.Lock()
+
+
+def read_session_info(path: Path) -> SessionInfo:
+    path = Path(path)
+    st = path.stat()
+    key = (st.st_size, st.st_mtime_ns)
+    with _cache_lock:
+        hit = _cache.get(path)
+        if hit and hit[0] == key:
+            return hit[1].model_copy(deep=True)
+    info = _scan_info(path, st.st_size)
+    with _cache_lock:
+        _cache[path] = (key, info)
+    return info.model_copy(deep=True)
+
+
+def _scan_info(path: Path, size: int) -> SessionInfo:
+    complete = is_complete(path)
+    meta: dict[str, dict[str, str]] = {}
+    topics: dict[int, str] = {}
+    counts: dict[int, int] = {}
+    start_ns = end_ns = None
+    result = ScanResult()
+    if complete:
+        from mcap.reader import make_reader
+
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            for m in reader.iter_metadata():
+                meta[m.name] = dict(m.metadata)
+        if summary is not None:
+            topics = {cid: ch.topic for cid, ch in summary.channels.items()}
+            if summary.statistics is not None:
+                counts = dict(summary.statistics.channel_message_counts)
+                if summary.statistics.message_count:
+                    start_ns = summary.statistics.message_start_time
+                    end_ns = summary.statistics.message_end_time
+    else:
+        for record in iter_records(path, result, emit_chunks=True):
+            if isinstance(record, Metadata):
+                meta[record.name] = dict(record.metadata)
+            elif isinstance(record, Channel):
+                topics[record.id] = record.topic
+            elif isinstance(record, Chunk):
+                if record.message_end_time:
+                    end_ns = max(end_ns or 0, record.message_end_time)
+                    start_ns = record.message_start_time if start_ns is None else min(start_ns, record.message_start_time)
+    session = meta.get(fmt.META_SESSION, {})
+    stem = path.stem
+    suit = session.get("suit") or stem.rsplit("_", 1)[0]
+    try:
+        t0 = int(session["start_time_ns"])
+    except (KeyError, ValueError):
+        t0 = start_ns if start_ns is not None else int(path.stat().st_mtime * 1e9)
+    labels = meta.get(fmt.META_LABELS, {})
+    segments = sorted({t.split("/", 2)[2] for t in topics.values() if t.startswith("/raw/")})
+    messages = sum(counts.values())
+    raw_samples = sum(n for cid, n in counts.items() if topics.get(cid, "").startswith("/imu/"))
+    return SessionInfo(
+        id=stem, suit=suit, state="finished" if complete else "truncated", start_time=t0 / 1e9,
+        end_time=None if end_ns is None else end_ns / 1e9,
+        duration_s=0.0 if end_ns is None else max(0.0, (end_ns - t0) / 1e9),
+        size_bytes=size, messages=messages, raw_samples=raw_samples, segments=segments,
+        labels=SessionLabels(**{k: labels.get(k) for k in fmt.LABEL_KEYS}),
+        error=None if complete else "no summary (recording interrupted): run `bodycap sessions recover`",
+    )
+
+
+def list_sessions(sessions_dir: Path) -> list[SessionInfo]:
+    """Every ``*.mcap`` in the directory whose stem is a valid id, newest first; unreadable skipped."""
+    d = Path(sessions_dir)
+    if not d.is_dir():
+        return []
+    out = []
+    for path in d.glob("*.mcap"):
+        if not fmt.valid_session_id(path.stem):
+            continue
+        try:
+            out.append(read_session_info(path))
+        except Exception:  # noqa: BLE001 — e.g. not an MCAP file at all; listed as unreadable
+            out.append(SessionInfo(id=path.stem, suit=path.stem.rsplit("_", 1)[0], state="truncated",
+                                   start_time=path.stat().st_mtime, size_bytes=path.stat().st_size,
+                                   error="not a readable MCAP file"))
+    return sorted(out, key=lambda i: i.start_time, reverse=True)
+
+
+# ------------------------------------------------------------------------------------------
+# Copy: recover and relabel
+# ------------------------------------------------------------------------------------------
+
+@dataclass
+class CopyReport:
+    source: str
+    output: str
+    source_complete: bool
+    messages: int = 0
+    topics: dict[str, int] = field(default_factory=dict)
+    metadata: list[str] = field(default_factory=list)
+    attachments: int = 0
+    orphan_messages: int = 0
+    bytes_lost: int = 0
+    stopped_at: str | None = None
+
+    def text(self) -> str:
+        lines = [f"{self.source} → {self.output}",
+                 f"  source {'complete' if self.source_complete else 'truncated'}; "
+                 f"{self.messages} messages on {len(self.topics)} channels copied"
+                 + (f"; {self.bytes_lost} trailing bytes not readable ({self.stopped_at})"
+                    if self.bytes_lost else "")]
+        for topic, n in sorted(self.topics.items()):
+            lines.append(f"  {topic:32s} {n}")
+        if self.orphan_messages:
+            lines.append(f"  {self.orphan_messages} messages without a channel record were skipped")
+        lines.append(f"  metadata: {', '.join(self.metadata) or '-'}")
+        return "\n".join(lines)
+
+
+def copy_session(src: Path, dst: Path, *, metadata_override: Mapping[str, Mapping[str, str]] | None = None,
+                 chunk_size: int = 1024 * 1024) -> CopyReport:
+    """Copy every complete record of ``src`` into a new valid, indexed file ``dst``.
+
+    Metadata is collapsed to the last record of each name (then ``metadata_override`` merged
+    in, key by key) and written after the messages.  ``dst`` must not exist.
+    """
+    src, dst = Path(src), Path(dst)
+    result = ScanResult()
+    report = CopyReport(source=str(src), output=str(dst), source_complete=False)
+    meta: dict[str, dict[str, str]] = {}
+    schema_map: dict[int, int] = {}
+    channel_map: dict[int, int] = {}
+    channel_topic: dict[int, str] = {}
+    with open(dst, "xb") as out:
+        writer = None
+        try:
+            for record in iter_records(src, result):
+                if writer is None:
+                    writer = Writer(out, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+                    profile = record.profile if isinstance(record, Header) else fmt.PROFILE
+                    writer.start(profile=profile, library=f"bodycap {fmt._version()} (copy)")
+                if isinstance(record, Schema):
+                    if record.id not in schema_map:
+                        schema_map[record.id] = writer.register_schema(record.name, record.encoding, record.data)
+                elif isinstance(record, Channel):
+                    if record.id not in channel_map:
+                        sid = schema_map.get(record.schema_id, 0) if record.schema_id else 0
+                        channel_map[record.id] = writer.register_channel(
+                            record.topic, record.message_encoding, sid, dict(record.metadata))
+                        channel_topic[record.id] = record.topic
+                elif isinstance(record, Message):
+                    cid = channel_map.get(record.channel_id)
+                    if cid is None:
+                        report.orphan_messages += 1
+                        continue
+                    writer.add_message(cid, record.log_time, record.data, record.publish_time, record.sequence)
+                    topic = channel_topic[record.channel_id]
+                    report.topics[topic] = report.topics.get(topic, 0) + 1
+                    report.messages += 1
+                elif isinstance(record, Metadata):
+                    meta[record.name] = dict(record.metadata)
+                elif isinstance(record, Attachment):
+                    writer.add_attachment(record.create_time, record.log_time, record.name,
+                                          record.media_type, record.data)
+                    report.attachments += 1
+            if writer is None:
+                raise ValueError(f"{src} holds no readable MCAP record ({result.error or 'empty'})")
+            for name, data in (metadata_override or {}).items():
+                meta[name] = {**meta.get(name, {}), **dict(data)}
+            for name, data in meta.items():
+                writer.add_metadata(name, data)
+            report.metadata = sorted(meta)
+            writer.finish()
+        except BaseException:
+            out.close()
+            dst.unlink(missing_ok=True)
+            raise
+    report.source_complete = result.complete
+    if not result.complete:
+        report.bytes_lost = max(0, src.stat().st_size - result.good_bytes)
+        report.stopped_at = result.error
+    return report
+
+
+def default_recovered_path(src: Path) -> Path:
+    src = Path(src)
+    return src.with_name(f"{src.stem}.recovered.mcap")
+
+
+def recover(src: Path, dst: Path | None = None) -> CopyReport:
+    """Rewrite a (possibly truncated) session into a valid, indexed file with a summary."""
+    src = Path(src)
+    dst = default_recovered_path(src) if dst is None else Path(dst)
+    if dst.exists():
+        raise FileExistsError(f"{dst} exists: choose another output with -o or remove it")
+    return copy_session(src, dst)
+
+
+def relabel(path: Path, labels: Mapping[str, Any]) -> None:
+    """Set labels of a finished session: write a new copy beside it, then replace atomically."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.relabel.tmp")
+    tmp.unlink(missing_ok=True)
+    clean = {k: str(v) for k, v in labels.items() if k in fmt.LABEL_KEYS and v is not None}
+    copy_session(path, tmp, metadata_override={fmt.META_LABELS: clean})
+    os.replace(tmp, path)
+
+
+# ------------------------------------------------------------------------------------------
+# Loading a session for offline work (replay, reprocess, analyze, export)
+# ------------------------------------------------------------------------------------------
+
+@dataclass
+class SegmentData:
+    """Raw samples of one segment, concatenated in arrival order."""
+
+    t_us: np.ndarray            # (n,) node µs
+    seq: np.ndarray             # (n,) sample sequence numbers
+    time_s: np.ndarray          # (n,) estimated server time of each sample, s
+    gyr: np.ndarray
+    acc: np.ndarray
+    mag: np.ndarray             # NaN rows where absent
+    batches: int = 0
+    bad_batches: int = 0
+
+
+@dataclass
+class SessionData:
+    path: Path
+    metadata: dict[str, dict[str, str]]
+    segments: dict[str, SegmentData]
+    frames: list[dict]                      # /pose JSON frames
+    events: list[dict]                      # /events messages (with log time)
+    orientations: dict[str, tuple[np.ndarray, np.ndarray]]  # segment → (time_s (n,), q (n,4))
+    complete: bool = True
+    read_error: str | None = None
+
+    @property
+    def suit(self) -> str:
+        return self.metadata.get(fmt.META_SESSION, {}).get("suit") or self.path.stem.rsplit("_", 1)[0]
+
+    @property
+    def config(self) -> dict[str, Any]:
+        return decode_meta(self.metadata.get(fmt.META_CONFIG, {}))
+
+
+def decode_meta(strings: Mapping[str, str]) -> dict[str, Any]:
+    """Inverse of ``session_format.meta_strings``: JSON values back to objects where they parse."""
+    out: dict[str, Any] = {}
+    for k, v in strings.items():
+        try:
+            out[k] = json.loads(v)
+        except ValueError:
+            out[k] = v
+    return out
+
+
+def load_session(path: Path, *, frames: bool = True, orientations: bool = True) -> SessionData:
+    """Read raw samples (decoded from the exact wire bytes), frames, events and orientations."""
+    from server import wire
+
+    path = Path(path)
+    result = ScanResult()
+    channels: dict[int, str] = {}
+    metadata: dict[str, dict[str, str]] = {}
+    raw: dict[str, list] = {}
+    bad: dict[str, int] = {}
+    frame_list: list[dict] = []
+    events: list[dict] = []
+    ors: dict[str, list] = {}
+    for record in iter_records(path, result):
+        if isinstance(record, Channel):
+            channels[record.id] = record.topic
+        elif isinstance(record, Metadata):
+            metadata[record.name] = dict(record.metadata)
+        elif isinstance(record, Message):
+            topic = channels.get(record.channel_id, "")
+            if topic.startswith("/raw/"):
+                seg = topic[5:]
+                try:
+                    batch = wire.decode_batch(record.data)
+                except Exception:  # noqa: BLE001 — counted; never expected for recorded data
+                    bad[seg] = bad.get(seg, 0) + 1
+                    continue
+                raw.setdefault(seg, []).append((record.log_time, batch))
+            elif topic == "/pose" and frames:
+                frame_list.append(json.loads(record.data))
+            elif topic == "/events":
+                ev = json.loads(record.data)
+                ev["log_time_ns"] = record.log_time
+                events.append(ev)
+            elif topic.startswith("/orientation/") and orientations:
+                m = json.loads(record.data)
+                o = m["pose"]["orientation"]
+                ors.setdefault(topic[13:], []).append((record.log_time / 1e9, o["w"], o["x"], o["y"], o["z"]))
+    segments = {seg: _concat(batches, bad.get(seg, 0)) for seg, batches in raw.items()}
+    orient = {}
+    for seg, rows in ors.items():
+        a = np.asarray(rows, dtype=float)
+        orient[seg] = (a[:, 0], a[:, 1:5])
+    return SessionData(path=path, metadata=metadata, segments=segments, frames=frame_list,
+                       events=events, orientations=orient, complete=result.complete,
+                       read_error=result.error)
+
+
+def _concat(batches: list, bad: int) -> SegmentData:
+    t, seq, ts, g, a, m = [], [], [], [], [], []
+    for recv_ns, b in batches:
+        n = len(b.t_us)
+        t_us = np.asarray(b.t_us, dtype=np.int64)
+        t.append(t_us)
+        seq.append(int(b.seq) + np.arange(n, dtype=np.int64))
+        ts.append((recv_ns - (int(t_us[-1]) - t_us) * 1000) / 1e9 if n else np.zeros(0))
+        g.append(np.asarray(b.gyr, dtype=float).reshape(n, 3))
+        a.append(np.asarray(b.acc, dtype=float).reshape(n, 3))
+        m.append(np.full((n, 3), np.nan) if b.mag is None else np.asarray(b.mag, dtype=float).reshape(n, 3))
+    if not t:
+        z = np.zeros((0, 3))
+        return SegmentData(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), z, z, z, 0, bad)
+    return SegmentData(np.concatenate(t), np.concatenate(seq), np.concatenate(ts), np.concatenate(g),
+                       np.concatenate(a), np.concatenate(m), len(batches), bad)
