@@ -1,0 +1,64 @@
+"""Request and response models that belong to the HTTP layer only.
+
+The frame, status and calibration models live in :mod:`server.schemas` (the single source of
+the published schema); this module adds only what exists because there is an HTTP API: request
+bodies, the error body, the health answer and one composed segment view.  It must never
+redefine a model that :mod:`server.schemas` already has.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from server.schemas import CalibrationPose, SegmentPose, SegmentStats
+
+
+class ErrorBody(BaseModel):
+    """Every error answer of the API has this shape."""
+
+    error: str = Field(description="short snake_case code, e.g. unknown_suit, invalid_request")
+    message: str = Field(description="what was wrong and what to do about it")
+    details: list[dict] | None = Field(default=None, description="per-field problems (422 only)")
+
+
+class Health(BaseModel):
+    status: Literal["ok"] = "ok"
+    version: str
+    time: float = Field(description="server time, seconds since the Unix epoch")
+    suits: int = Field(description="number of suits this server owns")
+    demo: bool = Field(description="demo mode: every endpoint open, loopback only")
+    auth: dict[str, bool] = Field(description="which tokens are configured: admin, read")
+
+
+class CalibrateRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    pose: CalibrationPose = Field(
+        description="n-pose or t-pose (subject stands still in that pose) or heading-reset "
+                    "(re-aligns the common heading, any still posture)"
+    )
+
+
+class BodyModelSpec(BaseModel):
+    """A suit's body model: a preset of the skeleton package scaled to the subject's height."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    preset: str = Field(
+        pattern=r"^[a-z0-9_-]{1,64}$",
+        description="body model preset: full_body, lower_body, upper_body or arm",
+        examples=["full_body"],
+    )
+    height_m: float = Field(gt=0.5, le=2.6, description="subject height in metres")
+
+
+class SegmentDetail(BaseModel):
+    """One segment of a suit: live statistics and its part of the latest frame."""
+
+    suit: str
+    name: str
+    stats: SegmentStats
+    pose: SegmentPose | None = Field(default=None, description="None before the first frame")
+    frame_seq: int | None = Field(default=None, description="sequence number of that frame")
