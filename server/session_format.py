@@ -378,24 +378,25 @@ class SessionWriter:
         gyr = np.asarray(batch.gyr, dtype=float).reshape(n, 3)
         acc = np.asarray(batch.acc, dtype=float).reshape(n, 3)
         mag = None if batch.mag is None else np.asarray(batch.mag, dtype=float).reshape(n, 3)
-        finite = bool(np.isfinite(gyr).all() and np.isfinite(acc).all()
-                      and (mag is None or np.isfinite(mag).all()))
-        seq0, clock_id = int(batch.seq), int(batch.clock_id)
+        finite = bool(np.isfinite(gyr).all() and np.isfinite(acc).all())
+        mag_ok = None if mag is None else np.isfinite(mag).all(axis=1).tolist()
+        seqs = sample_seqs(batch, payload).tolist()
+        clock_id = int(batch.clock_id)
         t_list, s_list, g, a = t_us.tolist(), sample_ns.tolist(), gyr.tolist(), acc.tolist()
         m = None if mag is None else mag.tolist()
         for i in range(n):
             s_ns = max(s_list[i], 0)
             if finite:
-                head = _IMU_FMT % (s_ns // 1_000_000_000, s_ns % 1_000_000_000, t_list[i], seq0 + i,
+                head = _IMU_FMT % (s_ns // 1_000_000_000, s_ns % 1_000_000_000, t_list[i], seqs[i],
                                    clock_id, recv_ns, *g[i], *a[i])
-                body = head + ('"mag":null}' if m is None else _MAG_FMT % tuple(m[i]))
+                body = head + ('"mag":null}' if m is None or not mag_ok[i] else _MAG_FMT % tuple(m[i]))
                 data = body.encode()
-            else:  # never expected (the wire rejects non-finite values); keep it valid JSON
+            else:  # never expected (the wire drops non-finite samples); keep it valid JSON
                 data = json.dumps({
-                    "timestamp": stamp(s_ns), "t_us": t_list[i], "seq": seq0 + i, "clock_id": clock_id,
+                    "timestamp": stamp(s_ns), "t_us": t_list[i], "seq": seqs[i], "clock_id": clock_id,
                     "recv_time_ns": recv_ns, "gyr": _xyz(g[i]), "acc": _xyz(a[i]),
-                    "mag": None if m is None else _xyz(m[i])}).encode()
-            self._add(imu_cid, s_ns, data, seq0 + i, recv_ns)
+                    "mag": None if m is None or not mag_ok[i] else _xyz(m[i])}).encode()
+            self._add(imu_cid, s_ns, data, seqs[i], recv_ns)
         self.raw_samples += n
 
     def write_orientations(self, time_s: float, orientations: Mapping[str, Any]) -> None:
@@ -485,6 +486,24 @@ class SessionWriter:
             return self.path.stat().st_size
         except OSError:
             return 0
+
+
+def sample_seqs(batch: Any, payload: bytes | None = None) -> np.ndarray:
+    """Sequence number of each sample kept in ``batch`` (``seq`` + its index on the wire).
+
+    When the decoder removed non-finite samples (``batch.dropped``), the indices of the kept
+    ones are found again from the payload.
+    """
+    n = len(batch.t_us)
+    seq0 = int(batch.seq)
+    if not getattr(batch, "dropped", 0) or payload is None:
+        return seq0 + np.arange(n, dtype=np.int64)
+    from server import wire
+
+    dtype = wire.DTYPE_MAG if batch.mag is not None else wire.DTYPE_NO_MAG
+    samples = np.frombuffer(payload, dtype=dtype, count=int(batch.count), offset=wire.HEADER_SIZE)
+    good = np.isfinite(samples["gyr"].astype(float)).all(axis=1) & np.isfinite(samples["acc"].astype(float)).all(axis=1)
+    return seq0 + np.flatnonzero(good).astype(np.int64)
 
 
 def _xyz(v) -> dict:

@@ -403,7 +403,7 @@ def load_session(path: Path, *, frames: bool = True, orientations: bool = True) 
                 except Exception:  # noqa: BLE001 — counted; never expected for recorded data
                     bad[seg] = bad.get(seg, 0) + 1
                     continue
-                raw.setdefault(seg, []).append((record.log_time, batch))
+                raw.setdefault(seg, []).append((record.log_time, batch, record.data))
             elif topic == "/pose" and frames:
                 frame_list.append(json.loads(record.data))
             elif topic == "/events":
@@ -426,11 +426,11 @@ def load_session(path: Path, *, frames: bool = True, orientations: bool = True) 
 
 def _concat(batches: list, bad: int) -> SegmentData:
     t, seq, ts, g, a, m = [], [], [], [], [], []
-    for recv_ns, b in batches:
+    for recv_ns, b, payload in batches:
         n = len(b.t_us)
         t_us = np.asarray(b.t_us, dtype=np.int64)
         t.append(t_us)
-        seq.append(int(b.seq) + np.arange(n, dtype=np.int64))
+        seq.append(fmt.sample_seqs(b, payload))
         ts.append((recv_ns - (int(t_us[-1]) - t_us) * 1000) / 1e9 if n else np.zeros(0))
         g.append(np.asarray(b.gyr, dtype=float).reshape(n, 3))
         a.append(np.asarray(b.acc, dtype=float).reshape(n, 3))
