@@ -230,7 +230,18 @@ class Recorder:
         return analyze.summary(self.session_path(session_id))
 
     def recording_status(self) -> dict:
-        return self.status()
+        """Metric-friendly health (the API's /metrics prefixes each name with ``recording_``)."""
+        st = self.status()
+        return {
+            "ok": st["error"] is None,
+            "error": st["error"],
+            "active_sessions": len(st["active"]),
+            "queue_depth": st["queue_depth"],
+            "queue_capacity": st["queue_capacity"],
+            "dropped_by_kind_total": st["dropped"],
+            "not_recorded_total": st["not_recorded"],
+            "bad_input_total": st["bad_input"],
+        }
 
     # ==========================================================================================
     # Status
