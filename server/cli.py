@@ -16,6 +16,7 @@ import sys
 COMMAND_MODULES: list[str] = [
     "server.commands.demo",
     "server.commands.bench",
+    "server.commands.sessions",
 ]
 
 
