@@ -7,7 +7,7 @@ Reads need the read token (when one is configured), changes the admin token.  Th
 never open session files itself except through the path the store returns.
 """
 
-from __future__ import annotations
+# no `from __future__ import annotations`: FastAPI must see the closure-local Store annotation
 
 from typing import Annotated, Any
 
