@@ -14,6 +14,8 @@ import sys
 
 # (module, help) — each module defines register(subparsers) adding its own sub-parser(s)
 COMMAND_MODULES: list[str] = [
+    "server.commands.serve",
+    "server.commands.node",
     "server.commands.demo",
     "server.commands.bench",
     "server.commands.sessions",

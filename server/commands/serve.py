@@ -1,0 +1,197 @@
+"""``bodycap serve``: the server process — zenoh runtime, HTTP API, session recorder.
+
+This is part of the composition root (loaded by ``server.cli``): it may import ``api``.  It
+wires :class:`server.runtime.Runtime` to a zenoh session, the recorder and the FastAPI app,
+runs until SIGINT/SIGTERM and then stops everything in reverse order, always closing the zenoh
+session (an open session with callback subscribers hangs interpreter exit).
+
+:func:`run_server` is shared with ``bodycap demo``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from contextlib import ExitStack
+
+from server import keys, zenoh_config
+
+log = logging.getLogger("bodycap.serve")
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("serve", help="run the server: zenoh ingest, fusion, frames, HTTP API, recording",
+                              description="Run the bodycap server until Ctrl-C/SIGTERM.")
+    add_server_arguments(p)
+    p.set_defaults(func=main)
+
+
+def add_server_arguments(p: argparse.ArgumentParser, *, demo: bool = False) -> None:
+    zenoh_config.add_arguments(p)
+    p.add_argument("--http", default="127.0.0.1:8000", metavar="HOST:PORT",
+                   help="where the HTTP API listens (default 127.0.0.1:8000; 'off' disables it)")
+    p.add_argument("--suits", default="*", metavar="KEYEXPR",
+                   help="zenoh chunk expression of the suits this server owns (default '*': all)")
+    p.add_argument("--rate", type=float, default=100.0, metavar="HZ", help="frame rate per suit (default 100)")
+    p.add_argument("--frame-delay", type=float, default=0.0, metavar="S",
+                   help="frames show the pose this long ago, interpolated (default 0: newest data)")
+    p.add_argument("--orientation-rate", type=float, default=None, metavar="HZ",
+                   help="rate of bodycap/<suit>/orientation/<segment> messages (default: the frame rate)")
+    p.add_argument("--preset", default="full_body", help="body model of new suits (default full_body)")
+    p.add_argument("--height", type=float, default=1.75, metavar="M", help="subject height (default 1.75)")
+    p.add_argument("--auto-calibrate", choices=("n-pose", "t-pose"), default="n-pose" if demo else None,
+                   help="calibrate each suit once, as soon as it has streamed long enough while still"
+                        + (" (demo default n-pose)" if demo else " (default: off; use the API)"))
+    p.add_argument("--sessions", default="sessions", metavar="DIR", help="recording directory (default ./sessions)")
+    p.add_argument("--no-record", action="store_true", help="do not record sessions")
+    p.add_argument("--status-interval", type=float, default=1.0 if demo else 0.0, metavar="S",
+                   help="print a one-line live status every S seconds (0: never)")
+    if not demo:
+        p.add_argument("--cors-origin", action="append", default=[], metavar="ORIGIN",
+                       help="browser origin allowed to call the API (repeatable; none by default)")
+    p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+
+
+def parse_http(value: str) -> tuple[str, int] | None:
+    if value.lower() == "off":
+        return None
+    host, sep, port = value.rpartition(":")
+    if not sep or not host or not port.isdigit() or not (0 <= int(port) < 65536):
+        raise ValueError(f"--http must be HOST:PORT (e.g. 127.0.0.1:8000) or 'off', got {value!r}")
+    return host, int(port)
+
+
+def check_suits(expr: str) -> str:
+    """Validate ``--suits``: one key-expression chunk (a name, ``*``, or e.g. ``lab-$*``)."""
+    import zenoh
+
+    if "/" in expr or not expr:
+        raise ValueError(f"--suits must be one key-expression chunk (e.g. 'suit1', '*', 'lab-$*'), got {expr!r}")
+    try:
+        zenoh.KeyExpr(keys.imu_pattern(expr))
+    except Exception as err:
+        raise ValueError(f"--suits {expr!r} is not a valid zenoh key expression: {err}") from None
+    return expr
+
+
+def install_stop_signals() -> threading.Event:
+    """An event set by SIGINT or SIGTERM (main thread only)."""
+    stop = threading.Event()
+
+    def handler(signum, frame):
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return stop
+
+
+def status_line(view) -> str:
+    """``suit: ok/total segs, rate Hz, drops, latency ms`` for every suit, on one line."""
+    parts = []
+    for s in view.suits():
+        live = [g for g in s.segments if g.status in ("ok", "uncalibrated")]
+        ok = sum(g.status == "ok" for g in s.segments)
+        rate = sum(g.sample_rate_hz for g in live) / len(live) if live else 0.0
+        drops = sum(sum(g.drops.values()) for g in s.segments)
+        lat = sorted(g.latency_ms for g in live if g.latency_ms is not None)
+        lat_s = f"{lat[len(lat) // 2]:.2f} ms" if lat else "-"
+        cal = s.calibration or "uncalibrated"
+        parts.append(f"{s.suit}: {ok}/{len(s.segments)} ok, {len(live)} live, {rate:.0f} Hz/seg, "
+                     f"drops {drops}, fuse latency {lat_s}, frames {s.frames}, {cal}")
+    return " | ".join(parts) if parts else "waiting for nodes…"
+
+
+def run_server(args: argparse.Namespace, *, demo: bool = False,
+               started: Callable[[object], None] | None = None,
+               stopping: Callable[[], None] | None = None,
+               stop: threading.Event | None = None) -> int:
+    """Run the server until ``stop`` (default: SIGINT/SIGTERM); returns the exit code.
+
+    ``started(runtime)`` runs once everything listens; ``stopping()`` runs first on shutdown,
+    before the API, runtime, zenoh session and recorder are closed (in that order).
+    """
+    import zenoh
+
+    from server.runtime import Runtime, RuntimeConfig
+
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        check_suits(args.suits)
+        http = parse_http(args.http)
+        conf = zenoh_config.from_args(args, "server")
+        config = RuntimeConfig(suits=args.suits, frame_rate_hz=args.rate, frame_delay_s=args.frame_delay,
+                               orientation_rate_hz=args.orientation_rate, preset=args.preset,
+                               height_m=args.height, auto_calibrate=args.auto_calibrate)
+    except ValueError as err:
+        print(f"bodycap: {err}", file=sys.stderr)
+        return 2
+    if stop is None:
+        stop = install_stop_signals()
+    with ExitStack() as stack:
+        recorder = None
+        if not args.no_record:
+            from server.recorder import Recorder
+
+            recorder = Recorder(args.sessions)
+            stack.callback(recorder.close)
+        try:
+            session = zenoh.open(conf)
+        except Exception as err:
+            print(f"bodycap: cannot open zenoh session ({err}); is another server on the port? "
+                  f"use --zenoh-listen", file=sys.stderr)
+            return 1
+        stack.callback(session.close)
+        runtime = Runtime(session, config, recorder=recorder)
+        runtime.start()
+        stack.callback(runtime.close)
+        if http is not None:
+            import api
+
+            app = api.create_app(
+                runtime, sessions=recorder, demo=demo,
+                admin_token=os.environ.get("BODYCAP_ADMIN_TOKEN") or None,
+                read_token=None if demo else (os.environ.get("BODYCAP_READ_TOKEN") or None),
+                cors_origins=tuple(getattr(args, "cors_origin", ()) or ()),
+            )
+            try:
+                server = api.HttpServer(app, http[0], http[1]).start()
+            except (RuntimeError, ValueError) as err:
+                print(f"bodycap: {err}", file=sys.stderr)
+                return 1
+            stack.callback(server.stop)
+            print(f"bodycap: HTTP API on {server.url}", flush=True)
+        listen = args.zenoh_listen or ([zenoh_config.DEFAULT_ENDPOINT] if not args.zenoh_config else ["(config)"])
+        print(f"bodycap: serving suits '{args.suits}' on zenoh {', '.join(listen)}", flush=True)
+        if stopping is not None:
+            stack.callback(stopping)
+        if started is not None:
+            started(runtime)
+        _wait(runtime, stop, args.status_interval)
+    return 0
+
+
+def _wait(runtime, stop: threading.Event, interval: float) -> None:
+    tty = sys.stdout.isatty()
+    next_print = time.monotonic() + interval
+    while not stop.wait(0.2):
+        if interval > 0 and time.monotonic() >= next_print:
+            next_print += interval
+            line = status_line(runtime)
+            if tty:
+                print("\r\033[K" + line[: os.get_terminal_size().columns - 1], end="", flush=True)
+            else:
+                print(line, flush=True)
+    if tty and interval > 0:
+        print()
+
+
+def main(args: argparse.Namespace) -> int:
+    return run_server(args)

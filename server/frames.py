@@ -1,0 +1,275 @@
+"""Frame assembly: from per-segment filter outputs to one skeleton frame per suit and tick.
+
+Pieces, each usable on its own (tests, benchmarks, offline tools):
+
+- :class:`SegmentHistory` — the recent filter outputs of one segment (server time, sensor
+  orientation, gyroscope), a contiguous time-sorted window with O(1) amortised appends;
+  :meth:`SegmentHistory.at` gives the orientation at any time by slerp between the two
+  bracketing outputs (held at the ends), :meth:`SegmentHistory.resample` a window on a grid
+  (the live calibration window).
+- :class:`MountMap` — a calibration turned into one 4×4 matrix per segment, so applying it to
+  every segment of every suit is one ``einsum`` (falls back to ``Calibration.apply`` when the
+  calibration is not of the linear form ``q ↦ h ⊗ q ⊗ m``).
+- :class:`FrameAssembler` — orientations of many suits sharing one body model → forward
+  kinematics and joint angles in one batched call, then :class:`server.schemas.SkeletonFrame`
+  plus its JSON bytes, encoded once per frame and shared by every consumer.
+
+This module does arithmetic only: it must never touch zenoh, threads, the filter bank or ``api``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+
+from estimators import quaternion as qt
+from server.schemas import JointAngles, SegmentPose, SkeletonFrame
+
+# rounding of published values: 1e-6 in a quaternion is ~1e-4 degrees; positions to 10 µm
+Q_DECIMALS = 6
+POS_DECIMALS = 5
+ANGLE_DECIMALS = 3
+
+
+class SegmentHistory:
+    """Recent ``(time, q_sensor, gyr)`` of one segment; times are kept non-decreasing."""
+
+    def __init__(self, capacity: int = 1024):
+        self.capacity = int(capacity)
+        self._t = np.zeros(2 * self.capacity)
+        self._q = np.zeros((2 * self.capacity, 4))
+        self._g = np.zeros((2 * self.capacity, 3))
+        self._start = 0
+        self._end = 0
+
+    def __len__(self) -> int:
+        return self._end - self._start
+
+    @property
+    def times(self) -> np.ndarray:
+        return self._t[self._start:self._end]
+
+    @property
+    def quats(self) -> np.ndarray:
+        return self._q[self._start:self._end]
+
+    @property
+    def gyros(self) -> np.ndarray:
+        return self._g[self._start:self._end]
+
+    @property
+    def latest_time(self) -> float | None:
+        return float(self._t[self._end - 1]) if self._end > self._start else None
+
+    @property
+    def latest(self) -> np.ndarray | None:
+        return self._q[self._end - 1] if self._end > self._start else None
+
+    def clear(self) -> None:
+        self._start = self._end = 0
+
+    def append(self, t: np.ndarray, q: np.ndarray, gyr: np.ndarray) -> None:
+        """Add outputs (``t`` (n,), ``q`` (n,4), ``gyr`` (n,3)); older ones fall out past capacity."""
+        t = np.asarray(t, dtype=np.float64)
+        n = len(t)
+        if n == 0:
+            return
+        if n > self.capacity:
+            t, q, gyr = t[-self.capacity:], q[-self.capacity:], gyr[-self.capacity:]
+            n = self.capacity
+        # keep time non-decreasing even if the clock estimate stepped back a little
+        floor = self._t[self._end - 1] if self._end > self._start else -np.inf
+        t = np.maximum.accumulate(np.maximum(t, floor))
+        if self._end + n > 2 * self.capacity:
+            keep = min(len(self), self.capacity - n)
+            src = slice(self._end - keep, self._end)
+            self._t[:keep] = self._t[src]
+            self._q[:keep] = self._q[src]
+            self._g[:keep] = self._g[src]
+            self._start, self._end = 0, keep
+        self._t[self._end:self._end + n] = t
+        self._q[self._end:self._end + n] = q
+        self._g[self._end:self._end + n] = gyr
+        self._end += n
+        if len(self) > self.capacity:
+            self._start = self._end - self.capacity
+
+    def bracket(self, t: float) -> tuple[np.ndarray, np.ndarray, float]:
+        """``(q0, q1, u)`` with the orientation at ``t`` = slerp(q0, q1, u); held at the ends."""
+        times = self.times
+        i = int(np.searchsorted(times, t, side="right"))
+        if i >= len(times):
+            q = self._q[self._end - 1]
+            return q, q, 0.0
+        if i == 0:
+            q = self._q[self._start]
+            return q, q, 0.0
+        t0, t1 = times[i - 1], times[i]
+        u = 0.0 if t1 <= t0 else (t - t0) / (t1 - t0)
+        return self._q[self._start + i - 1], self._q[self._start + i], u
+
+    def at(self, t: float) -> np.ndarray:
+        q0, q1, u = self.bracket(t)
+        return q0.copy() if u == 0.0 else qt.slerp(q0, q1, u)
+
+    def resample(self, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Orientations (slerp) and gyroscope (linear) at the times ``grid`` (held at the ends)."""
+        times = self.times
+        i = np.clip(np.searchsorted(times, grid, side="right"), 1, len(times) - 1) if len(times) > 1 else None
+        if i is None:
+            return np.repeat(self.quats[:1], len(grid), 0), np.repeat(self.gyros[:1], len(grid), 0)
+        t0, t1 = times[i - 1], times[i]
+        span = np.where(t1 > t0, t1 - t0, 1.0)
+        u = np.clip((grid - t0) / span, 0.0, 1.0)
+        q = qt.slerp(self.quats[i - 1], self.quats[i], u)
+        g = self.gyros[i - 1] + (self.gyros[i] - self.gyros[i - 1]) * u[:, None]
+        return q, g
+
+
+def slerp_many(q0: np.ndarray, q1: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Row-wise slerp; rows with ``u == 0`` are returned as ``q0`` exactly (no round trip)."""
+    out = np.array(q0, dtype=np.float64)
+    moving = u > 0.0
+    if moving.any():
+        out[moving] = qt.slerp(q0[moving], q1[moving], u[moving])
+    return out
+
+
+def _left_matrix(q: np.ndarray) -> np.ndarray:
+    """4×4 ``L(q)`` with ``L(q) @ p == q ⊗ p``."""
+    w, x, y, z = q
+    return np.array([[w, -x, -y, -z], [x, w, -z, y], [y, z, w, -x], [z, -y, x, w]])
+
+
+class MountMap:
+    """Applies a ``skeleton`` Calibration to sensor orientations of many segments at once.
+
+    ``Calibration.apply(segment, q)`` is ``h ⊗ q ⊗ m`` (common heading ``h``, mount ``m``), a
+    linear map of ``q``; probing it with the four basis quaternions gives its matrix.  The probe
+    is verified on a random rotation; a calibration that is not of that form is applied through
+    its own ``apply`` instead (slower, still right).
+    """
+
+    def __init__(self, calibration, segments: list[str]):
+        self.calibration = calibration
+        self.segments = [s for s in segments if s in calibration.segments]
+        self.index = {s: i for i, s in enumerate(self.segments)}
+        self.matrices: np.ndarray | None = None
+        if not self.segments:
+            return
+        basis = np.eye(4)
+        probe = qt.normalize(np.array([0.3, -0.5, 0.7, 0.2]))
+        mats = []
+        for s in self.segments:
+            cols = np.asarray(calibration.apply(s, basis), dtype=np.float64)  # (4,4): row j = f(e_j)
+            mat = cols.T
+            expected = np.asarray(calibration.apply(s, probe), dtype=np.float64)
+            if cols.shape != (4, 4) or qt.angle_between(mat @ probe, expected) > 1e-9:
+                return  # not linear (e.g. canonicalised): keep matrices None
+            mats.append(mat)
+        self.matrices = np.stack(mats)
+
+    def apply(self, segment: str, q: np.ndarray) -> np.ndarray:
+        i = self.index.get(segment)
+        if i is None:
+            return q
+        if self.matrices is None:
+            return np.asarray(self.calibration.apply(segment, q), dtype=np.float64)
+        return q @ self.matrices[i].T
+
+
+@dataclass
+class SuitInput:
+    """What the assembler needs of one suit for one frame."""
+
+    suit: str
+    seq: int
+    time: float
+    q_sensor: dict[str, np.ndarray]   # segments with data (fresh or stale); (4,) each
+    status: dict[str, str]            # every segment of the model (and extras) → status name
+    mounts: MountMap | None           # calibration, or None
+    root_position: tuple[float, float, float] | None = None
+
+
+@dataclass
+class AssembledFrame:
+    frame: SkeletonFrame
+    json: bytes
+    q_segments: dict[str, np.ndarray]  # calibrated orientation per segment with data
+
+
+class FrameAssembler:
+    """Builds frames for suits that share one body model (batched kinematics)."""
+
+    def __init__(self, model, forward_kinematics, joint_angles):
+        self.model = model
+        self._fk = forward_kinematics
+        self._ja = joint_angles
+        self.names = [s.name for s in model.segments]
+        self.parent = {s.name: s.parent for s in model.segments}
+        self._joint_sets: dict[frozenset, frozenset] = {}
+
+    def build(self, suits: list[SuitInput]) -> list[AssembledFrame]:
+        if not suits:
+            return []
+        n = len(suits)
+        # calibrated orientation per segment per suit; missing segments inherit their parent's
+        q_seg = {name: np.empty((n, 4)) for name in self.names}
+        have = {name: np.zeros(n, dtype=bool) for name in self.names}
+        for k, s in enumerate(suits):
+            for name in self.names:
+                q = s.q_sensor.get(name)
+                if q is not None:
+                    q_seg[name][k] = s.mounts.apply(name, q) if s.mounts is not None else q
+                    have[name][k] = True
+        for name in self.names:  # model.segments lists parents before children
+            parent = self.parent[name]
+            missing = ~have[name]
+            if missing.any():
+                q_seg[name][missing] = q_seg[parent][missing] if parent else qt.identity()
+        root = suits[0].root_position
+        positions = self._fk(self.model, q_seg) if root is None else self._fk(self.model, q_seg, root_position=root)
+        joints = self._ja(self.model, q_seg)
+        out = []
+        for k, s in enumerate(suits):
+            present = frozenset(name for name in self.names if have[name][k])
+            allowed = self._allowed_joints(present, joints)
+            seg_json = {}
+            seg_models = {}
+            for name in self.names:
+                o = np.round(q_seg[name][k], Q_DECIMALS).tolist()
+                p = np.round(np.asarray(positions[name])[k] if np.ndim(positions[name]) > 1
+                             else positions[name], POS_DECIMALS).tolist()
+                st = s.status.get(name, "missing")
+                seg_json[name] = {"orientation": o, "position": p, "status": st}
+                seg_models[name] = SegmentPose.model_construct(orientation=o, position=p, status=st)
+            joint_json = {}
+            joint_models = {}
+            for jname, series in joints.items():
+                if jname not in allowed:
+                    continue
+                deg = np.asarray(series.degrees)
+                d = np.round(deg[k] if deg.ndim > 1 else deg, ANGLE_DECIMALS).tolist()
+                names = list(series.names)
+                joint_json[jname] = {"convention": series.convention, "names": names, "degrees": d}
+                joint_models[jname] = JointAngles.model_construct(convention=series.convention, names=names,
+                                                                  degrees=d)
+            doc = {"suit": s.suit, "seq": s.seq, "time": s.time, "segments": seg_json, "joints": joint_json}
+            frame = SkeletonFrame.model_construct(suit=s.suit, seq=s.seq, time=s.time, segments=seg_models,
+                                                  joints=joint_models)
+            data = json.dumps(doc, separators=(",", ":"), allow_nan=False).encode()
+            out.append(AssembledFrame(frame, data, {name: q_seg[name][k] for name in present}))
+        return out
+
+    def _allowed_joints(self, present: frozenset, joints: dict) -> frozenset:
+        """Joints whose segments all have data (asks ``joint_angles`` once per distinct set)."""
+        if len(present) == len(self.names):
+            return frozenset(joints)
+        cached = self._joint_sets.get(present)
+        if cached is None:
+            probe = {name: qt.identity() for name in present}
+            cached = frozenset(self._ja(self.model, probe)) if present else frozenset()
+            self._joint_sets[present] = cached
+        return cached

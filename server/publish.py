@@ -1,0 +1,81 @@
+"""Zenoh publishers of the server: pose frames, segment orientations, the status queryable.
+
+- ``bodycap/<suit>/pose``: the frame JSON exactly as encoded once by the frame thread;
+- ``bodycap/<suit>/orientation/<segment>``: :class:`server.schemas.SegmentOrientation` JSON;
+- ``bodycap/<suits>/status`` (queryable): :class:`server.schemas.SuitStatus` JSON, one reply
+  per owned suit matching the query (a query for an owned but unknown suit gets an error reply).
+
+Publishers are declared once per key (lazily) and undeclared by :meth:`Publishers.close`.  The
+queryable callback runs on a zenoh thread and only reads the runtime's status (fast, no I/O).
+This module must never import ``api`` or filter code, and never block the frame thread.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+
+import numpy as np
+import zenoh
+
+from server import keys
+
+log = logging.getLogger(__name__)
+
+JSON = zenoh.Encoding.APPLICATION_JSON
+
+
+class Publishers:
+    def __init__(self, session: zenoh.Session, view, *, suits: str = "*"):
+        self.session = session
+        self.view = view
+        self.suits = suits
+        self._pose: dict[str, zenoh.Publisher] = {}
+        self._orientation: dict[tuple[str, str], zenoh.Publisher] = {}
+        self._queryable = session.declare_queryable(f"{keys.PREFIX}/{suits}/status", self._on_query)
+        self.queries_answered = 0
+
+    def pose(self, suit: str, data: bytes) -> None:
+        pub = self._pose.get(suit)
+        if pub is None:
+            pub = self._pose[suit] = self.session.declare_publisher(keys.pose(suit), encoding=JSON)
+        pub.put(data)
+
+    def orientations(self, suit: str, frame, q_segments: dict[str, np.ndarray]) -> None:
+        """One SegmentOrientation message per segment with data in ``frame``."""
+        for name, q in q_segments.items():
+            pub = self._orientation.get((suit, name))
+            if pub is None:
+                pub = self._orientation[(suit, name)] = self.session.declare_publisher(
+                    keys.orientation(suit, name), encoding=JSON)
+            msg = {"suit": suit, "segment": name, "time": frame.time,
+                   "orientation": np.round(q, 6).tolist(), "status": frame.segments[name].status}
+            pub.put(json.dumps(msg, separators=(",", ":")).encode())
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        try:
+            wanted = zenoh.KeyExpr(str(query.key_expr))
+            answered = False
+            for status in self.view.suits():
+                key = keys.status(status.suit)
+                if wanted.intersects(zenoh.KeyExpr(key)):
+                    query.reply(key, status.model_dump_json().encode(), encoding=JSON)
+                    answered = True
+            if not answered:
+                parts = str(query.key_expr).split("/")
+                concrete = len(parts) == 3 and keys.NAME_RE.match(parts[1] or "")
+                if concrete:
+                    query.reply_err(json.dumps({"error": f"unknown suit {parts[1]!r}: no node of it has "
+                                                         f"been seen by this server"}).encode())
+            self.queries_answered += 1
+        except Exception:  # never raise into zenoh
+            log.exception("status query %s failed", query.key_expr)
+
+    def close(self) -> None:
+        for ent in [self._queryable, *self._pose.values(), *self._orientation.values()]:
+            try:
+                ent.undeclare()
+            except Exception:  # the session may already be closed
+                pass
+        self._pose.clear()
+        self._orientation.clear()
