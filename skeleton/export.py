@@ -1,0 +1,180 @@
+"""Exports of segment orientations: BVH (Blender, motion-capture tools), CSV, OpenSim ``.sto``.
+
+Inputs are time series of segment orientations ``(T, 4)`` (segment-to-world, z-up world such as
+the body heading frame of a calibration) of a body model.  Formats (docs/skeleton.md):
+
+- BVH: hierarchy from the body model (the N-pose is the rest pose), metres (``scale`` to
+  change), Y up and the subject facing +Z; root channels ``Xposition Yposition Zposition
+  Zrotation Xrotation Yrotation``, joints ``Zrotation Xrotation Yrotation`` (degrees, continuous).
+- CSV: ``time_s``, ``<segment>_qw, _qx, _qy, _qz`` per segment, ``<joint>_<angle>_deg`` per angle.
+- OpenSim ``.sto`` orientations as OpenSense reads them: ``DataRate``, ``DataType=Quaternion``,
+  ``version=3``, ``OpenSimVersion``, ``endheader``, then tab-separated ``time`` and
+  ``<segment>_imu`` columns, each cell ``w,x,y,z``.
+
+Writers take a path or an open text file; they never import the server or the API.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import math
+from pathlib import Path
+from typing import IO, Iterator
+
+import numpy as np
+
+from estimators import quaternion as quat
+from skeleton.kinematics import JointAngleSeries
+from skeleton.model import BodyModel
+from skeleton.rotations import to_sequence, unwrap_time
+
+# world (x forward, y left, z up) → BVH (X left, Y up, Z forward)
+BVH_FROM_WORLD = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+_Q_BVH = quat.from_matrix(BVH_FROM_WORLD)
+
+
+@contextlib.contextmanager
+def _text_out(target: str | Path | IO[str]) -> Iterator[IO[str]]:
+    if isinstance(target, (str, Path)):
+        with open(target, "w", encoding="utf-8", newline="") as f:
+            yield f
+    else:
+        yield target
+
+
+def _series(q_segments: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], int]:
+    out = {}
+    length = None
+    for name, q in q_segments.items():
+        a = np.asarray(q, dtype=float)
+        if a.ndim == 1:
+            a = a[None]
+        if a.ndim != 2 or a.shape[1] != 4:
+            raise ValueError(f"orientations of {name!r} must have shape (T, 4), got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"orientations of {name!r} contain NaN or inf")
+        if length is not None and len(a) != length:
+            raise ValueError(f"orientation series differ in length: {name!r} has {len(a)} frames, others {length}")
+        length = len(a)
+        out[name] = quat.normalize(a)
+    if length is None:
+        raise ValueError("nothing to export: no segment orientations given")
+    return out, length
+
+
+def _check_time(t: np.ndarray, frames: int) -> np.ndarray:
+    t = np.asarray(t, dtype=float).reshape(-1)
+    if len(t) != frames:
+        raise ValueError(f"time has {len(t)} entries but the orientations have {frames} frames")
+    if not np.all(np.isfinite(t)):
+        raise ValueError("time contains NaN or inf")
+    return t
+
+
+def _fmt(x: float, digits: int) -> str:
+    return f"{x:.{digits}f}"
+
+
+def write_bvh(target: str | Path | IO[str], model: BodyModel, q_segments: dict[str, np.ndarray], rate_hz: float,
+              root_positions: np.ndarray | None = None, scale: float = 1.0) -> None:
+    """BVH of the body: every segment of ``model`` is a joint; a segment missing from
+    ``q_segments`` keeps its parent's orientation.  ``root_positions`` (T, 3) in the world frame
+    (default: the root at ``(0, 0, model.root_height)``)."""
+    if not (math.isfinite(rate_hz) and rate_hz > 0):
+        raise ValueError(f"rate_hz must be positive, got {rate_hz!r}")
+    q_in, frames = _series({k: v for k, v in q_segments.items() if k in model})
+    world: dict[str, np.ndarray] = {}
+    for name in model.order:
+        parent = model.segment(name).parent
+        world[name] = q_in.get(name, world[parent] if parent else quat.identity((frames,)))
+    if root_positions is None:
+        root_positions = np.broadcast_to([0.0, 0.0, model.root_height], (frames, 3))
+    root_positions = np.asarray(root_positions, dtype=float)
+    if root_positions.shape != (frames, 3) or not np.all(np.isfinite(root_positions)):
+        raise ValueError(f"root_positions must be finite with shape ({frames}, 3), got {root_positions.shape}")
+
+    channels: list[np.ndarray] = [(root_positions @ BVH_FROM_WORLD.T) * scale]
+    lines = ["HIERARCHY"]
+
+    def emit(name: str, depth: int) -> None:
+        seg = model.segment(name)
+        pad = "\t" * depth
+        off = BVH_FROM_WORLD @ model.offset_of(name) * scale
+        if seg.parent is None:
+            lines.append(f"ROOT {name}")
+            local = world[name]
+        else:
+            lines.append(f"{pad}JOINT {name}")
+            local = quat.multiply(quat.conjugate(world[seg.parent]), world[name])
+        lines.append(f"{pad}{{")
+        lines.append(f"{pad}\tOFFSET {' '.join(_fmt(c, 6) for c in off)}")
+        if seg.parent is None:
+            lines.append(f"{pad}\tCHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation")
+        else:
+            lines.append(f"{pad}\tCHANNELS 3 Zrotation Xrotation Yrotation")
+        local_bvh = quat.multiply(quat.multiply(_Q_BVH, local), quat.conjugate(_Q_BVH))
+        channels.append(np.degrees(unwrap_time(to_sequence("zxy", local_bvh))))
+        kids = model.children(name)
+        for child in kids:
+            emit(child.name, depth + 1)
+        if not kids:
+            end = BVH_FROM_WORLD @ (seg.length * np.asarray(seg.axis)) * scale
+            lines.append(f"{pad}\tEnd Site")
+            lines.append(f"{pad}\t{{")
+            lines.append(f"{pad}\t\tOFFSET {' '.join(_fmt(c, 6) for c in end)}")
+            lines.append(f"{pad}\t}}")
+        lines.append(f"{pad}}}")
+
+    emit(model.root.name, 0)
+    lines += ["MOTION", f"Frames: {frames}", f"Frame Time: {1.0 / rate_hz:.6f}"]
+    table = np.concatenate(channels, axis=1)
+    with _text_out(target) as f:
+        f.write("\n".join(lines) + "\n")
+        for row in table:
+            f.write(" ".join(_fmt(c, 4) for c in row) + "\n")
+
+
+def write_csv(target: str | Path | IO[str], t: np.ndarray, q_segments: dict[str, np.ndarray],
+              angles: dict[str, JointAngleSeries] | None = None) -> None:
+    """CSV with a header row: time, per-segment quaternion, per-joint angles (degrees)."""
+    q_in, frames = _series(q_segments)
+    t = _check_time(t, frames)
+    header = ["time_s"]
+    cols: list[np.ndarray] = [t[:, None]]
+    for name, q in q_in.items():
+        header += [f"{name}_q{c}" for c in "wxyz"]
+        cols.append(q)
+    for joint, series in (angles or {}).items():
+        deg = np.asarray(series.degrees, dtype=float).reshape(frames, -1)
+        header += [f"{joint}_{n}_deg" for n in series.names]
+        cols.append(deg)
+    table = np.concatenate(cols, axis=1)
+    with _text_out(target) as f:
+        w = csv.writer(f, lineterminator="\n")
+        w.writerow(header)
+        for row in table:
+            w.writerow([_fmt(row[0], 6)] + [_fmt(c, 6) for c in row[1:]])
+
+
+def write_sto(target: str | Path | IO[str], t: np.ndarray, quats: dict[str, np.ndarray], rate_hz: float,
+              opensim_version: str = "4.5") -> None:
+    """OpenSim/OpenSense orientation file; columns ``<segment>_imu`` of ``w,x,y,z``.
+
+    The orientations are written as given (this project's z-up world); in OpenSense set
+    ``sensor_to_opensim_rotations`` to (−π/2, 0, 0) to turn them into OpenSim's y-up ground.
+    """
+    if not (math.isfinite(rate_hz) and rate_hz > 0):
+        raise ValueError(f"rate_hz must be positive, got {rate_hz!r}")
+    q_in, frames = _series(quats)
+    t = _check_time(t, frames)
+    buf = io.StringIO()
+    buf.write(f"DataRate={rate_hz:.6f}\nDataType=Quaternion\nversion=3\nOpenSimVersion={opensim_version}\nendheader\n")
+    buf.write("\t".join(["time"] + [f"{name}_imu" for name in q_in]) + "\n")
+    arrays = list(q_in.values())
+    for k in range(frames):
+        cells = [_fmt(t[k], 6)] + [",".join(_fmt(c, 8) for c in q[k]) for q in arrays]
+        buf.write("\t".join(cells) + "\n")
+    with _text_out(target) as f:
+        f.write(buf.getvalue())

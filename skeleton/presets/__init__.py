@@ -1,0 +1,1 @@
+"""Preset body models as JSON files (lengths for a subject 1 m tall); data only, no code."""

@@ -1,0 +1,367 @@
+"""A simulated IMU suit: known segment motions seen through randomly mounted sensors.
+
+The subject first stands still in the N-pose for ``n_pose_s`` seconds, then blends (over one
+second) into a periodic motion — ``walk`` (gait), ``arm-swing``, ``squat`` or ``still`` — that
+goes on forever.  Joint motions are scripted as short Fourier series of the anatomical joint
+angles of :data:`skeleton.kinematics.JOINTS`, so the truth is exact and in the same
+conventions as :func:`skeleton.joint_angles`.
+
+Each segment wears one sensor with a random mounting rotation ``q_mount`` (``q_segment =
+q_sensor ⊗ q_mount``); the heading segment's sensor (pelvis) is worn as documented — its +z axis
+along the model's ``sensor_normal``, random rotation about it — so a calibration can take the
+heading from it.  From the true motion:
+
+- gyroscope: angular velocity of the sensor in its own frame, from the orientation derivative;
+- accelerometer: ``R_sᵀ (a + [0, 0, 9.81])``, ``a`` the linear acceleration of the sensor's
+  position (an accelerometer at rest reads +9.81 along its up axis);
+- magnetometer: ``R_sᵀ m`` of an undisturbed earth field ``m = [0, 20, −40]`` µT (ENU);
+- with ``noise=True``: white noise on every channel and a constant gyroscope bias per sensor.
+
+:class:`SuitSimulator` streams: ``read(n)`` continues seamlessly from the previous call, and the
+samples do not depend on how a recording is cut into reads.  A read is vectorised over samples
+and segments (the IMU node runs it live at 100 Hz for 15 segments).
+
+This module must never import the server or the API (the IMU node in ``clients/`` reuses it).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from estimators import quaternion as quat
+from skeleton.kinematics import JOINT_OF_CHILD
+from skeleton.model import BodyModel
+from skeleton.rotations import AXES, yaw_quaternion
+
+GRAVITY = 9.81
+EARTH_FIELD_UT = (0.0, 20.0, -40.0)
+MOTIONS = ("walk", "arm-swing", "squat", "still")
+RAMP_S = 1.0  # blend from the N-pose into the motion
+DIFF_H = 1e-3  # s, central differences for angular velocity and acceleration
+SENSOR_SURFACE_M = 0.04  # sensor position: this far out of the segment axis
+
+
+@dataclass(frozen=True)
+class SensorNoise:
+    """White-noise standard deviations per axis and the spread of the constant gyro bias."""
+
+    gyr_rad_s: float = 0.003
+    acc_m_s2: float = 0.03
+    mag_ut: float = 0.3
+    gyr_bias_rad_s: float = 0.005
+
+
+@dataclass(frozen=True)
+class SensorChunk:
+    """Samples of one sensor: ``t`` (n,) s; ``gyr`` rad/s, ``acc`` m/s², ``mag`` µT (n, 3), sensor
+    frame; ``q_sensor`` and ``q_segment`` (n, 4): the true sensor- and segment-to-earth rotations."""
+
+    t: np.ndarray
+    gyr: np.ndarray
+    acc: np.ndarray
+    mag: np.ndarray
+    q_sensor: np.ndarray
+    q_segment: np.ndarray
+
+
+# --- motion scripts --------------------------------------------------------------------------
+# Per joint kind: angle name -> (mean°, [(harmonic, amplitude°, phase°), ...]); angle(φ) =
+# mean + Σ A·sin(h·φ + phase), φ = 2π f τ (+π for the right side when the motion alternates).
+# "pelvis" holds the root's intrinsic y, x, z angles (°) relative to the subject's heading.
+Spec = dict[str, tuple[float, list[tuple[int, float, float]]]]
+
+_WALK: dict[str, Spec] = {
+    "pelvis": {"y": (0.0, [(2, 2.0, 0.0)]), "x": (0.0, [(1, 3.0, 0.0)]), "z": (0.0, [(1, 5.0, 90.0)])},
+    "hip": {"flexion": (10.0, [(1, 22.0, 90.0)]), "adduction": (0.0, [(1, 4.0, 0.0)]),
+            "internal_rotation": (0.0, [(1, 3.0, 45.0)])},
+    "knee": {"flexion": (22.1, [(1, 20.1, -176.0), (2, 15.9, -65.0), (3, 3.4, -7.0)]),
+             "adduction": (0.0, [(1, 2.0, 0.0)]), "internal_rotation": (0.0, [(1, 4.0, 30.0)])},
+    "ankle": {"dorsiflexion": (0.5, [(1, 5.0, -21.0), (2, 6.4, 157.0), (3, 3.2, -78.0)]),
+              "inversion": (0.0, [(1, 3.0, 0.0)]), "internal_rotation": (0.0, [(1, 2.0, 0.0)])},
+    "trunk": {"flexion": (3.0, [(2, 1.0, 0.0)]), "lateral_bending": (0.0, [(1, 2.0, 0.0)]),
+              "axial_rotation": (0.0, [(1, 5.0, -90.0)])},
+    "neck": {"flexion": (-3.0, [(2, 1.0, 0.0)]), "axial_rotation": (0.0, [(1, 3.0, 90.0)])},
+    "shoulder": {"abduction": (6.0, [(2, 1.0, 0.0)]), "flexion": (0.0, [(1, 15.0, -90.0)]),
+                 "internal_rotation": (10.0, [])},
+    "elbow": {"flexion": (20.0, [(1, 10.0, -90.0)]), "pronation": (30.0, [])},
+    "wrist": {"flexion": (5.0, [(1, 3.0, -90.0)])},
+}
+_ARM_SWING: dict[str, Spec] = {
+    "trunk": {"axial_rotation": (0.0, [(1, 5.0, 0.0)])},
+    "shoulder": {"abduction": (10.0, [(2, 5.0, 0.0)]), "flexion": (10.0, [(1, 45.0, 0.0)]),
+                 "internal_rotation": (10.0, [(1, 10.0, 30.0)])},
+    "elbow": {"flexion": (50.0, [(1, 35.0, 60.0)]), "pronation": (20.0, [(1, 15.0, 0.0)])},
+    "wrist": {"flexion": (0.0, [(1, 10.0, 90.0)]), "ulnar_deviation": (0.0, [(2, 5.0, 0.0)])},
+}
+
+
+def _squat_wave(depth: float) -> tuple[float, list[tuple[int, float, float]]]:
+    """0 at φ = 0, ``depth`` at φ = π: ``depth · (1 − cos φ) / 2``."""
+    return (depth / 2.0, [(1, depth / 2.0, -90.0)])
+
+
+_SQUAT: dict[str, Spec] = {
+    "pelvis": {"y": _squat_wave(20.0)},
+    "hip": {"flexion": _squat_wave(95.0)},
+    "knee": {"flexion": _squat_wave(110.0)},
+    "ankle": {"dorsiflexion": _squat_wave(30.0)},
+    "trunk": {"flexion": _squat_wave(25.0)},
+    "neck": {"flexion": _squat_wave(-15.0)},
+    "shoulder": {"flexion": _squat_wave(80.0), "abduction": (5.0, [])},
+    "elbow": {"flexion": _squat_wave(10.0)},
+}
+
+# motion -> (spec, base frequency Hz, right side half a cycle later, forward speed m/s per m of height)
+_MOTIONS: dict[str, tuple[dict[str, Spec], float, bool, float]] = {
+    "walk": (_WALK, 0.9, True, 0.77),
+    "arm-swing": (_ARM_SWING, 1.0, True, 0.0),
+    "squat": (_SQUAT, 0.4, False, 0.0),
+    "still": ({}, 1.0, False, 0.0),
+}
+
+
+def _envelope(tau: np.ndarray) -> np.ndarray:
+    """0 before the motion, smootherstep (C²) over RAMP_S, then 1."""
+    x = np.clip(tau / RAMP_S, 0.0, 1.0)
+    return x * x * x * (x * (6.0 * x - 15.0) + 10.0)
+
+
+def _envelope_integral(tau: np.ndarray) -> np.ndarray:
+    """∫₀^τ envelope (s): how far a unit speed has carried the subject."""
+    x = np.clip(tau / RAMP_S, 0.0, 1.0)
+    ramp = RAMP_S * x ** 4 * (x * (x - 3.0) + 2.5)
+    return np.where(tau > RAMP_S, RAMP_S * 0.5 + (tau - RAMP_S), ramp)
+
+
+def _product_tables() -> tuple[np.ndarray, np.ndarray]:
+    """Constant tables that turn the outer product ``p_j q_k`` into ``p ⊗ q`` (16 × 4) and
+    ``q_j q_k`` into the rotation matrix of ``q`` (16 × 9): a product is then one matmul."""
+    basis = np.eye(4)
+    mul = np.zeros((4, 4, 4))
+    rot = np.zeros((4, 4, 9))
+    for j in range(4):
+        for k in range(4):
+            mul[j, k] = quat.multiply(basis[j], basis[k])
+            if j == k:
+                rot[j, k] = quat.to_matrix(basis[j]).ravel()
+            else:  # polarisation of the quadratic form, split evenly between (j, k) and (k, j)
+                both = quat.to_matrix(basis[j] + basis[k]) - quat.to_matrix(basis[j]) - quat.to_matrix(basis[k])
+                rot[j, k] = 0.5 * both.ravel()
+    return mul.reshape(16, 4), rot.reshape(16, 9)
+
+
+_MUL_TABLE, _ROT_TABLE = _product_tables()
+
+
+def _mul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Hamilton product ``p ⊗ q`` (broadcasting), lean: the simulator's hot path."""
+    outer = p[..., :, None] * q[..., None, :]
+    return outer.reshape(outer.shape[:-2] + (16,)) @ _MUL_TABLE
+
+
+def _matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``(..., 3, 3)`` of quaternions ``(..., 4)``, lean."""
+    outer = q[..., :, None] * q[..., None, :]
+    return (outer.reshape(outer.shape[:-2] + (16,)) @ _ROT_TABLE).reshape(outer.shape[:-2] + (3, 3))
+
+
+def _random_rotation(rng: np.random.Generator) -> np.ndarray:
+    return quat.canonical(quat.normalize(rng.standard_normal(4)))
+
+
+class SuitSimulator:
+    """Streams simulated sensor samples of every segment of ``model``.
+
+    ``mounts[segment]`` is the true ``q_mount`` (``q_segment = q_sensor ⊗ q_mount``);
+    ``heading_deg`` the subject's true facing direction (degrees counter-clockwise from east).
+    """
+
+    def __init__(self, model: BodyModel, motion: str = "walk", rate_hz: float = 100.0, seed: int = 0,
+                 n_pose_s: float = 3.0, noise: bool = True, sensor_noise: SensorNoise = SensorNoise(),
+                 earth_field_ut: tuple[float, float, float] = EARTH_FIELD_UT):
+        if motion not in _MOTIONS:
+            raise ValueError(f"unknown motion {motion!r}; choose one of {', '.join(MOTIONS)}")
+        if not (math.isfinite(rate_hz) and rate_hz > 0):
+            raise ValueError(f"rate_hz must be a positive number, got {rate_hz!r}")
+        if not (math.isfinite(n_pose_s) and n_pose_s >= 0):
+            raise ValueError(f"n_pose_s must be ≥ 0 s, got {n_pose_s!r}")
+        self.model = model
+        self.motion = motion
+        self.rate_hz = float(rate_hz)
+        self.n_pose_s = float(n_pose_s)
+        self.noise = bool(noise)
+        self.sensor_noise = sensor_noise
+        self._k = 0  # index of the next sample
+        rng = np.random.default_rng(seed)
+
+        names = list(model.order)
+        self.segments = tuple(names)
+        idx = {n: i for i, n in enumerate(names)}
+        s_count = len(names)
+        self._parent = np.array([idx[model.segment(n).parent] if model.segment(n).parent else -1 for n in names])
+        depth = np.zeros(s_count, dtype=int)
+        for i, n in enumerate(names):
+            if self._parent[i] >= 0:
+                depth[i] = depth[self._parent[i]] + 1
+        self._levels = [np.flatnonzero(depth == d) for d in range(1, depth.max() + 1)]
+        self._offsets = np.stack([model.offset_of(n) for n in names])
+        self._root_height = model.root_height
+
+        # --- motion channels: 3 angles per segment (the root's are raw y, x, z angles) -----
+        spec, self._freq, alternate, speed = _MOTIONS[motion]
+        self._speed = speed * model.height_m
+        harmonics = 3
+        self._mean = np.zeros((s_count, 3))
+        self._amp = np.zeros((s_count, 3, harmonics))
+        self._phase = np.zeros((s_count, 3, harmonics))
+        self._hnum = np.zeros((s_count, 3, harmonics))
+        self._shift = np.zeros(s_count)
+        self._signs = np.ones((s_count, 3))
+        onehot = np.zeros((s_count, 3, 3))
+        for i, n in enumerate(names):
+            joint = JOINT_OF_CHILD.get(n)
+            if i == 0 or joint is None or joint.parent != model.segment(n).parent:
+                seq, angle_names, kind = "yxz", ("y", "x", "z"), ("pelvis" if i == 0 else None)
+            else:
+                seq, angle_names, kind = joint.sequence, joint.names, joint.name.rsplit("_", 1)[0] if joint.name.endswith(("_l", "_r")) else joint.name
+                self._signs[i] = joint.signs
+            for slot, axis in enumerate(seq):
+                onehot[i, slot, AXES[axis]] = 1.0
+            if alternate and n.endswith("_r"):
+                self._shift[i] = math.pi
+            for slot, angle_name in enumerate(angle_names):
+                mean, terms = spec.get(kind, {}).get(angle_name, (0.0, [])) if kind else (0.0, [])
+                self._mean[i, slot] = math.radians(mean)
+                for h, (hn, amp, ph) in enumerate(terms):
+                    self._hnum[i, slot, h] = hn
+                    self._amp[i, slot, h] = math.radians(amp)
+                    self._phase[i, slot, h] = math.radians(ph)
+        self._onehot = onehot
+
+        # --- the subject, the sensors -----------------------------------------------------
+        self.heading_deg = float(rng.uniform(-180.0, 180.0))
+        self._q_heading = yaw_quaternion(math.radians(self.heading_deg))
+        self._forward = quat.rotate(self._q_heading, np.array([1.0, 0.0, 0.0]))
+        self._left = quat.rotate(self._q_heading, np.array([0.0, 1.0, 0.0]))
+        head = model.heading_segment()
+        mounts = []
+        for n in names:
+            seg = model.segment(n)
+            if n == head.name and seg.sensor_normal is not None:
+                spin = quat.from_axis_angle(np.array([0.0, 0.0, 1.0]), rng.uniform(-math.pi, math.pi))
+                sensor_to_segment = quat.multiply(quat.from_two_vectors(np.array([0.0, 0.0, 1.0]), np.asarray(seg.sensor_normal)), spin)
+                mounts.append(quat.canonical(quat.conjugate(sensor_to_segment)))
+            else:
+                mounts.append(_random_rotation(rng))
+        self._mounts = np.stack(mounts)
+        self._mounts_conj = quat.conjugate(self._mounts)
+        self._r_mount = quat.to_matrix(self._mounts)
+        self._conj_sign = np.array([1.0, -1.0, -1.0, -1.0])
+        self._level_offsets = [self._offsets[level][None, :, :, None] for level in self._levels]
+        self.mounts = {n: self._mounts[i].copy() for i, n in enumerate(names)}
+        surface = []
+        for n in names:
+            seg = model.segment(n)
+            out = np.asarray(seg.sensor_normal) if seg.sensor_normal is not None else (
+                np.array([0.0, 1.0, 0.0]) if n.endswith("_l") else np.array([0.0, -1.0, 0.0]) if n.endswith("_r") else np.array([-1.0, 0.0, 0.0]))
+            surface.append(0.5 * seg.length * np.asarray(seg.axis) + SENSOR_SURFACE_M * out)
+        self._sensor_local = np.stack(surface)[:, :, None]
+        self._gyr_bias = rng.normal(0.0, sensor_noise.gyr_bias_rad_s, size=(s_count, 3)) if noise else np.zeros((s_count, 3))
+        self.gyr_bias = {n: self._gyr_bias[i].copy() for i, n in enumerate(names)}
+        self._field = np.asarray(earth_field_ut, dtype=float)
+        self._noise_rng = np.random.default_rng(rng.integers(2**63))
+        self._anchor = None
+        if motion == "squat" and "foot_l" in idx:
+            self._anchor_index = idx["foot_l"]
+            _, _, pos = self._pose(np.array([0.0]), anchored=False)
+            self._anchor = pos[0, self._anchor_index].copy()
+
+    # --- the true motion -----------------------------------------------------------------------
+    def _pose(self, t: np.ndarray, anchored: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Segment orientations (T, S, 4), their rotation matrices (T, S, 3, 3) and
+        proximal-joint positions (T, S, 3) at times ``t``."""
+        tau = t - self.n_pose_s
+        steady = tau[0] >= RAMP_S  # the motion has fully started: no blending needed
+        phi = 2.0 * math.pi * self._freq * (tau if steady else np.maximum(tau, 0.0))
+        arg = self._hnum[None] * (phi[:, None, None, None] + self._shift[None, :, None, None]) + self._phase[None]
+        angles = self._mean[None] + np.sum(self._amp[None] * np.sin(arg), axis=-1)
+        if steady:
+            env = 1.0
+            dist = self._speed * (tau - 0.5 * RAMP_S)
+        else:
+            env = _envelope(tau)
+            angles = env[:, None, None] * angles
+            dist = self._speed * _envelope_integral(tau)
+        half = (0.5 * angles) * self._signs[None]  # (T, S, 3), per slot of each segment's sequence
+        elem = np.empty(half.shape + (4,))
+        elem[..., 0] = np.cos(half)
+        elem[..., 1:] = np.sin(half)[..., None] * self._onehot[None]
+        rel = _mul(_mul(elem[:, :, 0], elem[:, :, 1]), elem[:, :, 2])  # (T, S, 4)
+
+        q = np.empty_like(rel)
+        q[:, 0] = _mul(self._q_heading, rel[:, 0])
+        for level in self._levels:
+            q[:, level] = _mul(q[:, self._parent[level]], rel[:, level])
+        r = _matrix(q)
+        pos = np.empty(rel.shape[:-1] + (3,))
+        pos[:, 0] = dist[:, None] * self._forward + np.array([0.0, 0.0, self._root_height])
+        if self.motion == "walk":
+            bob = env * (-0.02 + 0.02 * np.cos(2.0 * phi))
+            sway = env * 0.015 * np.sin(phi)
+            pos[:, 0, 2] += bob
+            pos[:, 0] += sway[:, None] * self._left
+        for level, offsets in zip(self._levels, self._level_offsets):
+            parents = self._parent[level]
+            pos[:, level] = pos[:, parents] + (r[:, parents] @ offsets)[..., 0]
+        if anchored and self._anchor is not None:
+            pos += (self._anchor - pos[:, self._anchor_index])[:, None, :]
+        return q, r, pos
+
+    # --- streaming ---------------------------------------------------------------------------
+    def read(self, n: int) -> dict[str, SensorChunk]:
+        """The next ``n`` samples of every sensor (continues where the last read stopped)."""
+        n = int(n)
+        if n < 0:
+            raise ValueError(f"n must be ≥ 0, got {n}")
+        t = (self._k + np.arange(n)) / self.rate_hz
+        self._k += n
+        h = DIFF_H
+        q_seg, r_seg, pos = self._pose(np.concatenate([t - h, t, t + h]))
+        # sensor position: proximal joint + R_seg · (its place on the segment)
+        p_sensor = pos + (r_seg @ self._sensor_local[None])[..., 0]
+        q0 = q_seg[n:2 * n]
+        q_sensor = _mul(q0, self._mounts_conj[None])  # q_segment ⊗ q_mount*
+        # R_sensorᵀ = R_mount · R_segmentᵀ maps earth vectors into the sensor frame
+        to_sensor = self._r_mount[None] @ np.swapaxes(r_seg[n:2 * n], -1, -2)
+        omega_seg = quat.log_map(_mul(q_seg[:n] * self._conj_sign, q_seg[2 * n:])) / (2.0 * h)
+        gyr = (self._r_mount[None] @ omega_seg[..., None])[..., 0]
+        lin_acc = (p_sensor[2 * n:] - 2.0 * p_sensor[n:2 * n] + p_sensor[:n]) / (h * h)
+        lin_acc[..., 2] += GRAVITY
+        acc = (to_sensor @ lin_acc[..., None])[..., 0]
+        mag = to_sensor @ self._field
+        if self.noise:
+            w = self._noise_rng.standard_normal((n, len(self.segments), 9))
+            nz = self.sensor_noise
+            gyr = gyr + self._gyr_bias[None] + nz.gyr_rad_s * w[..., 0:3]
+            acc = acc + nz.acc_m_s2 * w[..., 3:6]
+            mag = mag + nz.mag_ut * w[..., 6:9]
+        return {
+            name: SensorChunk(t, gyr[:, i], acc[:, i], mag[:, i], q_sensor[:, i], q0[:, i])
+            for i, name in enumerate(self.segments)
+        }
+
+    @property
+    def time_s(self) -> float:
+        """Time of the next sample to be read."""
+        return self._k / self.rate_hz
+
+
+def simulate_suit(model: BodyModel, motion: str, duration_s: float, rate_hz: float = 100.0, seed: int = 0,
+                  **kwargs) -> dict[str, SensorChunk]:
+    """A whole recording of ``duration_s`` (N-pose first, then the motion): the same samples a
+    :class:`SuitSimulator` with these arguments streams."""
+    sim = SuitSimulator(model, motion, rate_hz=rate_hz, seed=seed, **kwargs)
+    return sim.read(int(round(duration_s * rate_hz)))
