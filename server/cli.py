@@ -19,6 +19,7 @@ COMMAND_MODULES: list[str] = [
     "server.commands.demo",
     "server.commands.bench",
     "server.commands.sessions",
+    "server.commands.replay",
 ]
 
 
