@@ -26,8 +26,9 @@ HEADER_SIZE = HEADER.size  # 20
 CRC_SIZE = 4
 MAX_SAMPLES = 1024
 
-DTYPE_MAG = np.dtype([("t_us", "<i8"), ("gyr", "<f4", (3,)), ("acc", "<f4", (3,)), ("mag", "<f4", (3,))])
-DTYPE_NO_MAG = np.dtype([("t_us", "<i8"), ("gyr", "<f4", (3,)), ("acc", "<f4", (3,))])
+# one sample: t_us, then gyr xyz, acc xyz[, mag xyz] as one float32 field (one conversion on decode)
+DTYPE_MAG = np.dtype([("t_us", "<i8"), ("values", "<f4", (9,))])
+DTYPE_NO_MAG = np.dtype([("t_us", "<i8"), ("values", "<f4", (6,))])
 MAX_PAYLOAD = HEADER_SIZE + MAX_SAMPLES * DTYPE_MAG.itemsize + CRC_SIZE  # 45 080
 
 _U32 = 1 << 32
@@ -66,6 +67,7 @@ class Batch:
     batch carries no magnetometer (an all-NaN row = no reading for that sample).  ``count`` is the
     number of samples on the wire; ``dropped`` of them had a non-finite gyr/acc and were removed
     (n = count - dropped); ``mag_blanked`` mag rows were invalid and replaced by NaN.
+    Decoded gyr/acc/mag are column views of one (n, 9) float64 array (not C-contiguous).
     """
 
     clock_id: int
@@ -143,11 +145,12 @@ def encode_batch(clock_id: int, seq: int, t_us, gyr, acc, mag=None) -> bytes:
     has_mag = mag is not None
     out = np.empty(n, dtype=DTYPE_MAG if has_mag else DTYPE_NO_MAG)
     out["t_us"] = t_in
+    values = out["values"]
     with np.errstate(over="ignore", invalid="ignore"):
-        out["gyr"] = gyr
-        out["acc"] = acc
+        values[:, 0:3] = gyr
+        values[:, 3:6] = acc
         if has_mag:
-            out["mag"] = _xyz("mag", mag, n)
+            values[:, 6:9] = _xyz("mag", mag, n)
     head = HEADER.pack(MAGIC, VERSION, FLAG_MAG if has_mag else 0, n, int(clock_id), int(seq))
     body = head + out.tobytes()
     return body + struct.pack("<I", zlib.crc32(body))
@@ -185,28 +188,28 @@ def decode_batch(payload) -> Batch:
 
     samples = np.frombuffer(view, dtype=dtype, count=count, offset=HEADER_SIZE)
     t_us = samples["t_us"].astype(np.int64)
-    if count > 1 and not np.all(t_us[1:] > t_us[:-1]):
+    if count > 1 and not (t_us[1:] > t_us[:-1]).all():
         i = int(np.argmin(t_us[1:] > t_us[:-1]))
         raise WireError("time_backwards", f"t_us[{i + 1}]={t_us[i + 1]} is not after t_us[{i}]={t_us[i]}")
-    gyr = samples["gyr"].astype(np.float64)
-    acc = samples["acc"].astype(np.float64)
-    good = np.isfinite(gyr).all(axis=1) & np.isfinite(acc).all(axis=1)
+    values = samples["values"].astype(np.float64)  # (count, 6 or 9)
+    has_mag = dtype is DTYPE_MAG
+    if np.isfinite(values).all():  # the common case: nothing to drop or blank
+        return Batch(clock_id, seq, t_us, values[:, 0:3], values[:, 3:6], values[:, 6:9] if has_mag else None,
+                     count=count)
+    good = np.isfinite(values[:, 0:6]).all(axis=1)
     kept = int(good.sum())
     if kept == 0:
         raise WireError("non_finite", f"all {count} samples have a non-finite gyroscope or accelerometer value")
-    mag = None
     mag_blanked = 0
-    if dtype is DTYPE_MAG:
-        mag = samples["mag"].astype(np.float64)
-        nan_rows = np.isnan(mag).all(axis=1)
-        bad_mag = ~(np.isfinite(mag).all(axis=1) | nan_rows)
+    if has_mag:
+        mag = values[:, 6:9]  # a view: blanking writes into values
+        bad_mag = ~(np.isfinite(mag).all(axis=1) | np.isnan(mag).all(axis=1))
         mag[bad_mag] = np.nan
         mag_blanked = int(bad_mag[good].sum())
     if kept < count:
-        t_us, gyr, acc = t_us[good], gyr[good], acc[good]
-        if mag is not None:
-            mag = mag[good]
-    return Batch(clock_id, seq, t_us, gyr, acc, mag, count=count, dropped=count - kept, mag_blanked=mag_blanked)
+        t_us, values = t_us[good], values[good]
+    return Batch(clock_id, seq, t_us, values[:, 0:3], values[:, 3:6], values[:, 6:9] if has_mag else None,
+                 count=count, dropped=count - kept, mag_blanked=mag_blanked)
 
 
 class StreamChecker:
