@@ -129,6 +129,19 @@ def add_streams(out: Exposition, hub: FrameHub) -> None:
                   LATENCY_BUCKETS, stats.latency_counts, stats.latency_sum, stats.latency_n)
 
 
+def route_template(scope, status: int) -> str:
+    """The route of a request with its path parameters put back as ``{name}`` (bounded labels)."""
+    if status == 404 or "endpoint" not in scope:
+        return "unmatched"
+    parts = scope.get("path", "").split("/")
+    for name, value in (scope.get("path_params") or {}).items():
+        for i in range(len(parts) - 1, -1, -1):
+            if parts[i] == str(value):
+                parts[i] = "{" + name + "}"
+                break
+    return "/".join(parts)
+
+
 def add_http(out: Exposition, counts: dict) -> None:
     out.family("bodycap_http_requests_total", "counter", "HTTP requests by route and status",
                [([("method", m), ("route", r), ("status", str(s))], n)
@@ -139,7 +152,7 @@ def render(metrics: dict, hub: FrameHub, http_counts: dict) -> str:
     out = Exposition()
     add_runtime(out, metrics if isinstance(metrics, dict) else {})
     add_streams(out, hub)
-    add_http(out, http_counts)
+    add_http(out, dict(http_counts))
     out.family("bodycap_metrics_skipped", "gauge", "metric values skipped (not finite numbers)",
                [([], out.skipped)])
     return out.text()
@@ -169,7 +182,5 @@ class RequestCounter:
         try:
             await self.app(scope, receive, send_wrapper)
         finally:
-            route = scope.get("route")
-            template = getattr(route, "path", None) or "unmatched"
-            key = (scope.get("method", "?"), template, status_box[0])
+            key = (scope.get("method", "?"), route_template(scope, status_box[0]), status_box[0])
             self.counts[key] = self.counts.get(key, 0) + 1

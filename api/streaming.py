@@ -143,12 +143,16 @@ class Subscriber:
         self.close_reason = "client"
         self.transport = transport
         self.last_time = float("-inf")
+        self.last_seq = -1
         self.send_started: float | None = None
         self.blocked_since: float | None = None
         self.sent = 0
 
     # --- called by the hub (event loop) -------------------------------------------------
     def offer(self, item: Outgoing) -> None:
+        if item.seq <= self.last_seq:  # already offered (the latest frame given at subscribe)
+            return
+        self.last_seq = item.seq
         if self.interval and item.time - self.last_time < self.interval * 0.9:
             return
         self.last_time = item.time

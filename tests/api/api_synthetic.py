@@ -1,0 +1,138 @@
+"""A small RuntimeView that makes skeleton-free synthetic frames, for API tests and benchmarks.
+
+It implements :class:`server.interface.RuntimeView` with a thread producing frames at a fixed
+rate (segments swinging on sines) so the API can be exercised in isolation from the filter
+pipeline.  It must never be used by the server itself; end-to-end tests use the real runtime.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+from server.interface import CalibrationRefused, UnknownSuit
+from server.schemas import (CalibrationReport, JointAngles, SegmentCalibrationQuality, SegmentPose,
+                            SegmentStats, SkeletonFrame, SuitStatus)
+
+SEGMENTS = ("pelvis", "torso", "head", "upper_arm_l", "upper_arm_r", "forearm_l", "forearm_r",
+            "hand_l", "hand_r", "thigh_l", "thigh_r", "shank_l", "shank_r", "foot_l", "foot_r")
+PRESETS = ("full_body", "lower_body", "upper_body", "arm")
+
+
+class SyntheticView:
+    def __init__(self, suits=("s1",), rate_hz: float = 100.0, segments=SEGMENTS, still: bool = False):
+        self.rate_hz = rate_hz
+        self.segment_names = tuple(segments)
+        self.still = still
+        self._lock = threading.Lock()
+        self._listeners: list = []
+        self._latest: dict[str, SkeletonFrame | None] = {s: None for s in suits}
+        self._seq = {s: 0 for s in suits}
+        self._body = {s: ("full_body", 1.75) for s in suits}
+        self._calibration: dict[str, str | None] = {s: None for s in suits}
+        self.calibrate_calls: list[tuple[str, str]] = []
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    # --- frame production -----------------------------------------------------------------
+    def make_frame(self, suit: str, seq: int, t: float) -> SkeletonFrame:
+        segments = {}
+        for i, name in enumerate(self.segment_names):
+            angle = 0.0 if self.still else 0.6 * math.sin(2 * math.pi * 0.8 * t + i)
+            q = [math.cos(angle / 2), math.sin(angle / 2), 0.0, 0.0]
+            segments[name] = SegmentPose(orientation=q, position=[0.01 * i, 0.0, 1.0 - 0.05 * i],
+                                         status="ok" if self._calibration[suit] else "uncalibrated")
+        joints = {"knee_l": JointAngles(convention="ZXY intrinsic", names=["flexion", "abduction", "rotation"],
+                                        degrees=[30.0 * math.sin(t), 1.0, 2.0])}
+        return SkeletonFrame(suit=suit, seq=seq, time=t, segments=segments, joints=joints)
+
+    def emit(self, suit: str) -> SkeletonFrame:
+        with self._lock:
+            seq = self._seq[suit]
+            self._seq[suit] = seq + 1
+        frame = self.make_frame(suit, seq, time.time())
+        data = frame.model_dump_json().encode()
+        self._latest[suit] = frame
+        for listener in list(self._listeners):
+            listener(frame, data)
+        return frame
+
+    def _run(self) -> None:
+        period = 1.0 / self.rate_hz
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            for suit in self._latest:
+                self.emit(suit)
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                self._stop.wait(delay)
+            else:
+                next_t = time.monotonic()
+
+    def start(self) -> "SyntheticView":
+        self._thread = threading.Thread(target=self._run, daemon=True, name="synthetic-frames")
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2.0)
+
+    # --- RuntimeView ----------------------------------------------------------------------
+    def _check(self, suit: str) -> None:
+        if suit not in self._latest:
+            raise UnknownSuit(suit)
+
+    def suits(self) -> list[SuitStatus]:
+        return [self.suit(s) for s in self._latest]
+
+    def suit(self, suit: str) -> SuitStatus:
+        self._check(suit)
+        preset, height = self._body[suit]
+        segments = [SegmentStats(name=n, status="ok" if self._calibration[suit] else "uncalibrated",
+                                 sample_rate_hz=self.rate_hz, samples=self._seq[suit],
+                                 drops={"seq_gap": 0}, latency_ms=1.0, calibrated=bool(self._calibration[suit]))
+                    for n in self.segment_names]
+        return SuitStatus(suit=suit, body_model=preset, height_m=height, frame_rate_hz=self.rate_hz,
+                          frames=self._seq[suit], calibration=self._calibration[suit], segments=segments)
+
+    def latest_frame(self, suit: str) -> SkeletonFrame | None:
+        self._check(suit)
+        return self._latest[suit]
+
+    def add_frame_listener(self, listener):
+        self._listeners.append(listener)
+
+        def remove() -> None:
+            if listener in self._listeners:
+                self._listeners.remove(listener)
+        return remove
+
+    def calibrate(self, suit: str, pose) -> CalibrationReport:
+        self._check(suit)
+        self.calibrate_calls.append((suit, pose))
+        if pose == "t-pose":
+            raise CalibrationRefused("subject is moving: hold still in the T-pose for 2 s and retry")
+        self._calibration[suit] = pose
+        return CalibrationReport(suit=suit, pose=pose, time=time.time(),
+                                 segments=[SegmentCalibrationQuality(segment=n, residual_tilt_deg=1.0,
+                                                                     stillness_dps=0.5)
+                                           for n in self.segment_names])
+
+    def body(self, suit: str) -> tuple[str, float]:
+        self._check(suit)
+        return self._body[suit]
+
+    def set_body(self, suit: str, preset: str, height_m: float) -> None:
+        self._check(suit)
+        if preset not in PRESETS:
+            raise ValueError(f"unknown body model preset {preset!r}; use one of {', '.join(PRESETS)}")
+        self._body[suit] = (preset, float(height_m))
+
+    def metrics(self) -> dict:
+        return {"samples_in_total": float(sum(self._seq.values()) * len(self.segment_names)),
+                "drops_by_reason_total": {"bad_magic": 0, "seq_gap": 0},
+                "filter_step_seconds": 2e-5, "weird": float("nan")}

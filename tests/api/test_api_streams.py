@@ -1,0 +1,198 @@
+"""WebSocket and SSE streams over a real uvicorn server: rate, selection, credit flow control,
+protection against clients that stop reading, wake-up on disconnect and bounded shutdown."""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import json
+import os
+import socket
+import struct
+import time
+
+import httpx
+import websockets
+
+
+def ws_url(server, query=""):
+    return server.url.replace("http://", "ws://") + "/api/v1/suits/s1/stream" + query
+
+
+async def collect(url, seconds, *, ack=False):
+    frames = []
+    async with websockets.connect(url, open_timeout=5) as ws:
+        deadline = time.monotonic() + seconds
+        while (left := deadline - time.monotonic()) > 0:
+            try:
+                message = await asyncio.wait_for(ws.recv(), left)
+            except TimeoutError:
+                break
+            frame = json.loads(message)
+            frames.append((time.time(), frame))
+            if ack:
+                await ws.send(json.dumps({"ack": frame["seq"]}))
+    return frames
+
+
+def wait_until(predicate, timeout=5.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return predicate()
+
+
+def raw_ws_socket(server, query="", rcvbuf=None):
+    """A WebSocket client socket after the handshake; the caller decides whether it ever reads."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    if rcvbuf:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+    sock.connect(("127.0.0.1", server.port))
+    key = base64.b64encode(os.urandom(16)).decode()
+    sock.sendall((f"GET /api/v1/suits/s1/stream{query} HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\n"
+                  f"Upgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
+                  "Sec-WebSocket-Version: 13\r\n\r\n").encode())
+    head = b""
+    while b"\r\n\r\n" not in head:
+        head += sock.recv(1)
+    assert head.startswith(b"HTTP/1.1 101"), head
+    return sock
+
+
+def test_client_that_never_acks_gets_the_full_rate_with_low_latency(view, serve):
+    server = serve(view, demo=True)
+    frames = asyncio.run(collect(ws_url(server), 2.0))
+    seqs = [f["seq"] for _, f in frames]
+    assert len(frames) >= 180 and seqs == sorted(seqs)
+    assert seqs[-1] - seqs[0] + 1 - len(seqs) <= 2  # nothing skipped (an edge frame at most)
+    latencies = sorted(t - f["time"] for t, f in frames)
+    assert latencies[len(latencies) // 2] < 0.010
+
+
+def test_rate_parameter_downsamples_and_segments_parameter_selects(view, serve):
+    server = serve(view, demo=True)
+    frames = asyncio.run(collect(ws_url(server, "?rate=20&segments=pelvis,head"), 2.0))
+    assert 30 <= len(frames) <= 46
+    assert all(set(f["segments"]) == {"pelvis", "head"} for _, f in frames)
+
+
+def test_bad_stream_requests_are_refused_with_json_before_upgrade(view, serve):
+    server = serve(view, demo=True)
+
+    async def status_of(url):
+        try:
+            async with websockets.connect(url, open_timeout=5):
+                return 101, None
+        except websockets.InvalidStatus as exc:
+            return exc.response.status_code, json.loads(exc.response.body)
+
+    base = server.url.replace("http://", "ws://") + "/api/v1/suits/"
+    status, body = asyncio.run(status_of(base + "nosuch/stream"))
+    assert status == 404 and body["error"] == "unknown_suit"
+    status, body = asyncio.run(status_of(base + "s1/stream?rate=-3"))
+    assert status == 422 and "rate" in body["message"]
+    status, body = asyncio.run(status_of(base + "s1/stream?segments=wing"))
+    assert status == 404 and "wing" in body["message"]
+    status, body = asyncio.run(status_of(base + "s1/stream?window=0"))
+    assert status == 422
+
+
+def test_credit_window_holds_frames_until_acknowledged_then_sends_the_newest(view, serve):
+    server = serve(view, demo=True)
+
+    async def scenario():
+        async with websockets.connect(ws_url(server, "?window=2"), open_timeout=5) as ws:
+            got = [json.loads(await asyncio.wait_for(ws.recv(), 2)) for _ in range(2)]
+            try:
+                extra = await asyncio.wait_for(ws.recv(), 0.5)
+            except TimeoutError:
+                extra = None
+            await ws.send(json.dumps({"ack": got[-1]["seq"]}))
+            after = json.loads(await asyncio.wait_for(ws.recv(), 2))
+            return got, extra, after, time.time()
+
+    got, extra, after, t = asyncio.run(scenario())
+    assert extra is None, "a third frame was sent with two unacknowledged"
+    assert after["seq"] > got[-1]["seq"] + 30  # frames produced meanwhile were skipped...
+    assert t - after["time"] < 0.05            # ...and the one sent is fresh
+
+
+def test_slow_acknowledging_client_stays_within_250_ms_of_the_newest_frame(view, serve):
+    server = serve(view, demo=True)
+
+    async def slow():
+        lags = []
+        async with websockets.connect(ws_url(server, "?window=1"), open_timeout=5) as ws:
+            for _ in range(12):
+                frame = json.loads(await asyncio.wait_for(ws.recv(), 2))
+                newest = view.latest_frame("s1")
+                lags.append(newest.time - frame["time"])
+                await asyncio.sleep(0.2)  # 5 frames/s of "work"
+                await ws.send(json.dumps({"ack": frame["seq"]}))
+        return lags
+
+    lags = asyncio.run(slow())
+    assert max(lags[1:]) <= 0.25, lags
+
+
+def test_client_that_stops_reading_is_cut_to_newest_then_dropped_without_slowing_others(view, serve):
+    server = serve(view, demo=True, stall_timeout_s=1.5)
+    hub = server.app.state.hub
+    stuck = raw_ws_socket(server, rcvbuf=4096)  # never reads, never acks
+    try:
+        frames = asyncio.run(collect(ws_url(server), 3.0))
+        assert len(frames) >= 270  # the healthy client is not slowed down
+        assert hub.stats.frames_dropped["write_buffer"] > 0
+        assert wait_until(lambda: hub.stats.disconnects.get("stalled", 0) == 1, 3.0)
+        assert hub.client_counts()["ws"] == 0
+    finally:
+        stuck.close()
+
+
+def test_handler_wakes_up_when_a_client_vanishes(view, serve):
+    server = serve(view, demo=True)
+    hub = server.app.state.hub
+    sock = raw_ws_socket(server)
+    assert wait_until(lambda: hub.client_counts()["ws"] == 1)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+    sock.close()  # RST: no close frame
+    assert wait_until(lambda: hub.client_counts()["ws"] == 0, 2.0)
+
+
+def test_shutdown_does_not_wait_on_a_client_that_stopped_reading(view, serve):
+    server = serve(view, demo=True, stall_timeout_s=60)
+    stuck = raw_ws_socket(server, rcvbuf=4096)
+    sse = httpx.Client().send(httpx.Client().build_request("GET", server.url + "/api/v1/suits/s1/events"),
+                              stream=True)
+    try:
+        time.sleep(1.0)
+        t0 = time.monotonic()
+        server.stop()
+        assert time.monotonic() - t0 < 4.0
+    finally:
+        stuck.close()
+        sse.close()
+
+
+def test_sse_stream_sends_frame_events_with_seq_ids(view, serve):
+    server = serve(view, demo=True)
+    events = []
+    with httpx.stream("GET", server.url + "/api/v1/suits/s1/events?limit=5&segments=torso", timeout=5) as r:
+        assert r.status_code == 200 and r.headers["content-type"].startswith("text/event-stream")
+        event = {}
+        for line in r.iter_lines():
+            if not line:
+                if event:
+                    events.append(event)
+                event = {}
+                continue
+            key, _, value = line.partition(": ")
+            event[key] = value
+    assert len(events) == 5 and all(e["event"] == "frame" for e in events)
+    frames = [json.loads(e["data"]) for e in events]
+    assert [str(f["seq"]) for f in frames] == [e["id"] for e in events]
+    assert all(set(f["segments"]) == {"torso"} for f in frames)
+    r = httpx.get(server.url + "/api/v1/suits/nosuch/events")
+    assert r.status_code == 404 and r.json()["error"] == "unknown_suit"
