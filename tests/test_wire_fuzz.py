@@ -93,6 +93,16 @@ def test_mutated_valid_payloads_are_decoded_sanely_or_rejected(inputs, data):
 
 
 @FUZZ
+@given(batch_inputs(), st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 255)), min_size=1, max_size=8))
+def test_sample_bytes_overwritten_behind_a_valid_crc_are_decoded_sanely_or_rejected(inputs, writes):
+    payload = bytearray(encode_batch(*inputs))
+    body = len(payload) - 24  # the sample area: after the 20-byte header, before the CRC
+    for offset, value in writes:
+        payload[20 + offset % body] = value
+    assert_decodes_or_rejects(recrc(bytes(payload)))
+
+
+@FUZZ
 @given(batch_inputs())
 def test_any_encodable_batch_round_trips_its_finite_samples(inputs):
     clock_id, seq, t, gyr, acc, mag = inputs
