@@ -191,11 +191,14 @@ def decode_batch(payload) -> Batch:
     if count > 1 and not (t_us[1:] > t_us[:-1]).all():
         i = int(np.argmin(t_us[1:] > t_us[:-1]))
         raise WireError("time_backwards", f"t_us[{i + 1}]={t_us[i + 1]} is not after t_us[{i}]={t_us[i]}")
-    values = samples["values"].astype(np.float64)  # (count, 6 or 9)
+    raw = samples["values"]  # float32 (count, 6 or 9)
     has_mag = dtype is DTYPE_MAG
-    if np.isfinite(values).all():  # the common case: nothing to drop or blank
+    if np.isfinite(raw).all():  # the common case: nothing to drop or blank
+        values = raw.astype(np.float64)
         return Batch(clock_id, seq, t_us, values[:, 0:3], values[:, 3:6], values[:, 6:9] if has_mag else None,
                      count=count)
+    with np.errstate(invalid="ignore"):  # a signalling NaN warns when widened
+        values = raw.astype(np.float64)
     good = np.isfinite(values[:, 0:6]).all(axis=1)
     kept = int(good.sum())
     if kept == 0:
