@@ -1,0 +1,115 @@
+"""The pipeline's pieces without processes: ingest counting, batched filter stepping, segment
+histories, calibration matrices and frame assembly (in-process, no zenoh session needed)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+import estimators
+import skeleton
+from estimators import quaternion as qt
+from server import wire
+from server.frames import MountMap, SegmentHistory
+from server.ingest import Ingest, SampleItem, WorkQueue
+from server.runtime import Runtime, RuntimeConfig
+from server.schemas import SkeletonFrame
+from skeleton.simulate import simulate_suit
+
+
+def _batch(seq, t_us, n=1, clock=1):
+    t = np.asarray(t_us, dtype=np.int64).reshape(-1)
+    return wire.encode_batch(clock, seq, t, np.zeros((len(t), 3)), np.tile([0.0, 0.0, 9.81], (len(t), 1)), None)
+
+
+def test_ingest_counts_every_rejected_payload_by_node_and_reason_and_enqueues_only_good_ones():
+    q = WorkQueue()
+    ing = Ingest(q)
+    key = "bodycap/s1/imu/pelvis"
+    assert ing.handle_payload(key, _batch(0, [10, 20]), 0.0)
+    assert not ing.handle_payload(key, b"garbage", 0.0)
+    assert not ing.handle_payload(key, _batch(0, [10, 20]), 0.0)           # same seq again
+    assert ing.handle_payload(key, _batch(5, [50]), 0.0)                     # 3 samples missing
+    assert not ing.handle_payload("bodycap/S1/imu/pelvis", _batch(0, [1]), 0.0)  # invalid suit name
+    drops = ing.counters.snapshot()
+    assert drops[("s1", "pelvis")] == {"truncated": 1, "seq_repeat": 1, "seq_gap": 3}
+    assert drops[("?", "?")] == {"bad_key": 1}
+    assert len(q) == 2
+
+
+def test_one_drain_with_many_samples_per_segment_fuses_like_sample_by_sample_stepping():
+    model = skeleton.load_preset("arm")
+    chunks = simulate_suit(model, "arm-swing", 1.0, seed=3)
+    t0 = 1_700_000_000.0
+    items = []
+    for name, c in chunks.items():
+        t_us = np.round(c.t * 1e6).astype(np.int64) + 5_000_000
+        for k in range(0, len(t_us), 7):  # batches of 7 samples
+            sl = slice(k, k + 7)
+            b = wire.decode_batch(wire.encode_batch(1, k, t_us[sl], c.gyr[sl], c.acc[sl], c.mag[sl]))
+            items.append(SampleItem("s1", name, b, b"", t0 + c.t[sl][-1], False))
+    rt = Runtime(None, RuntimeConfig(preset="arm"))
+    rt.process(items)  # everything in one drain: many bank.step rounds
+    reference = estimators.FilterBank(100.0, 0)
+    for name, c in chunks.items():
+        i = reference.add(1)
+        seg = rt._suits["s1"].segments[name]
+        q_ref = None
+        for k in range(len(c.t)):
+            dt = 0.01
+            q_ref = reference.step(i, c.gyr[k:k + 1].astype(np.float32).astype(float),
+                                   c.acc[k:k + 1].astype(np.float32).astype(float),
+                                   c.mag[k:k + 1].astype(np.float32).astype(float), [dt])[0]
+        assert np.allclose(seg.history.latest, q_ref, atol=1e-9), name
+        assert seg.samples == len(c.t)
+    # one bank.step call per sample index, each advancing every segment at once
+    assert rt.step_calls == len(next(iter(chunks.values())).t)
+
+
+def test_segment_history_slerps_between_outputs_and_holds_at_both_ends():
+    h = SegmentHistory(capacity=8)
+    qa = qt.identity()
+    qb = qt.from_axis_angle(np.array([0.0, 0.0, 1.0]), np.pi / 2)
+    h.append(np.array([1.0, 2.0]), np.stack([qa, qb]), np.zeros((2, 3)))
+    mid = h.at(1.5)
+    assert np.degrees(qt.angle_between(mid, qa)) == pytest.approx(45.0, abs=1e-9)
+    assert np.allclose(h.at(0.0), qa) and np.allclose(h.at(5.0), qb)
+    for k in range(20):  # overflow keeps the newest `capacity` outputs, still time-sorted
+        h.append(np.array([3.0 + k]), qb[None], np.zeros((1, 3)))
+    assert len(h) == 8 and h.latest_time == 22.0 and np.all(np.diff(h.times) >= 0)
+
+
+def test_mount_map_matrices_apply_a_calibration_exactly_like_calibration_apply():
+    model = skeleton.load_preset("full_body")
+    chunks = simulate_suit(model, "still", 2.5, seed=5)
+    window = slice(20, 220)
+    cal = skeleton.calibrate(model, "n-pose", {n: c.q_sensor[window] for n, c in chunks.items()},
+                             {n: c.gyr[window] for n, c in chunks.items()})
+    mounts = MountMap(cal, [s.name for s in model.segments])
+    assert mounts.matrices is not None
+    q = qt.normalize(np.random.default_rng(0).normal(size=(5, 4)))
+    for name in cal.segments:
+        assert np.allclose(mounts.apply(name, q), cal.apply(name, q), atol=1e-12)
+
+
+def test_frames_mark_never_seen_segments_missing_and_give_them_their_parents_orientation():
+    model = skeleton.load_preset("full_body")
+    chunks = simulate_suit(model, "still", 0.5, seed=1)
+    rt = Runtime(None, RuntimeConfig())
+    items = []
+    for name in ("pelvis", "torso"):
+        c = chunks[name]
+        t_us = np.round(c.t * 1e6).astype(np.int64)
+        b = wire.decode_batch(wire.encode_batch(1, 0, t_us, c.gyr, c.acc, c.mag))
+        items.append(SampleItem("s1", name, b, b"", time.time(), False))
+    rt.process(items)
+    (made,) = rt.tick(time.time())
+    segs = made.frame.segments
+    assert segs["pelvis"].status == "uncalibrated" and segs["head"].status == "missing"
+    assert np.allclose(segs["head"].orientation, segs["torso"].orientation)
+    assert np.allclose(segs["thigh_l"].orientation, segs["pelvis"].orientation)
+    present = skeleton.joint_angles(model, {"pelvis": qt.identity(), "torso": qt.identity()})
+    assert set(made.frame.joints) == set(present)
+    assert SkeletonFrame.model_validate_json(made.json).segments["head"].status == "missing"
