@@ -78,7 +78,7 @@ def check_admin(settings: AuthSettings, token: str | None) -> ApiError | None:
     if not settings.admin_token:
         return ApiError(401, "unauthorized",
                         "changes are disabled on this server because no admin token is configured; "
-                        "start it with BODYCAP_ADMIN_TOKEN set (or --admin-token) and send "
+                        "start it with BODYCAP_ADMIN_TOKEN set and send "
                         "'Authorization: Bearer <token>'",
                         headers=_CHALLENGE)
     if token is None:

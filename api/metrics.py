@@ -95,7 +95,36 @@ class Exposition:
         return "\n".join(self.lines) + "\n"
 
 
+def _runtime_histogram(out: Exposition, base: str, buckets: dict, total, count) -> bool:
+    """Render ``<base>_bucket`` (``{"le=<bound>": cumulative}``), ``_sum``, ``_count`` as one family."""
+    series = []
+    for label, value in buckets.items():
+        key, _, bound = str(label).partition("=")
+        if key.strip() != "le" or _number(value) is None or _number(total) is None or _number(count) is None:
+            return False
+        try:
+            order = float(bound)
+        except ValueError:
+            return False
+        series.append((order, bound.strip(), value))
+    name = metric_name(base)
+    out.lines.append(f"# HELP {name} runtime histogram {base}")
+    out.lines.append(f"# TYPE {name} histogram")
+    for _, bound, value in sorted(series):
+        out.lines.append(f'{name}_bucket{{le="{_escape(bound)}"}} {_number(value)}')
+    out.lines.append(f"{name}_sum {_number(total)}")
+    out.lines.append(f"{name}_count {_number(count)}")
+    return True
+
+
 def add_runtime(out: Exposition, metrics: dict) -> None:
+    metrics = dict(metrics)
+    for key in [k for k in metrics if str(k).endswith("_bucket") and isinstance(metrics[k], dict)]:
+        base = str(key)[: -len("_bucket")]
+        if base + "_sum" in metrics and base + "_count" in metrics:
+            if _runtime_histogram(out, base, metrics[key], metrics[base + "_sum"], metrics[base + "_count"]):
+                for suffix in ("_bucket", "_sum", "_count"):
+                    metrics.pop(base + suffix, None)
     for raw_name, value in sorted(metrics.items(), key=lambda kv: str(kv[0])):
         name = metric_name(raw_name)
         kind = "counter" if name.endswith("_total") else "gauge"

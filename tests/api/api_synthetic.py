@@ -135,4 +135,7 @@ class SyntheticView:
     def metrics(self) -> dict:
         return {"samples_in_total": float(sum(self._seq.values()) * len(self.segment_names)),
                 "drops_by_reason_total": {"bad_magic": 0, "seq_gap": 0},
-                "filter_step_seconds": 2e-5, "weird": float("nan")}
+                "filter_step_seconds": 2e-5, "weird": float("nan"),
+                "drops_total": {"node=s1/pelvis,reason=seq_gap": 2.0},
+                "fuse_latency_ms_bucket": {"le=1": 3.0, "le=10": 5.0, "le=+Inf": 6.0},
+                "fuse_latency_ms_sum": 12.5, "fuse_latency_ms_count": 6.0}

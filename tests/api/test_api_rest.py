@@ -110,6 +110,9 @@ def test_metrics_are_valid_prometheus_text(view, serve):
     assert 'bodycap_stream_clients{transport="ws"} 0' in text
     assert "# TYPE bodycap_stream_frame_age_seconds histogram" in text
     assert re.search(r'bodycap_http_requests_total\{method="GET",route="/api/v1/suits",status="200"\} 1', text)
+    assert 'bodycap_drops_total{node="s1/pelvis",reason="seq_gap"} 2.0' in text
+    assert "# TYPE bodycap_fuse_latency_ms histogram" in text
+    assert 'bodycap_fuse_latency_ms_bucket{le="+Inf"} 6.0' in text and "bodycap_fuse_latency_ms_count 6.0" in text
     assert "bodycap_weird" not in text and "bodycap_metrics_skipped 1" in text
 
 
