@@ -1,0 +1,88 @@
+"""Orientation estimation for bodycap: quaternion maths, the two-stage EKF family, the bank.
+
+The contract (DESIGN.md, "Estimator contract")::
+
+    q = estimators.estimate(gyr, acc, mag, rate_hz, method="two-stage-ekf", **params)  # (N,4)
+
+Methods: ``"two-stage-ekf"`` (the project's real-time filter, tuned defaults),
+``"two-stage-ekf-offline"`` (acausal: forward filter plus backward smoothing), ``"paper"`` (the
+seed paper's AKF as published) and ``"dkf"`` (the same with a fixed accelerometer covariance,
+Sabatelli et al. 2013).  Online: :class:`TwoStageEKF` (scalar reference, one sample per call)
+and :class:`FilterBank` (many instances stepped together; the server runs this one).
+
+Nothing in this package imports the server, the API or the skeleton.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from estimators import quaternion
+from estimators.bank import FilterBank
+from estimators.ekf import TwoStageEKF
+from estimators.paper import PaperAKF
+from estimators.params import Params, PaperParams
+
+__all__ = [
+    "estimate", "make_filter", "METHODS", "TwoStageEKF", "FilterBank", "PaperAKF", "Params",
+    "PaperParams", "quaternion",
+]
+
+METHODS = ("two-stage-ekf", "two-stage-ekf-offline", "paper", "dkf")
+
+
+def make_filter(method: str, rate_hz: float, **params):
+    """An online filter object with ``update(gyr, acc, mag=None, dt=None) -> q`` for a causal method."""
+    if method == "two-stage-ekf":
+        return TwoStageEKF(rate_hz, **params)
+    if method == "paper":
+        return PaperAKF(rate_hz, **params)
+    if method == "dkf":
+        return PaperAKF(rate_hz, **{"acc_adapt": 0.0, **params})
+    if method == "two-stage-ekf-offline":
+        raise ValueError("two-stage-ekf-offline is acausal: use estimators.estimate on a whole recording")
+    raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+
+
+def _check_inputs(gyr, acc, mag):
+    gyr = np.asarray(gyr, dtype=float)
+    acc = np.asarray(acc, dtype=float)
+    if gyr.ndim != 2 or gyr.shape[1] != 3 or acc.shape != gyr.shape:
+        raise ValueError(f"gyr and acc must both be (N,3); got {gyr.shape} and {acc.shape}")
+    if mag is not None:
+        mag = np.asarray(mag, dtype=float)
+        if mag.shape != gyr.shape:
+            raise ValueError(f"mag must be (N,3) like gyr, or None; got {mag.shape}")
+    return gyr, acc, mag
+
+
+def estimate(gyr, acc, mag, rate_hz: float, method: str = "two-stage-ekf", **params) -> np.ndarray:
+    """Orientation of every sample of a recording, ``(N,4)`` float64 ``[w,x,y,z]`` sensor-to-ENU.
+
+    ``mag`` may be ``None`` (6D: heading is then unobserved and starts at 0).  Invalid samples
+    are skipped (the previous estimate is repeated) and never produce NaN.
+    """
+    gyr, acc, mag = _check_inputs(gyr, acc, mag)
+    if method == "two-stage-ekf":
+        return _run_bank(gyr, acc, mag, rate_hz, **params)
+    if method == "two-stage-ekf-offline":
+        from estimators.smoother import smooth
+
+        return smooth(gyr, acc, mag, rate_hz, **params)
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    f = make_filter(method, rate_hz, **params)
+    out = np.empty((len(gyr), 4))
+    for i in range(len(gyr)):
+        out[i] = f.update(gyr[i], acc[i], None if mag is None else mag[i])
+    return out
+
+
+def _run_bank(gyr, acc, mag, rate_hz, **params) -> np.ndarray:
+    bank = FilterBank(rate_hz, 1, **params)
+    out = np.empty((len(gyr), 4))
+    idx = np.zeros(1, dtype=np.intp)
+    nan_mag = np.full((1, 3), np.nan)
+    for i in range(len(gyr)):
+        out[i] = bank.step(idx, gyr[i : i + 1], acc[i : i + 1], nan_mag if mag is None else mag[i : i + 1])[0]
+    return out

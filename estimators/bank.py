@@ -1,0 +1,355 @@
+"""FilterBank: many independent two-stage EKFs stepped together with numpy arrays.
+
+One instance per body segment, all suits together.  Each call to :meth:`FilterBank.step`
+advances the instances it names by one sample each, every one with its own ``dt``; the others
+are untouched.  The arithmetic is the same as the scalar reference ``estimators.ekf.TwoStageEKF``
+(see there for the model and the equation numbers of the seed paper) and a test holds the two
+to 1e-9 on identical input.
+
+Parameters may be scalars (one tuning for all instances) or, for tuning runs, arrays with one
+value per instance.
+
+This module never imports the server or the API.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from estimators import quaternion as quat
+from estimators.params import ACC_RANGE, GRAVITY, GYR_RANGE, MAX_DT, NOMINAL_DT, Params
+
+__all__ = ["FilterBank"]
+
+_FLOAT_PARAMS = [
+    "gyr_noise", "bias_walk", "bias_sigma0", "acc_noise", "acc_adapt", "acc_reject",
+    "mag_noise", "mag_norm_tol", "acc_tau", "mag_dip_tol", "mag_adapt", "mag_reject", "mag_ref_tau",
+    "mag_new_field_s", "mag_new_min_gyr", "mag_settle_s", "rest_gyr", "rest_acc", "rest_time", "rest_lp_tau", "rest_bias_noise",
+]
+
+INIT_TILT_SIGMA = 0.05  # rad: σ of the tilt taken from the first accelerometer sample
+INIT_HEADING_SIGMA_MAG = 0.1  # rad: σ of the heading taken from the first magnetometer sample
+INIT_HEADING_SIGMA_NOMAG = np.pi  # rad: heading unknown until a magnetometer sample arrives
+CALM_AT_START = 1e9  # s: the field is trusted from the start (it defines the reference)
+
+
+def initial_orientation(acc: np.ndarray, mag: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """Orientation from one accelerometer (and magnetometer) sample, vectorised over rows.
+
+    Returns ``(q, has_heading)``: tilt from gravity, heading from the horizontal part of the
+    field when a valid ``mag`` row is given (ENU: y points to magnetic north), else heading 0.
+    """
+    acc = np.atleast_2d(acc)
+    up = acc / np.linalg.norm(acc, axis=-1, keepdims=True)
+    # rotation taking the measured up direction (sensor frame) to earth z
+    q_tilt = quat.from_two_vectors(up, np.broadcast_to([0.0, 0.0, 1.0], up.shape))
+    has_heading = np.zeros(len(acc), dtype=bool)
+    if mag is None:
+        return q_tilt, has_heading
+    mag = np.atleast_2d(mag)
+    m_e = quat.rotate(q_tilt, np.nan_to_num(mag))
+    horiz = np.hypot(m_e[:, 0], m_e[:, 1])
+    ok = np.all(np.isfinite(mag), axis=1) & (horiz > 1e-9)
+    # heading error of the tilt-only estimate, corrected by a rotation about earth z
+    psi = np.where(ok, np.arctan2(m_e[:, 0], m_e[:, 1]), 0.0)
+    q_yaw = quat.from_axis_angle(np.broadcast_to([0.0, 0.0, 1.0], m_e.shape), psi)
+    return quat.normalize(quat.multiply(q_yaw, q_tilt)), ok
+
+
+class FilterBank:
+    """N independent two-stage EKFs with per-instance masks (see the module docstring)."""
+
+    def __init__(self, rate_hz: float, n: int = 0, params: Params | None = None, **overrides):
+        if not (rate_hz > 0 and np.isfinite(rate_hz)):
+            raise ValueError(f"rate_hz must be a positive number, got {rate_hz!r}")
+        base = params if params is not None else Params()
+        scalar_overrides = {k: v for k, v in overrides.items() if np.ndim(v) == 0}
+        self.params = base.replace(**scalar_overrides)
+        self._array_params = {k: np.asarray(v, dtype=float) for k, v in overrides.items() if np.ndim(v) > 0}
+        unknown = set(self._array_params) - set(_FLOAT_PARAMS)
+        if unknown:
+            raise TypeError(f"per-instance arrays are only allowed for float parameters, not {sorted(unknown)}")
+        self.rate_hz = float(rate_hz)
+        self.n = 0
+        self._alloc(0)
+        if n:
+            self.add(n)
+
+    # ----------------------------------------------------------------- state
+    def _alloc(self, n: int) -> None:
+        self.q = quat.identity((n,))
+        self.bias = np.zeros((n, 3))
+        self.P = np.zeros((n, 6, 6))
+        self.initialized = np.zeros(n, dtype=bool)
+        self.gyr_lp = np.zeros((n, 3))
+        self.acc_lp = np.zeros((n, 3))
+        self.acc_earth_lp = np.zeros((n, 3))
+        self.rest_t = np.zeros(n)
+        self.lp_started = np.zeros(n, dtype=bool)
+        self.mag_ref = np.zeros((n, 2))  # (norm, dip)
+        self.mag_ref_ok = np.zeros(n, dtype=bool)
+        self.mag_cand = np.zeros((n, 2))
+        self.mag_cand_t = np.zeros(n)
+        self.mag_cand_ok = np.zeros(n, dtype=bool)
+        self.mag_calm_t = np.zeros(n)
+        self.skipped = np.zeros(n, dtype=np.int64)
+        self.mag_skipped = np.zeros(n, dtype=np.int64)
+        self.fused = np.zeros(n, dtype=np.int64)
+        self.at_rest = np.zeros(n, dtype=bool)
+        self.acc_rejected = np.zeros(n, dtype=bool)
+        self.mag_disturbed = np.zeros(n, dtype=bool)
+
+    _STATE = [
+        "q", "bias", "P", "initialized", "gyr_lp", "acc_lp", "acc_earth_lp", "rest_t", "lp_started", "mag_ref",
+        "mag_ref_ok", "mag_cand", "mag_cand_t", "mag_cand_ok", "mag_calm_t", "skipped", "mag_skipped", "fused", "at_rest",
+        "acc_rejected", "mag_disturbed",
+    ]
+
+    def add(self, k: int = 1) -> np.ndarray:
+        """Append ``k`` fresh instances; returns their indices."""
+        if k < 0:
+            raise ValueError("k must be >= 0")
+        old = self.n
+        fresh = FilterBank.__new__(FilterBank)
+        FilterBank._alloc(fresh, k)
+        for name in self._STATE:
+            setattr(self, name, np.concatenate([getattr(self, name), getattr(fresh, name)]))
+        self.n = old + k
+        for name, arr in self._array_params.items():
+            if len(arr) < self.n:
+                raise ValueError(f"per-instance parameter {name} has {len(arr)} values for {self.n} instances")
+        return np.arange(old, self.n)
+
+    def reset(self, indices) -> None:
+        """Return the given instances to their initial state (counters kept)."""
+        idx = np.atleast_1d(np.asarray(indices, dtype=np.intp))
+        fresh = FilterBank.__new__(FilterBank)
+        FilterBank._alloc(fresh, len(idx))
+        for name in self._STATE:
+            if name in ("skipped", "mag_skipped", "fused"):
+                continue
+            getattr(self, name)[idx] = getattr(fresh, name)
+
+    @property
+    def quaternions(self) -> np.ndarray:
+        return self.q
+
+    def _param(self, name: str, idx: np.ndarray):
+        arr = self._array_params.get(name)
+        return getattr(self.params, name) if arr is None else arr[idx]
+
+    # ------------------------------------------------------------------ step
+    def step(self, indices, gyr, acc, mag=None, dt=None) -> np.ndarray:
+        """Advance instances ``indices`` by one sample each; returns their quaternions (k,4).
+
+        ``gyr``/``acc``: (k,3); ``mag``: (k,3) with NaN rows where absent, or None;
+        ``dt``: (k,) seconds (None: 1/rate_hz).  Invalid samples are skipped and counted.
+        """
+        idx = np.atleast_1d(np.asarray(indices, dtype=np.intp))
+        k = len(idx)
+        gyr = np.asarray(gyr, dtype=float).reshape(k, 3)
+        acc = np.asarray(acc, dtype=float).reshape(k, 3)
+        mag = np.full((k, 3), np.nan) if mag is None else np.asarray(mag, dtype=float).reshape(k, 3)
+        dt = np.full(k, 1.0 / self.rate_hz) if dt is None else np.broadcast_to(np.asarray(dt, dtype=float), (k,))
+
+        with np.errstate(invalid="ignore", over="ignore"):
+            gn = np.linalg.norm(gyr, axis=1)
+            an = np.linalg.norm(acc, axis=1)
+            valid = (
+                np.isfinite(gn) & np.isfinite(an) & np.isfinite(dt)
+                & (gn <= GYR_RANGE) & (an <= ACC_RANGE) & (an > 1e-6)
+                & (dt > 0.0) & (dt <= MAX_DT)
+            )
+            mn = np.linalg.norm(mag, axis=1)
+            mag_ok = valid & np.isfinite(mn) & (mn > 1e-6)
+        self.skipped[idx[~valid]] += 1
+        # a mag row that was given (not all-NaN "absent") but is unusable counts as a mag skip
+        given = ~np.all(np.isnan(mag), axis=1)
+        self.mag_skipped[idx[valid & given & ~mag_ok]] += 1
+
+        init = valid & ~self.initialized[idx]
+        if np.any(init):
+            self._initialize(idx[init], acc[init], np.where(mag_ok[init, None], mag[init], np.nan))
+        run = valid & ~init
+        if np.any(run):
+            sel = idx[run]
+            self._update(sel, gyr[run], acc[run], an[run], mag[run], mn[run], mag_ok[run], dt[run])
+            self.fused[sel] += 1
+        self.fused[idx[init]] += 1
+        return self.q[idx]
+
+    def _initialize(self, idx, acc, mag) -> None:
+        q0, has_heading = initial_orientation(acc, mag)
+        self.q[idx] = q0
+        self.bias[idx] = 0.0
+        P = np.zeros((len(idx), 6, 6))
+        P[:, 0, 0] = P[:, 1, 1] = INIT_TILT_SIGMA**2
+        P[:, 2, 2] = np.where(has_heading, INIT_HEADING_SIGMA_MAG, INIT_HEADING_SIGMA_NOMAG) ** 2
+        b0 = self._param("bias_sigma0", idx)
+        for i in (3, 4, 5):
+            P[:, i, i] = b0**2
+        self.P[idx] = P
+        self.initialized[idx] = True
+        self.gyr_lp[idx] = 0.0
+        self.acc_lp[idx] = acc
+        self.acc_earth_lp[idx] = quat.rotate(q0, acc)
+        self.mag_calm_t[idx] = CALM_AT_START
+        self.lp_started[idx] = True
+
+    @staticmethod
+    def _scalar_update(P, delta, i, sign, innovation, r, keep):
+        """One scalar EKF update with h = sign·e_i; ``keep`` (6,) zeroes gain rows (two-stage).
+
+        Joseph form, valid for the row-masked gain: P ← (I − K hᵀ) P (I − K hᵀ)ᵀ + r K Kᵀ.
+        """
+        Pi = P[:, :, i].copy()  # P h / sign (a copy: P changes below)
+        S = P[:, i, i] + r
+        K = (sign / S)[:, None] * Pi * keep
+        nu = innovation - sign * delta[:, i]
+        delta += K * nu[:, None]
+        sK = sign * K
+        P -= sK[:, :, None] * Pi[:, None, :] + Pi[:, :, None] * sK[:, None, :]
+        P += (S[:, None, None]) * (K[:, :, None] * K[:, None, :])
+
+    def _update(self, idx, gyr, acc, an, mag, mn, mag_ok, dt) -> None:
+        p = lambda name: self._param(name, idx)  # noqa: E731
+        q = self.q[idx]
+        b = self.bias[idx]
+        P = self.P[idx]
+        k = len(idx)
+        scale_proc = dt / NOMINAL_DT
+        scale_meas = NOMINAL_DT / dt
+
+        # rest detector: deviations from low-passed gyro and accelerometer
+        alpha = (dt / (p("rest_lp_tau") + dt))[:, None]
+        gyr_lp = self.gyr_lp[idx] + alpha * (gyr - self.gyr_lp[idx])
+        acc_lp = self.acc_lp[idx] + alpha * (acc - self.acc_lp[idx])
+        still = (np.linalg.norm(gyr - gyr_lp, axis=1) < p("rest_gyr")) & (
+            np.linalg.norm(acc - acc_lp, axis=1) < p("rest_acc")
+        )
+        rest_t = np.where(still, self.rest_t[idx] + dt, 0.0)
+        at_rest = rest_t >= p("rest_time")
+
+        # time update, eqs. (10)-(13) in error-state form: q ← q ⊗ exp((ω − δ)Δt)
+        R = quat.to_matrix(q)
+        omega = gyr - b
+        q = quat.multiply(q, quat.exp_map(omega * dt[:, None]))
+        G = -R * dt[:, None, None]  # ∂δθ/∂δb (earth-frame attitude error)
+        A = P[:, :3, :3]
+        B = P[:, :3, 3:]
+        C = P[:, 3:, 3:]
+        GC = G @ C
+        A_new = A + G @ np.swapaxes(B, 1, 2) + B @ np.swapaxes(G, 1, 2) + GC @ np.swapaxes(G, 1, 2)
+        B_new = B + GC
+        qa = p("gyr_noise") ** 2 * scale_proc
+        qb = p("bias_walk") ** 2 * scale_proc if self.params.estimate_bias else 0.0 * scale_proc
+        eye3 = np.eye(3)
+        P = np.empty((k, 6, 6))
+        P[:, :3, :3] = A_new + np.asarray(qa)[..., None, None] * eye3
+        P[:, :3, 3:] = B_new
+        P[:, 3:, :3] = np.swapaxes(B_new, 1, 2)
+        P[:, 3:, 3:] = C + np.asarray(qb)[..., None, None] * eye3
+
+        bias_keep = 1.0 if self.params.estimate_bias else 0.0
+        # stage 1: accelerometer, tilt only (eqs. 14, 17-20): innovation = horizontal part of
+        # the low-passed up direction in the earth frame; gain rows of heading zeroed
+        beta_acc = (dt / (p("acc_tau") + dt))[:, None]
+        acc_e = self.acc_earth_lp[idx]
+        acc_e = acc_e + beta_acc * (quat.rotate(q, acc) - acc_e)
+        up_e = acc_e / np.linalg.norm(acc_e, axis=1, keepdims=True)
+        dev = np.abs(an - GRAVITY)
+        r1 = (p("acc_noise") ** 2 + p("acc_adapt") * dev) * scale_meas
+        use_acc = dev <= p("acc_reject")
+        delta = np.zeros((k, 6))
+        keep1 = np.array([1.0, 1.0, 0.0, bias_keep, bias_keep, bias_keep])
+        if np.any(use_acc):
+            Pa, da = P[use_acc], delta[use_acc]
+            ra = np.broadcast_to(r1, (k,))[use_acc]
+            self._scalar_update(Pa, da, 1, -1.0, up_e[use_acc, 0], ra, keep1)
+            self._scalar_update(Pa, da, 0, 1.0, up_e[use_acc, 1], ra, keep1)
+            P[use_acc], delta[use_acc] = Pa, da
+        rot = quat.exp_map(delta[:, :3])
+        q = quat.normalize(quat.multiply(rot, q))
+        acc_e = quat.rotate(rot, acc_e)  # the low-pass state follows the corrected frame
+        b = b + delta[:, 3:]
+
+        # stage 2: magnetometer, heading only (eq. 16): innovation = heading of the measured
+        # field in the earth frame; gain rows of tilt zeroed; adaptive R2 from norm and dip
+        m_e = quat.rotate(q, np.nan_to_num(mag))
+        horiz = np.hypot(m_e[:, 0], m_e[:, 1])
+        mag_ok = mag_ok & (horiz > 1e-6 * np.maximum(mn, 1e-12))
+        safe_mn = np.where(mag_ok, mn, 1.0)
+        dip = np.arcsin(np.clip(m_e[:, 2] / safe_mn, -1.0, 1.0))
+        meas = np.stack([mn, dip], axis=1)
+        ref = self.mag_ref[idx]
+        ref_ok = self.mag_ref_ok[idx]
+        first = mag_ok & ~ref_ok
+        ref = np.where(first[:, None], meas, ref)
+        ref_ok = ref_ok | first
+        ref_norm = np.maximum(ref[:, 0], 1e-9)
+        d2 = ((mn - ref[:, 0]) / (ref_norm * p("mag_norm_tol"))) ** 2 + ((dip - ref[:, 1]) / p("mag_dip_tol")) ** 2
+        calm = mag_ok & (d2 <= p("mag_reject") ** 2)
+        disturbed = mag_ok & ~calm
+        calm_t = np.where(calm, self.mag_calm_t[idx] + dt, np.where(disturbed, 0.0, self.mag_calm_t[idx]))
+        use_mag = calm & (calm_t >= p("mag_settle_s"))
+        # undisturbed: the reference follows slowly; disturbed: a stable new field is accepted
+        beta = (dt / (p("mag_ref_tau") + dt))[:, None]
+        ref = np.where(use_mag[:, None], ref + beta * (meas - ref), ref)
+        cand = self.mag_cand[idx]
+        cand_t = self.mag_cand_t[idx]
+        cand_norm = np.maximum(cand[:, 0], 1e-9)
+        cand_d2 = ((mn - cand[:, 0]) / (cand_norm * p("mag_norm_tol"))) ** 2 + ((dip - cand[:, 1]) / p("mag_dip_tol")) ** 2
+        same = disturbed & self.mag_cand_ok[idx] & (cand_d2 <= p("mag_reject") ** 2)
+        cand = np.where(same[:, None], cand + beta * (meas - cand), np.where(disturbed[:, None], meas, cand))
+        turning = np.linalg.norm(gyr - b, axis=1) >= p("mag_new_min_gyr")
+        cand_t = np.where(same, cand_t + np.where(turning, dt, 0.0), 0.0)
+        cand_ok = disturbed
+        accept = disturbed & (cand_t >= p("mag_new_field_s"))
+        ref = np.where(accept[:, None], cand, ref)
+        use_mag = use_mag | accept
+        cand_t = np.where(accept, 0.0, cand_t)
+        r2 = p("mag_noise") ** 2 * (1.0 + p("mag_adapt") * np.where(accept, 0.0, d2)) * scale_meas
+        delta = np.zeros((k, 6))
+        keep2 = np.array([0.0, 0.0, 1.0, bias_keep, bias_keep, bias_keep])
+        if np.any(use_mag):
+            Pm, dm = P[use_mag], delta[use_mag]
+            psi = np.arctan2(m_e[use_mag, 0], m_e[use_mag, 1])
+            rm = np.broadcast_to(r2, (k,))[use_mag]
+            self._scalar_update(Pm, dm, 2, 1.0, psi, rm, keep2)
+            P[use_mag], delta[use_mag] = Pm, dm
+        rot = quat.exp_map(delta[:, :3])
+        q = quat.normalize(quat.multiply(rot, q))
+        acc_e = quat.rotate(rot, acc_e)
+        b = b + delta[:, 3:]
+
+        # at rest the gyroscope measures its bias directly: z = ω − δ, H = [0 I]
+        if self.params.estimate_bias and np.any(at_rest):
+            Pr, dr = P[at_rest], np.zeros((int(at_rest.sum()), 6))
+            rr = np.broadcast_to(p("rest_bias_noise") ** 2 * scale_meas, (k,))[at_rest]
+            innov = gyr[at_rest] - b[at_rest]
+            keep_all = np.ones(6)
+            for j in range(3):
+                self._scalar_update(Pr, dr, 3 + j, 1.0, innov[:, j], rr, keep_all)
+            P[at_rest] = Pr
+            rot = quat.exp_map(dr[:, :3])
+            q[at_rest] = quat.normalize(quat.multiply(rot, q[at_rest]))
+            acc_e[at_rest] = quat.rotate(rot, acc_e[at_rest])
+            b[at_rest] = b[at_rest] + dr[:, 3:]
+
+        P = 0.5 * (P + np.swapaxes(P, 1, 2))
+        self.q[idx] = q
+        self.bias[idx] = b
+        self.P[idx] = P
+        self.gyr_lp[idx] = gyr_lp
+        self.acc_lp[idx] = acc_lp
+        self.acc_earth_lp[idx] = acc_e
+        self.rest_t[idx] = rest_t
+        self.at_rest[idx] = at_rest
+        self.acc_rejected[idx] = ~use_acc
+        self.mag_disturbed[idx] = disturbed & ~accept
+        self.mag_ref[idx] = ref
+        self.mag_ref_ok[idx] = ref_ok
+        self.mag_cand[idx] = cand
+        self.mag_cand_t[idx] = cand_t
+        self.mag_cand_ok[idx] = cand_ok & ~accept
+        self.mag_calm_t[idx] = np.where(accept, p("mag_settle_s"), calm_t)
