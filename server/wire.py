@@ -26,9 +26,22 @@ HEADER_SIZE = HEADER.size  # 20
 CRC_SIZE = 4
 MAX_SAMPLES = 1024
 
-# one sample: t_us, then gyr xyz, acc xyz[, mag xyz] as one float32 field (one conversion on decode)
-DTYPE_MAG = np.dtype([("t_us", "<i8"), ("values", "<f4", (9,))])
-DTYPE_NO_MAG = np.dtype([("t_us", "<i8"), ("values", "<f4", (6,))])
+
+
+def _sample_dtype(has_mag: bool) -> np.dtype:
+    """One sample: ``t_us`` int64, then float32 ``gyr``, ``acc`` [, ``mag``] xyz.  The field ``values``
+    overlays all the floats as one (6 or 9) field, so decoding converts them in one step."""
+    n_floats = 9 if has_mag else 6
+    fields = {"t_us": ("<i8", 0), "values": (("<f4", (n_floats,)), 8), "gyr": (("<f4", (3,)), 8),
+              "acc": (("<f4", (3,)), 20)}
+    if has_mag:
+        fields["mag"] = (("<f4", (3,)), 32)
+    return np.dtype({"names": list(fields), "formats": [f for f, _ in fields.values()],
+                     "offsets": [o for _, o in fields.values()], "itemsize": 8 + 4 * n_floats})
+
+
+DTYPE_MAG = _sample_dtype(True)  # 44 bytes
+DTYPE_NO_MAG = _sample_dtype(False)  # 32 bytes
 MAX_PAYLOAD = HEADER_SIZE + MAX_SAMPLES * DTYPE_MAG.itemsize + CRC_SIZE  # 45 080
 
 _U32 = 1 << 32
@@ -66,7 +79,9 @@ class Batch:
     ``t_us`` int64 (n,), ``gyr``/``acc`` float64 (n,3), ``mag`` float64 (n,3) or ``None`` when the
     batch carries no magnetometer (an all-NaN row = no reading for that sample).  ``count`` is the
     number of samples on the wire; ``dropped`` of them had a non-finite gyr/acc and were removed
-    (n = count - dropped); ``mag_blanked`` mag rows were invalid and replaced by NaN.
+    (n = count - dropped) and ``kept`` holds the wire indices of the samples kept (``None`` when
+    none was dropped: sample i then has sequence number ``seq + i``); ``mag_blanked`` mag rows
+    were invalid and replaced by NaN.
     Decoded gyr/acc/mag are column views of one (n, 9) float64 array (not C-contiguous).
     """
 
@@ -79,6 +94,7 @@ class Batch:
     count: int = -1
     dropped: int = 0
     mag_blanked: int = 0
+    kept: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.count < 0:
@@ -209,10 +225,11 @@ def decode_batch(payload) -> Batch:
         bad_mag = ~(np.isfinite(mag).all(axis=1) | np.isnan(mag).all(axis=1))
         mag[bad_mag] = np.nan
         mag_blanked = int(bad_mag[good].sum())
+    index = None
     if kept < count:
-        t_us, values = t_us[good], values[good]
+        t_us, values, index = t_us[good], values[good], np.flatnonzero(good)
     return Batch(clock_id, seq, t_us, values[:, 0:3], values[:, 3:6], values[:, 6:9] if has_mag else None,
-                 count=count, dropped=count - kept, mag_blanked=mag_blanked)
+                 count=count, dropped=count - kept, mag_blanked=mag_blanked, kept=index)
 
 
 class StreamChecker:

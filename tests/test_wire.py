@@ -205,6 +205,21 @@ def test_a_non_finite_gyr_or_acc_drops_only_that_sample(field, value):
     assert batch.t_us.tolist() == [t[0], t[1], t[3], t[4]]
     assert np.isfinite(batch.gyr).all() and np.isfinite(batch.acc).all()
     assert batch.mag.shape == (4, 3) and batch.next_seq == 5
+    assert batch.kept.tolist() == [0, 1, 3, 4]
+
+
+def test_nothing_dropped_means_kept_is_none():
+    assert decode_batch(encode_batch(*make(3))).kept is None
+
+
+def test_sample_dtypes_name_every_field_of_the_layout():
+    from server.wire import DTYPE_MAG, DTYPE_NO_MAG
+
+    assert (DTYPE_MAG.itemsize, DTYPE_NO_MAG.itemsize) == (44, 32) and "mag" not in DTYPE_NO_MAG.names
+    payload = encode_batch(*make(2))
+    samples = np.frombuffer(payload, dtype=DTYPE_MAG, count=2, offset=HEADER_SIZE)
+    np.testing.assert_array_equal(samples["acc"], np.float32([[0, 0, 9.81]] * 2))
+    np.testing.assert_array_equal(samples["mag"], samples["values"][:, 6:9])
 
 
 def test_a_batch_with_no_finite_sample_is_rejected():

@@ -42,6 +42,9 @@ def assert_decodes_or_rejects(payload) -> Batch | None:
         return None
     n = len(batch)
     assert 1 <= n <= batch.count <= MAX_SAMPLES and batch.count - n == batch.dropped
+    assert (batch.kept is None) == (batch.dropped == 0)
+    if batch.kept is not None:
+        assert len(batch.kept) == n and np.all(np.diff(batch.kept) > 0) and batch.kept[-1] < batch.count
     assert batch.t_us.shape == (n,) and batch.t_us.dtype == np.int64
     assert np.all(np.diff(batch.t_us) > 0)
     assert batch.gyr.shape == batch.acc.shape == (n, 3)
