@@ -1,0 +1,140 @@
+"""Forward kinematics and joint angles: positions in the N-pose, anatomical signs, continuity."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from estimators import quaternion as quat
+from skeleton import distal_positions, forward_kinematics, joint_angles, load_preset
+from skeleton.rotations import axis_rotation, from_sequence, to_sequence
+
+H = 1.75
+X, Y, Z = 0, 1, 2
+
+
+@pytest.mark.parametrize("seq", ["xyz", "xzy", "yxz", "yzx", "zxy", "zyx"])
+def test_every_sequence_round_trips(seq):
+    rng = np.random.default_rng(1)
+    angles = np.stack([rng.uniform(-3.1, 3.1, 500), rng.uniform(-1.5, 1.5, 500), rng.uniform(-3.1, 3.1, 500)], axis=1)
+    q = from_sequence(seq, angles)
+    np.testing.assert_allclose(to_sequence(seq, q), angles, atol=1e-9)
+    # intrinsic: the product of the three single-axis rotations, in order
+    i, j, k = ("xyz".index(c) for c in seq)
+    manual = quat.multiply(quat.multiply(axis_rotation(i, angles[:, 0]), axis_rotation(j, angles[:, 1])), axis_rotation(k, angles[:, 2]))
+    np.testing.assert_allclose(manual, q, atol=1e-12)
+
+
+def test_n_pose_joint_heights_follow_the_anthropometric_ratios():
+    m = load_preset("full_body", H)
+    ident = {s: quat.identity() for s in m.names}
+    pos = forward_kinematics(m, ident)
+    ends = distal_positions(m, ident, pos)
+    assert pos["thigh_l"][2] == pytest.approx(0.530 * H)  # hip
+    assert pos["shank_l"][2] == pytest.approx(0.285 * H)  # knee
+    assert pos["foot_r"][2] == pytest.approx(0.039 * H)  # ankle
+    assert pos["upper_arm_l"][2] == pytest.approx(0.818 * H)  # shoulder
+    assert pos["forearm_r"][2] == pytest.approx(0.632 * H)  # elbow
+    assert ends["hand_l"][2] == pytest.approx(0.378 * H)  # fingertip
+    assert ends["head"][2] == pytest.approx(1.0 * H)  # top of the head
+    assert pos["upper_arm_l"][1] - pos["upper_arm_r"][1] == pytest.approx(0.259 * H)  # shoulder width
+    assert pos["upper_arm_l"][1] > 0  # y is the subject's left
+
+
+def test_forward_kinematics_is_vectorised_over_time():
+    m = load_preset("lower_body", H)
+    rng = np.random.default_rng(2)
+    q = {s: quat.normalize(rng.standard_normal((50, 4))) for s in m.names}
+    batch = forward_kinematics(m, q, root_position=np.zeros((50, 3)))
+    for k in (0, 17, 49):
+        one = forward_kinematics(m, {s: v[k] for s, v in q.items()}, root_position=(0.0, 0.0, 0.0))
+        for s in m.names:
+            np.testing.assert_allclose(batch[s][k], one[s], atol=1e-12)
+
+
+def test_flexed_knee_moves_the_ankle_backwards_and_up():
+    m = load_preset("lower_body", H)
+    q = {s: quat.identity() for s in m.names}
+    q["shank_l"] = axis_rotation(Y, math.radians(90))  # knee flexed 90°: shank horizontal, pointing back
+    pos = forward_kinematics(m, q)
+    assert pos["foot_l"][0] == pytest.approx(-m.segment("shank_l").length)
+    assert pos["foot_l"][2] == pytest.approx(pos["shank_l"][2])
+    ang = joint_angles(m, q)["knee_l"]
+    assert ang.names == ["flexion", "adduction", "internal_rotation"]
+    np.testing.assert_allclose(ang.degrees, [90.0, 0.0, 0.0], atol=1e-9)
+
+
+def test_a_missing_segment_takes_its_parents_orientation_and_its_joint_is_left_out():
+    m = load_preset("full_body", H)
+    q = {s: quat.identity() for s in m.names if s != "forearm_l"}
+    q["upper_arm_l"] = axis_rotation(Y, math.radians(-90))  # arm raised forwards
+    pos = forward_kinematics(m, q)
+    # the forearm continues the upper arm: the hand's proximal joint lies straight ahead
+    reach = m.segment("upper_arm_l").length + m.segment("forearm_l").length
+    assert pos["hand_l"][0] - pos["upper_arm_l"][0] == pytest.approx(reach)
+    ja = joint_angles(m, q)
+    assert "elbow_l" not in ja and "wrist_l" not in ja
+    assert "shoulder_l" in ja and "elbow_r" in ja
+
+
+def _one(model, segment, q):
+    qs = {s: quat.identity() for s in model.names}
+    qs[segment] = q
+    return joint_angles(model, qs)
+
+
+@pytest.mark.parametrize(
+    "segment, rotation, joint, angle, expected",
+    [
+        ("thigh_l", (Y, -30), "hip_l", "flexion", 30),  # thigh forwards
+        ("thigh_r", (Y, -30), "hip_r", "flexion", 30),
+        ("thigh_l", (X, -10), "hip_l", "adduction", 10),  # left thigh towards the midline (−y)
+        ("thigh_r", (X, 10), "hip_r", "adduction", 10),  # right thigh towards the midline (+y)
+        ("thigh_l", (Z, -15), "hip_l", "internal_rotation", 15),
+        ("thigh_r", (Z, 15), "hip_r", "internal_rotation", 15),
+        ("foot_l", (Y, -20), "ankle_l", "dorsiflexion", 20),  # toes up
+        ("foot_r", (X, 12), "ankle_r", "inversion", 12),  # right sole turned medially
+        ("upper_arm_l", (X, 90), "shoulder_l", "abduction", 90),  # arm sideways to the left
+        ("upper_arm_r", (X, -90), "shoulder_r", "abduction", 90),
+        ("upper_arm_r", (Y, -60), "shoulder_r", "flexion", 60),  # arm forwards
+        ("forearm_l", (Y, -45), "elbow_l", "flexion", 45),  # forearm forwards
+        ("forearm_r", (Z, 40), "elbow_r", "pronation", 40),  # right palm turned backwards
+        ("torso", (Y, 20), "trunk", "flexion", 20),  # bending forwards
+        ("torso", (X, -10), "trunk", "lateral_bending", 10),  # towards the left
+        ("head", (Z, 30), "neck", "axial_rotation", 30),  # looking left
+    ],
+)
+def test_anatomical_angles_are_positive_in_their_named_direction(segment, rotation, joint, angle, expected):
+    m = load_preset("full_body", H)
+    axis, deg = rotation
+    series = _one(m, segment, axis_rotation(axis, math.radians(deg)))[joint]
+    values = dict(zip(series.names, series.degrees))
+    assert values[angle] == pytest.approx(expected, abs=1e-9)
+    assert all(abs(v) < 1e-9 for n, v in values.items() if n != angle)
+    assert "intrinsic" in series.convention
+
+
+def test_joint_angles_stay_continuous_through_180_degrees():
+    m = load_preset("full_body", H)
+    t = np.linspace(0.0, 1.0, 400)
+    turn = np.radians(400.0) * t  # the head turns 400° about its long axis
+    q = {s: quat.identity((len(t),)) for s in m.names}
+    q["head"] = axis_rotation(Z, turn)
+    deg = joint_angles(m, q)["neck"].degrees
+    assert np.max(np.abs(np.diff(deg, axis=0))) < 2.0
+    assert deg[-1, 2] == pytest.approx(400.0, abs=1e-6)
+    # a single frame is not unwrapped
+    assert abs(joint_angles(m, {s: v[-1] for s, v in q.items()})["neck"].degrees[2] - 40.0) < 1e-6
+
+
+def test_joint_angles_ignore_a_common_rotation_of_the_whole_body():
+    m = load_preset("full_body", H)
+    rng = np.random.default_rng(4)
+    q = {s: quat.normalize(rng.standard_normal((20, 4))) for s in m.names}
+    turn = quat.normalize(rng.standard_normal(4))
+    a = joint_angles(m, q)
+    b = joint_angles(m, {s: quat.multiply(turn, v) for s, v in q.items()})
+    for j in a:
+        np.testing.assert_allclose(a[j].degrees, b[j].degrees, atol=1e-7)
