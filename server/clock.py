@@ -11,13 +11,16 @@ move it.  ``to_server(t)`` = server time of node time ``t`` (offset + drift).
 What it cannot know: the minimum one-way transport delay is folded into the offset (without a
 round trip nobody can separate them); on loopback that is tens of microseconds.
 
-It must never block, allocate per observation beyond O(1), or raise from ``observe``; it holds
-no thread of its own (one aligner per node, used from one thread at a time).
+It must never block for long, allocate per observation beyond O(1), or raise from ``observe``;
+it holds no thread of its own.  One aligner per node; its methods and properties may be called
+from any thread (a lock guards the state, e.g. the filter worker observes while a status query
+reads ``offset_s``).
 """
 
 from __future__ import annotations
 
 import math
+import threading
 from collections import deque
 
 import numpy as np
@@ -46,12 +49,14 @@ class ClockAligner:
         self.min_drift_buckets = int(min_drift_buckets)
         self.reset_backwards_us = int(reset_backwards_s * 1e6)
         self.resets = 0
+        self._lock = threading.Lock()
         self._clear()
 
     def reset(self) -> None:
         """Forget everything (e.g. the node restarted with a new clock id); counted in ``resets``."""
-        self.resets += 1
-        self._clear()
+        with self._lock:
+            self.resets += 1
+            self._clear()
 
     def _clear(self) -> None:
         self._node0_us: int | None = None  # reference node time (first observation)
@@ -76,8 +81,13 @@ class ClockAligner:
         server_t = float(server_t)
         if not math.isfinite(server_t):
             return
+        with self._lock:
+            self._observe(node_t_us, server_t)
+
+    def _observe(self, node_t_us: int, server_t: float) -> None:
         if self._newest_us is not None and node_t_us < self._newest_us - self.reset_backwards_us:
-            self.reset()  # the node clock restarted
+            self.resets += 1  # the node clock restarted
+            self._clear()
         if self._node0_us is None:
             self._node0_us, self._server0 = node_t_us, server_t
         self.observations += 1
@@ -125,26 +135,32 @@ class ClockAligner:
 
     def to_server(self, node_t_us):
         """Server time (s) of node time(s) ``node_t_us`` (int or array); RuntimeError before any observation."""
-        if self._node0_us is None:
-            raise RuntimeError("ClockAligner.to_server before any observe(): no arrival seen yet")
-        self._fit()
+        with self._lock:
+            if self._node0_us is None:
+                raise RuntimeError("ClockAligner.to_server before any observe(): no arrival seen yet")
+            self._fit()
+            node0, server0, a, b = self._node0_us, self._server0, self._a, self._b
         if np.ndim(node_t_us) == 0:
-            x = (int(node_t_us) - self._node0_us) * 1e-6
-            return self._server0 + x + self._a + self._b * x
-        x = (np.asarray(node_t_us, dtype=np.int64) - self._node0_us) * 1e-6
-        return self._server0 + x + self._a + self._b * x
+            x = (int(node_t_us) - node0) * 1e-6
+        else:
+            x = (np.asarray(node_t_us, dtype=np.int64) - node0) * 1e-6
+        return server0 + x + a + b * x
 
     @property
     def offset_s(self) -> float:
         """Server time minus node time (s) at the newest observation (nan before any)."""
-        if self._newest_us is None:
-            return math.nan
-        return self.to_server(self._newest_us) - self._newest_us * 1e-6
+        with self._lock:
+            if self._newest_us is None:
+                return math.nan
+            self._fit()
+            x = (self._newest_us - self._node0_us) * 1e-6
+            return (self._server0 + x + self._a + self._b * x) - self._newest_us * 1e-6
 
     @property
     def drift_ppm(self) -> float:
         """(server s per node s − 1)·10⁶; 0 until ``min_drift_buckets`` buckets have closed."""
-        if self._node0_us is None:
-            return 0.0
-        self._fit()
-        return self._b * 1e6
+        with self._lock:
+            if self._node0_us is None:
+                return 0.0
+            self._fit()
+            return self._b * 1e6

@@ -122,3 +122,28 @@ def test_non_finite_arrival_times_are_ignored():
     aligner = ClockAligner()
     aligner.observe(0, float("nan"))
     assert not aligner.ready
+
+
+def test_status_reads_from_another_thread_while_observing_never_fail():
+    import threading
+
+    true_s, node_us, arrival = simulate(30.0, seed=11)
+    aligner = ClockAligner(window_s=5.0)
+    done = threading.Event()
+    errors = []
+
+    def reader():
+        while not done.is_set():
+            try:
+                _ = aligner.offset_s, aligner.drift_ppm
+            except Exception as err:  # noqa: BLE001 — the test is that nothing is raised
+                errors.append(err)
+
+    thread = threading.Thread(target=reader)
+    thread.start()
+    try:
+        run(true_s, node_us, arrival, aligner)
+    finally:
+        done.set()
+        thread.join()
+    assert not errors
