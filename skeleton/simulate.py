@@ -133,7 +133,7 @@ def _envelope_integral(tau: np.ndarray) -> np.ndarray:
     """∫₀^τ envelope (s): how far a unit speed has carried the subject."""
     x = np.clip(tau / RAMP_S, 0.0, 1.0)
     ramp = RAMP_S * x ** 4 * (x * (x - 3.0) + 2.5)
-    return np.where(tau > RAMP_S, RAMP_S * 0.5 + (tau - RAMP_S), ramp)
+    return np.where(tau > RAMP_S, tau - 0.5 * RAMP_S, ramp)  # same expression as the steady branch
 
 
 def _product_tables() -> tuple[np.ndarray, np.ndarray]:
@@ -284,7 +284,7 @@ class SuitSimulator:
         """Segment orientations (T, S, 4), their rotation matrices (T, S, 3, 3) and
         proximal-joint positions (T, S, 3) at times ``t``."""
         tau = t - self.n_pose_s
-        steady = tau[0] >= RAMP_S  # the motion has fully started: no blending needed
+        steady = tau.size > 0 and tau.min() >= RAMP_S  # the motion has fully started: no blending
         phi = 2.0 * math.pi * self._freq * (tau if steady else np.maximum(tau, 0.0))
         arg = self._hnum[None] * (phi[:, None, None, None] + self._shift[None, :, None, None]) + self._phase[None]
         angles = self._mean[None] + np.sum(self._amp[None] * np.sin(arg), axis=-1)
