@@ -41,7 +41,10 @@ try {
   });
   const page = await context.newPage();
   page.on('pageerror', (err) => result.errors.push(`pageerror: ${err.message}`));
-  page.on('console', (msg) => { if (msg.type() === 'error') result.errors.push(`console: ${msg.text()}`); });
+  // a refused calibration (409) is an answer the page shows, not a page error
+  page.on('console', (msg) => {
+    if (msg.type() === 'error' && !/status of 409/.test(msg.text())) result.errors.push(`console: ${msg.text()}`);
+  });
   const response = await page.goto(url, { waitUntil: 'load', timeout: 20000 });
   result.pageStatus = response ? response.status() : null;
   const canvasId = `skeleton-${suit}`;

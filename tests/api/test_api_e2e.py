@@ -1,0 +1,170 @@
+"""End to end against the real runtime: ``bodycap serve`` (admin token set, not demo) and a
+``bodycap node sim`` process on loopback zenoh; the REST API, the WebSocket stream, the Python
+client (HTTP and zenoh) and the web viewer in headless Chromium.
+
+Tests run in file order on one server: calibration first (while the simulated subject stands in
+its N-pose), the moving-skeleton browser check last.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO / "tests"))
+sys.path.insert(0, str(REPO / "clients" / "python"))
+
+from bodycap_client import Client, zenoh_frames  # noqa: E402
+from pipeline_helpers import free_port, spawn, stop, wait_until  # noqa: E402
+
+from server.schemas import SkeletonFrame  # noqa: E402
+
+SUIT = "e2e"
+ADMIN = "e2e-admin-token-0123"
+WEB = REPO / "clients" / "web"
+CHROMIUM = os.environ.get("BODYCAP_CHROMIUM", "/usr/bin/chromium")
+
+
+def build_viewer() -> str | None:
+    """Build clients/web/dist when node and its npm packages are there; the reason when not."""
+    node = shutil.which("node")
+    if node is None:
+        return "node is not installed (apt-get install nodejs npm)"
+    if not (WEB / "node_modules" / "three").is_dir():
+        return "clients/web/node_modules is missing (run `make web` or `npm install` in clients/web)"
+    done = subprocess.run([node, "build.mjs"], cwd=WEB, capture_output=True, text=True, timeout=60)
+    if done.returncode != 0:
+        return f"viewer build failed: {done.stderr[-500:]}"
+    return None
+
+
+class LiveServer:
+    def __init__(self, tmp: Path):
+        self.tmp = tmp
+        self.viewer_problem = build_viewer()
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.http_port = free_port()
+        self.url = f"http://127.0.0.1:{self.http_port}"
+        old = os.environ.get("BODYCAP_ADMIN_TOKEN")
+        os.environ["BODYCAP_ADMIN_TOKEN"] = ADMIN
+        try:
+            self.server = spawn("serve", "--zenoh-listen", self.endpoint, "--http", f"127.0.0.1:{self.http_port}",
+                                "--no-record", "--suits", SUIT, log=tmp / "server.log")
+        finally:
+            if old is None:
+                os.environ.pop("BODYCAP_ADMIN_TOKEN", None)
+            else:
+                os.environ["BODYCAP_ADMIN_TOKEN"] = old
+        self.node = spawn("node", "sim", "--suit", SUIT, "--n-pose-s", "8", "--zenoh-connect", self.endpoint,
+                          log=tmp / "node.log")
+
+    def suit_streaming(self):
+        try:
+            suits = httpx.get(self.url + "/api/v1/suits", timeout=2).json()
+        except (httpx.HTTPError, ValueError):
+            return False
+        return any(s["suit"] == SUIT and sum(g["status"] != "missing" for g in s["segments"]) == 15
+                   and s["frames"] > 10 for s in suits)
+
+    def log(self) -> str:
+        return "\n".join(p.name + ":\n" + p.read_text(errors="replace")[-3000:] for p in sorted(self.tmp.glob("*.log")))
+
+    def close(self):
+        stop(self.node)
+        stop(self.server)
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory):
+    env = LiveServer(tmp_path_factory.mktemp("api-e2e"))
+    try:
+        if not wait_until(env.suit_streaming, 40.0, 0.2):
+            pytest.fail("the real server never streamed all 15 segments:\n" + env.log())
+        yield env
+    finally:
+        env.close()
+
+
+def test_calibration_needs_the_admin_token_and_succeeds_in_the_n_pose(live):
+    r = httpx.post(live.url + f"/api/v1/suits/{SUIT}/calibrate", json={"pose": "n-pose"}, timeout=10)
+    assert r.status_code == 401
+    r = httpx.post(live.url + f"/api/v1/suits/{SUIT}/calibrate", json={"pose": "n-pose"},
+                   headers={"Authorization": "Bearer wrong"}, timeout=10)
+    assert r.status_code == 403
+    deadline = time.monotonic() + 6.0
+    while True:  # the runtime wants 2 s of data per segment; the subject stands still for 8 s
+        r = httpx.post(live.url + f"/api/v1/suits/{SUIT}/calibrate", json={"pose": "n-pose"},
+                       headers={"Authorization": f"Bearer {ADMIN}"}, timeout=30)
+        if r.status_code != 409 or "less than" not in r.text or time.monotonic() > deadline:
+            break
+        time.sleep(0.5)
+    assert r.status_code == 200, r.text
+    assert len(r.json()["segments"]) == 15
+    status = httpx.get(live.url + f"/api/v1/suits/{SUIT}").json()
+    assert status["calibration"] == "n-pose"
+
+
+def test_rest_reads_answer_the_frame_and_status_models(live):
+    frame = httpx.get(live.url + f"/api/v1/suits/{SUIT}/pose").json()
+    SkeletonFrame.model_validate(frame)
+    assert len(frame["segments"]) == 15
+    detail = httpx.get(live.url + f"/api/v1/suits/{SUIT}/segments/thigh_l").json()
+    assert detail["stats"]["sample_rate_hz"] > 50
+    assert httpx.get(live.url + "/api/v1/suits/nosuch").status_code == 404
+    metrics = httpx.get(live.url + "/metrics").text
+    samples = [line for line in metrics.splitlines() if line.startswith("bodycap_samples_in_total ")]
+    assert samples and float(samples[0].split()[1]) > 0
+
+
+def test_websocket_stream_delivers_every_frame_of_the_real_runtime(live):
+    with Client(live.url) as client:
+        frames = []
+        t0 = time.monotonic()
+        for frame in client.frames(SUIT, limit=150):
+            frames.append((time.time(), frame))
+        elapsed = time.monotonic() - t0
+    seqs = [f.seq for _, f in frames]
+    assert seqs == sorted(seqs)
+    assert seqs[-1] - seqs[0] + 1 - len(seqs) <= 3, "frames were skipped for a client that keeps up"
+    assert elapsed < 3.0  # ~100 Hz
+    ages = sorted(t - f.time for t, f in frames)
+    assert ages[len(ages) // 2] < 0.05
+
+
+def test_python_client_zenoh_option_receives_the_same_frames(live):
+    frames = list(zenoh_frames(SUIT, connect=live.endpoint, limit=20, timeout_s=10))
+    assert len(frames) == 20 and frames[0].orientations.shape == (15, 4)
+    assert frames[-1].seq > frames[0].seq
+
+
+def test_web_viewer_draws_the_moving_skeleton_and_calibrates(live, tmp_path):
+    if live.viewer_problem:
+        pytest.skip(f"web viewer test skipped: {live.viewer_problem}")
+    if not Path(CHROMIUM).exists():
+        pytest.skip(f"web viewer test skipped: no Chromium at {CHROMIUM} (apt-get install -y chromium)")
+    if not (WEB / "node_modules" / "playwright-core").is_dir():
+        pytest.skip("web viewer test skipped: playwright-core missing (npm install in clients/web)")
+    shot = tmp_path / "viewer.png"
+    url = f"{live.url}/?token={ADMIN}"
+    done = subprocess.run(["node", "tests/viewer_check.mjs", url, SUIT, str(shot)], cwd=WEB,
+                          capture_output=True, text=True, timeout=120)
+    assert done.stdout.strip(), done.stderr[-2000:]
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    keep = os.environ.get("BODYCAP_KEEP_SCREENSHOT")
+    if keep and shot.exists():
+        shutil.copy(shot, keep)
+    assert result["pageStatus"] == 200, result
+    assert result["canvas"]["nonBlankFirst"] > 1000, result
+    assert result["canvas"]["changedSamples"] > 0, "the skeleton did not move on the canvas: " + str(result)
+    assert result["calibrationStatus"] in (200, 409), result
+    assert not result["errors"], result
+    assert result["ok"], result
