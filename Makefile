@@ -6,7 +6,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 BROAD  ?= ../shared/data/broad
 
-.PHONY: demo test bench clean-venv
+.PHONY: demo web test bench clean-venv
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -17,8 +17,12 @@ $(STAMP): pyproject.toml clients/python/pyproject.toml | $(PY)
 	$(PY) -m pip install -q -e clients/python
 	touch $@
 
-demo: $(STAMP)
+demo: $(STAMP) web
 	$(VENV)/bin/bodycap demo --broad $(BROAD)
+
+web:  # the web viewer (three.js from npm) into clients/web/dist, served by the API at /
+	@if command -v npm >/dev/null 2>&1; then cd clients/web && npm install --no-audit --no-fund --silent && node build.mjs; \
+	else echo "make web: npm not found, web viewer not built (the API still runs)"; fi
 
 test: $(STAMP)
 	$(PY) -m pytest -q tests
