@@ -20,6 +20,9 @@ COMMAND_MODULES: list[str] = [
     "server.commands.bench",
     "server.commands.sessions",
     "server.commands.replay",
+    "server.commands.reprocess",
+    "server.commands.analyze",
+    "server.commands.export",
 ]
 
 

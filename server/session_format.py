@@ -274,6 +274,17 @@ def body_parents(config: Mapping[str, Any]) -> dict[str, str | None]:
             given = None
     if isinstance(given, dict):
         return dict(given)
+    body = config.get("body")
+    if isinstance(body, str):
+        try:
+            body = json.loads(body)
+        except ValueError:
+            body = None
+    if isinstance(body, dict) and isinstance(body.get("segments"), list):
+        try:
+            return {str(s["name"]): s.get("parent") for s in body["segments"]}
+        except (KeyError, TypeError):
+            pass
     name = config.get("body_model")
     if not isinstance(name, str):
         return {}
@@ -296,6 +307,8 @@ def body_parents(config: Mapping[str, Any]) -> dict[str, str | None]:
 _IMU_FMT = ('{"timestamp":{"sec":%d,"nsec":%d},"t_us":%d,"seq":%d,"clock_id":%d,"recv_time_ns":%d,'
             '"gyr":{"x":%.9g,"y":%.9g,"z":%.9g},"acc":{"x":%.9g,"y":%.9g,"z":%.9g},')
 _MAG_FMT = '"mag":{"x":%.9g,"y":%.9g,"z":%.9g}}'
+_POSE_FMT = ('{"timestamp":{"sec":%d,"nsec":%d},"frame_id":"world","pose":{"position":{"x":0.0,"y":0.0,"z":0.0},'
+             '"orientation":{"x":%r,"y":%r,"z":%r,"w":%r}}}')
 
 
 class SessionWriter:
@@ -400,33 +413,52 @@ class SessionWriter:
         self.raw_samples += n
 
     def write_orientations(self, time_s: float, orientations: Mapping[str, Any]) -> None:
+        """``foxglove.PoseInFrame`` per segment (frame ``world``, position 0), full float precision."""
         t_ns = int(round(float(time_s) * 1e9))
-        ts = stamp(t_ns)
+        sec, nsec = divmod(max(t_ns, 0), 1_000_000_000)
         for segment, q in orientations.items():
-            q = [float(v) for v in np.asarray(q, dtype=float).reshape(4)]
-            cid = self._channel(f"/orientation/{segment}", "foxglove.PoseInFrame",
-                                {"suit": self.suit, "segment": segment})
-            msg = {"timestamp": ts, "frame_id": "world",
-                   "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0},
-                            "orientation": {"x": q[1], "y": q[2], "z": q[3], "w": q[0]}}}
-            self._add(cid, t_ns, dumps(msg))
+            w, x, y, z = (float(v) for v in (q.tolist() if isinstance(q, np.ndarray) else q))
+            cid = self._channels.get(f"/orientation/{segment}") or self._channel(
+                f"/orientation/{segment}", "foxglove.PoseInFrame", {"suit": self.suit, "segment": segment})
+            if not (math.isfinite(w) and math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+                continue  # never a NaN in a file; the filter contract excludes it anyway
+            self._add(cid, t_ns, (_POSE_FMT % (sec, nsec, x, y, z, w)).encode())
 
     def write_frame(self, frame: Any, json_bytes: bytes | None = None) -> None:
         """A skeleton frame: ``/pose`` (as published), ``/skeleton`` and ``/joints``."""
-        t_ns = int(round(float(frame.time) * 1e9))
         if json_bytes is None:
             json_bytes = frame.model_dump_json().encode()
-        seq = int(frame.seq)
+        joints = {name: {"convention": j.convention, "names": list(j.names),
+                         "degrees": [float(d) for d in j.degrees]} for name, j in (frame.joints or {}).items()}
+        self.write_frame_parts(float(frame.time), int(frame.seq), frame.segments, joints, json_bytes)
+
+    def write_frame_parts(self, time_s: float, seq: int, segments: Mapping[str, Any],
+                          joints: Mapping[str, dict], json_bytes: bytes) -> None:
+        """The same from parts: ``segments`` name → object with ``orientation``/``position``."""
+        t_ns = int(round(float(time_s) * 1e9))
         self._add(self._channel("/pose", "bodycap.SkeletonFrame", {"suit": self.suit}), t_ns,
                   bytes(json_bytes), seq)
-        tf = frame_transforms(frame.segments, self._parents, t_ns)
+        tf = frame_transforms(segments, self._parents, t_ns)
         self._add(self._channel("/skeleton", "foxglove.FrameTransforms", {"suit": self.suit}), t_ns,
                   dumps(tf), seq)
-        if frame.joints:
-            joints = {name: {"convention": j.convention, "names": list(j.names),
-                             "degrees": [float(d) for d in j.degrees]} for name, j in frame.joints.items()}
+        if joints:
             self._add(self._channel("/joints", "bodycap.JointAngles", {"suit": self.suit}), t_ns,
                       dumps({"timestamp": stamp(t_ns), "seq": seq, "joints": joints}), seq)
+
+    def copy_messages(self, messages) -> None:
+        """Copy ``(topic, mcap Message)`` of ``/raw/*`` and ``/imu/*`` channels verbatim."""
+        for topic, msg in messages:
+            segment = topic.split("/", 2)[2]
+            meta = {"suit": self.suit, "segment": segment}
+            if topic.startswith("/raw/"):
+                cid = self._channel(topic, None, {**meta, "format": "docs/wire-format.md"})
+                self.segments.add(segment)
+            elif topic.startswith("/imu/"):
+                cid = self._channel(topic, "bodycap.ImuSample", meta)
+                self.raw_samples += 1
+            else:
+                raise ValueError(f"copy_messages copies raw channels only, not {topic}")
+            self._add(cid, msg.log_time, msg.data, msg.sequence, msg.publish_time)
 
     def write_event(self, kind: str, data: Mapping[str, Any], t_ns: int | None = None) -> None:
         t_ns = time.time_ns() if t_ns is None else int(t_ns)
@@ -442,7 +474,7 @@ class SessionWriter:
 
     def update_config(self, config: Mapping[str, Any]) -> None:
         self.config.update(config)
-        if "body_model" in config or "segment_parents" in config:
+        if "body_model" in config or "segment_parents" in config or "body" in config:
             self._parents = body_parents(self.config)
         self._dirty.add(META_CONFIG)
 

@@ -10,12 +10,14 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Mapping
+from typing import Any, Iterator, Mapping, NamedTuple
 
 import numpy as np
+import zstandard
 from mcap.records import Attachment, Channel, Chunk, Footer, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
@@ -89,20 +91,75 @@ def iter_records(path: Path, result: ScanResult | None = None, *, emit_chunks: b
                 result.complete = True
 
 
-def iter_messages(path: Path, topics: set[str] | None = None,
-                  prefixes: tuple[str, ...] = ()) -> Iterator[tuple[str, Message]]:
-    """``(topic, message)`` in file order (= arrival order), for complete or truncated files."""
+class Msg(NamedTuple):
+    log_time: int
+    publish_time: int
+    sequence: int
+    data: bytes
+
+
+_MSG_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+
+
+def _chunk_bytes(chunk: Chunk) -> bytes:
+    if chunk.compression == "zstd":
+        return zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+    if chunk.compression == "lz4":
+        import lz4.frame  # type: ignore
+
+        return lz4.frame.decompress(chunk.data)
+    if chunk.compression == "":
+        return bytes(chunk.data)
+    raise ValueError(f"unsupported chunk compression {chunk.compression!r}")
+
+
+def iter_messages(path: Path, topics: set[str] | None = None, prefixes: tuple[str, ...] = (), *,
+                  metadata: dict | None = None, result: ScanResult | None = None) -> Iterator[tuple[str, Msg]]:
+    """``(topic, Msg)`` in file order (= arrival order), for complete or truncated files.
+
+    Reads chunks itself (one decompression, a ``struct`` header per record), skipping the
+    messages of other channels without decoding them: several times faster than the generic
+    reader on sessions dominated by ``/imu`` samples.  ``metadata`` (if given) is filled with
+    the metadata records met (last one wins).
+    """
+    def want(topic: str) -> bool:
+        return (topics is None and not prefixes) or bool(topics and topic in topics) or \
+            bool(prefixes and topic.startswith(prefixes))
+
     channels: dict[int, str] = {}
-    for record in iter_records(path):
-        if isinstance(record, Channel):
-            channels[record.id] = record.topic
+    wanted: dict[int, bool] = {}
+    for record in iter_records(path, result, emit_chunks=True):
+        if isinstance(record, Chunk):
+            try:
+                data = _chunk_bytes(record)
+            except Exception:  # noqa: BLE001 — a corrupt chunk: stop like a truncation
+                if result is not None:
+                    result.complete, result.error = False, "corrupt chunk"
+                return
+            view = memoryview(data)
+            pos, end = 0, len(data)
+            while pos + 9 <= end:
+                op = data[pos]
+                length = int.from_bytes(view[pos + 1:pos + 9], "little")
+                body = pos + 9
+                if op == 0x05:
+                    cid, seq, log_time, publish_time = _MSG_HEAD.unpack_from(data, body)
+                    if wanted.get(cid):
+                        yield channels[cid], Msg(log_time, publish_time, seq, bytes(view[body + 22:body + length]))
+                elif op == 0x04:
+                    cid = int.from_bytes(view[body:body + 2], "little")  # then schema id (u16)
+                    tl = int.from_bytes(view[body + 4:body + 8], "little")
+                    topic = bytes(view[body + 8:body + 8 + tl]).decode("utf-8", "replace")
+                    channels[cid], wanted[cid] = topic, want(topic)
+                pos = body + length
+        elif isinstance(record, Channel):
+            channels[record.id], wanted[record.id] = record.topic, want(record.topic)
         elif isinstance(record, Message):
-            topic = channels.get(record.channel_id)
-            if topic is None:
-                continue
-            if (topics is None and not prefixes) or (topics and topic in topics) or \
-                    (prefixes and topic.startswith(prefixes)):
-                yield topic, record
+            if wanted.get(record.channel_id):
+                yield channels[record.channel_id], Msg(record.log_time, record.publish_time,
+                                                       record.sequence, record.data)
+        elif isinstance(record, Metadata) and metadata is not None:
+            metadata[record.name] = dict(record.metadata)
 
 
 def read_metadata(path: Path) -> dict[str, dict[str, str]]:
@@ -382,38 +439,33 @@ def load_session(path: Path, *, frames: bool = True, orientations: bool = True) 
 
     path = Path(path)
     result = ScanResult()
-    channels: dict[int, str] = {}
     metadata: dict[str, dict[str, str]] = {}
     raw: dict[str, list] = {}
     bad: dict[str, int] = {}
     frame_list: list[dict] = []
     events: list[dict] = []
     ors: dict[str, list] = {}
-    for record in iter_records(path, result):
-        if isinstance(record, Channel):
-            channels[record.id] = record.topic
-        elif isinstance(record, Metadata):
-            metadata[record.name] = dict(record.metadata)
-        elif isinstance(record, Message):
-            topic = channels.get(record.channel_id, "")
-            if topic.startswith("/raw/"):
-                seg = topic[5:]
-                try:
-                    batch = wire.decode_batch(record.data)
-                except Exception:  # noqa: BLE001 — counted; never expected for recorded data
-                    bad[seg] = bad.get(seg, 0) + 1
-                    continue
-                raw.setdefault(seg, []).append((record.log_time, batch, record.data))
-            elif topic == "/pose" and frames:
-                frame_list.append(json.loads(record.data))
-            elif topic == "/events":
-                ev = json.loads(record.data)
-                ev["log_time_ns"] = record.log_time
-                events.append(ev)
-            elif topic.startswith("/orientation/") and orientations:
-                m = json.loads(record.data)
-                o = m["pose"]["orientation"]
-                ors.setdefault(topic[13:], []).append((record.log_time / 1e9, o["w"], o["x"], o["y"], o["z"]))
+    topics = {"/events"} | ({"/pose"} if frames else set())
+    prefixes = ("/raw/",) + (("/orientation/",) if orientations else ())
+    for topic, msg in iter_messages(path, topics, prefixes, metadata=metadata, result=result):
+        if topic.startswith("/raw/"):
+            seg = topic[5:]
+            try:
+                batch = wire.decode_batch(msg.data)
+            except Exception:  # noqa: BLE001 — counted; never expected for recorded data
+                bad[seg] = bad.get(seg, 0) + 1
+                continue
+            raw.setdefault(seg, []).append((msg.log_time, batch, msg.data))
+        elif topic == "/pose":
+            frame_list.append(json.loads(msg.data))
+        elif topic == "/events":
+            ev = json.loads(msg.data)
+            ev["log_time_ns"] = msg.log_time
+            events.append(ev)
+        elif topic.startswith("/orientation/"):
+            m = json.loads(msg.data)
+            o = m["pose"]["orientation"]
+            ors.setdefault(topic[13:], []).append((msg.log_time / 1e9, o["w"], o["x"], o["y"], o["z"]))
     segments = {seg: _concat(batches, bad.get(seg, 0)) for seg, batches in raw.items()}
     orient = {}
     for seg, rows in ors.items():

@@ -59,3 +59,34 @@ def wait_for(predicate, timeout_s: float = 10.0, interval_s: float = 0.02):
             return value
         time.sleep(interval_s)
     return predicate()
+
+
+def simulated_session(directory: Path, *, suit: str = "sim", preset: str = "full_body",
+                      motion: str = "walk", duration_s: float = 8.0, batch: int = 10,
+                      calibrate_at_s: float | None = 2.5, seed: int = 1) -> Path:
+    """Record a simulated suit (skeleton.simulate) through the Recorder as fast as possible, with
+    synthetic receive times (batch end + 3 ms); a calibration event at ``calibrate_at_s``."""
+    import skeleton
+    from skeleton.simulate import simulate_suit
+
+    from server.recorder import Recorder
+
+    model = skeleton.load_preset(preset)
+    chunks = simulate_suit(model, motion, duration_s, rate_hz=100.0, seed=seed)
+    t0_ns = time.time_ns()
+    names = list(chunks)
+    n = len(chunks[names[0]].t)
+    with Recorder(directory, flush_interval_s=0.2, idle_timeout_s=600) as rec:
+        rec.set_config(suit, {"body_model": preset, "height_m": 1.75, "body": model.to_dict(),
+                              "frame_rate_hz": 100.0, "calibration_window_s": 2.0})
+        for start in range(0, n, batch):
+            for i, seg in enumerate(names):
+                c = chunks[seg]
+                sl = slice(start, min(n, start + batch))
+                t_us = (c.t[sl] * 1e6).astype(np.int64) + 5_000_000 * (i + 1)  # each node its own clock
+                p = wire.encode_batch(200 + i, start, t_us, c.gyr[sl], c.acc[sl], c.mag[sl])
+                recv = t0_ns + int(c.t[sl][-1] * 1e9) + 3_000_000 + i * 20_000
+                rec.raw(suit, seg, p, wire.decode_batch(p), recv)
+            if calibrate_at_s is not None and start <= calibrate_at_s * 100 < start + batch:
+                rec.event(suit, "calibration", {"pose": "n-pose"}, time_ns=t0_ns + int(calibrate_at_s * 1e9))
+    return next(Path(directory).glob(f"{suit}_*.mcap"))

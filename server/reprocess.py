@@ -1,0 +1,516 @@
+"""Offline reprocessing of a recorded session: estimation, calibration and kinematics again.
+
+From the raw samples of a session file (the exact wire bytes), with any estimator method and
+parameters: per segment sensor orientations (``estimators``), a calibration (recomputed from the
+recorded calibration events' windows, or the recorded calibration, or none), then segment
+orientations, joint positions and joint angles on a regular frame grid (``skeleton``).  The
+result is a new session file of the same layout (raw channels copied verbatim), so replay,
+analyze and export work on it.
+
+Speed: the causal ``two-stage-ekf`` runs in one ``estimators.FilterBank`` holding every segment;
+by default each segment's recording is cut into pieces of ``piece_s`` that run side by side as
+independent instances, each first warmed up on the ``warmup_s`` of data before it (its outputs
+over the warm-up are discarded), which makes the bank wide enough to be fast.  ``exact=True``
+runs each segment as one instance, sample after sample, as the live server does.
+
+This module reads files and writes a new one; it never modifies its input, never talks to zenoh
+and never imports the API.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from estimators import quaternion as quat
+from server import session_format as fmt, sessions
+
+STALE_AFTER_S = 0.5
+
+
+# ------------------------------------------------------------------------------------------
+# Parameters
+# ------------------------------------------------------------------------------------------
+
+def parse_params(items: list[str] | None) -> dict[str, Any]:
+    """``["k=v", ...]`` → dict; values parsed as JSON (numbers, true/false, lists) else kept as text."""
+    out: dict[str, Any] = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ValueError(f"--param {item!r}: expected KEY=VALUE, e.g. --param acc_adapt=0.5")
+        try:
+            out[key] = json.loads(value)
+        except ValueError:
+            out[key] = value
+    return out
+
+
+# ------------------------------------------------------------------------------------------
+# Body model
+# ------------------------------------------------------------------------------------------
+
+def session_model(config: dict[str, Any], segments: list[str], preset: str | None = None,
+                  height_m: float | None = None):
+    """The body model of a session: ``preset`` if given, else the recorded one, else a preset
+    that holds every recorded segment."""
+    import skeleton
+
+    if preset:
+        return skeleton.load_preset(preset, height_m or float(config.get("height_m", 1.75)))
+    body = config.get("body")
+    if isinstance(body, dict):
+        try:
+            model = skeleton.model_from_dict(body)
+            return model.scaled(height_m) if height_m else model
+        except Exception:  # noqa: BLE001 — fall back to the preset name
+            pass
+    height = height_m or float(config.get("height_m", 1.75) or 1.75)
+    name = config.get("body_model")
+    if isinstance(name, str):
+        try:
+            return skeleton.load_preset(name, height)
+        except Exception:  # noqa: BLE001
+            pass
+    for name in ("arm", "lower_body", "upper_body", "full_body"):
+        model = skeleton.load_preset(name, height)
+        if set(segments) <= set(model.names):
+            return model
+    return skeleton.load_preset("full_body", height)
+
+
+# ------------------------------------------------------------------------------------------
+# Clock: node time → server time, one offline fit per segment
+# ------------------------------------------------------------------------------------------
+
+def server_times(seg: sessions.SegmentData, bucket_s: float = 1.0) -> np.ndarray:
+    """Server time of each sample: lower envelope of (arrival − node time) per ``bucket_s`` of node
+    time (the least-delayed arrivals), then a least-squares line through it (offset and drift)."""
+    if len(seg.t_us) == 0:
+        return np.zeros(0)
+    node_s = (seg.t_us - seg.t_us[0]) * 1e-6
+    delay = seg.time_s - node_s  # server time − node time, ≥ true offset
+    bucket = np.floor(node_s / bucket_s).astype(np.int64)
+    uniq, start = np.unique(bucket, return_index=True)
+    mins = np.minimum.reduceat(delay, start)
+    if len(uniq) >= 3:
+        x = (uniq + 0.5) * bucket_s
+        slope, intercept = np.polyfit(x, mins, 1)
+        return node_s + intercept + slope * node_s
+    base = float(np.min(delay))
+    return node_s + base
+
+
+# ------------------------------------------------------------------------------------------
+# Estimation
+# ------------------------------------------------------------------------------------------
+
+@dataclass
+class Estimates:
+    segments: list[str]
+    t: dict[str, np.ndarray]          # server time of each sample, s
+    q: dict[str, np.ndarray]          # (n,4) sensor-to-earth
+    gyr: dict[str, np.ndarray]
+    rate_hz: float
+    skipped: dict[str, int] = field(default_factory=dict)
+
+
+def _dt(t_us: np.ndarray, rate_hz: float) -> np.ndarray:
+    dt = np.empty(len(t_us))
+    if len(t_us):
+        dt[0] = 1.0 / rate_hz
+        dt[1:] = np.diff(t_us) * 1e-6
+    return dt
+
+
+def nominal_rate(segs: dict[str, sessions.SegmentData]) -> float:
+    diffs = [np.median(np.diff(s.t_us)) for s in segs.values() if len(s.t_us) > 2]
+    if not diffs:
+        return 100.0
+    return float(1e6 / np.median(diffs))
+
+
+def estimate(data: sessions.SessionData, method: str = "two-stage-ekf", params: dict | None = None, *,
+             exact: bool = False, piece_s: float = 20.0, warmup_s: float = 10.0,
+             progress: Callable[[float], None] | None = None) -> Estimates:
+    """Sensor orientations of every segment of the session."""
+    import estimators
+
+    params = dict(params or {})
+    if method not in estimators.METHODS:
+        raise ValueError(f"unknown method {method!r}; choose one of {', '.join(estimators.METHODS)}")
+    segs = {k: v for k, v in sorted(data.segments.items()) if len(v.t_us)}
+    rate = nominal_rate(segs)
+    names = list(segs)
+    times = {k: server_times(v) for k, v in segs.items()}
+    out = {}
+    if method == "two-stage-ekf":
+        out, skipped = _bank_estimate(segs, rate, params, exact, piece_s, warmup_s, progress)
+    else:
+        skipped = {}
+        for i, (name, seg) in enumerate(segs.items()):
+            mag = None if np.all(np.isnan(seg.mag)) else seg.mag
+            out[name] = estimators.estimate(seg.gyr, seg.acc, mag, rate, method=method, **params)
+            if progress:
+                progress((i + 1) / len(segs))
+    return Estimates(names, times, out, {k: v.gyr for k, v in segs.items()}, rate, skipped)
+
+
+def _bank_estimate(segs, rate, params, exact, piece_s, warmup_s, progress):
+    """All segments (and, unless exact, pieces of them) as instances of one FilterBank."""
+    import estimators
+
+    names = list(segs)
+    lengths = np.array([len(segs[k].t_us) for k in names])
+    offsets = np.concatenate([[0], np.cumsum(lengths)])
+    gyr = np.concatenate([segs[k].gyr for k in names])
+    acc = np.concatenate([segs[k].acc for k in names])
+    mag = np.concatenate([segs[k].mag for k in names])
+    dt = np.concatenate([_dt(segs[k].t_us, rate) for k in names])
+    piece = max(1, int(round(piece_s * rate)))
+    warm = max(0, int(round(warmup_s * rate)))
+    starts, ends, keep_from, owner = [], [], [], []
+    for i, n in enumerate(lengths):
+        if exact or n <= piece + warm:
+            cuts = [0]
+        else:
+            cuts = list(range(0, n, piece))
+        for c in cuts:
+            lo = 0 if c == 0 else c - warm
+            hi = n if exact or len(cuts) == 1 else min(n, c + piece)
+            starts.append(offsets[i] + lo)
+            ends.append(offsets[i] + hi)
+            keep_from.append(offsets[i] + c)
+            owner.append(i)
+    starts, ends, keep_from = np.array(starts), np.array(ends), np.array(keep_from)
+    # a piece's first sample has no previous sample in the piece: use the nominal period
+    dt = dt.copy()
+    dt[starts] = 1.0 / rate
+    bank = estimators.FilterBank(rate, len(starts), **params)
+    q_out = np.tile([1.0, 0.0, 0.0, 0.0], (int(offsets[-1]), 1))
+    span = ends - starts
+    steps = int(span.max()) if len(span) else 0
+    order = np.argsort(-span, kind="stable")  # longest first: the active set is a prefix
+    starts_o, span_o, keep_o = starts[order], span[order], keep_from[order]
+    inst_o = order.astype(np.intp)
+    n_active = len(order)
+    for j in range(steps):
+        while n_active and span_o[n_active - 1] <= j:
+            n_active -= 1
+        idx = starts_o[:n_active] + j
+        q = bank.step(inst_o[:n_active], gyr[idx], acc[idx], mag[idx], dt[idx])
+        keep = idx >= keep_o[:n_active]
+        q_out[idx[keep]] = q[keep]
+        if progress and (j % 200 == 0 or j == steps - 1):
+            progress((j + 1) / steps)
+    out = {k: q_out[offsets[i]:offsets[i + 1]] for i, k in enumerate(names)}
+    skipped = {}
+    for i, k in enumerate(names):
+        skipped[k] = int(np.sum(bank.skipped[np.array(owner) == i]))
+    return out, skipped
+
+
+# ------------------------------------------------------------------------------------------
+# Resampling
+# ------------------------------------------------------------------------------------------
+
+def resample_quats(t: np.ndarray, q: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """Slerp of the series ``(t, q)`` at ``grid`` (held at the ends)."""
+    if len(t) == 1:
+        return np.repeat(q[:1], len(grid), axis=0)
+    i = np.clip(np.searchsorted(t, grid), 1, len(t) - 1)
+    t0, t1 = t[i - 1], t[i]
+    frac = np.clip((grid - t0) / np.where(t1 > t0, t1 - t0, 1.0), 0.0, 1.0)
+    return quat.slerp(q[i - 1], q[i], frac)
+
+
+def resample_linear(t: np.ndarray, v: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    return np.stack([np.interp(grid, t, v[:, k]) for k in range(v.shape[1])], axis=1)
+
+
+# ------------------------------------------------------------------------------------------
+# Calibration
+# ------------------------------------------------------------------------------------------
+
+@dataclass
+class CalibrationStep:
+    time_s: float          # applies from this server time on
+    calibration: Any       # skeleton.Calibration
+    source: str            # "event window" | "recorded"
+
+
+def calibration_events(data: sessions.SessionData) -> list[dict]:
+    return [e for e in data.events if e.get("kind") == "calibration"]
+
+
+def calibrate(data: sessions.SessionData, est: Estimates, model, mode: str = "auto",
+              window_s: float | None = None) -> tuple[list[CalibrationStep], list[str]]:
+    """Calibrations to apply, in time order, and notes on what was done.
+
+    ``mode``: ``events`` — recompute from each recorded calibration event's window (the
+    ``window_s`` before the event, default the recorded ``calibration_window_s`` or 2 s) with
+    the new orientations; ``recorded`` — use the calibration documents the session holds;
+    ``none``; ``auto`` (default) — events, falling back to recorded for an event whose window
+    does not calibrate.
+    """
+    import skeleton
+
+    notes: list[str] = []
+    if mode == "none":
+        return [], ["calibration: none (segments are the sensor orientations)"]
+    if mode not in ("auto", "events", "recorded"):
+        raise ValueError(f"unknown calibration mode {mode!r}: use auto, events, recorded or none")
+    config = data.config
+    w = float(window_s or config.get("calibration_window_s") or 2.0)
+    steps: list[CalibrationStep] = []
+    previous = None
+    for ev in calibration_events(data):
+        t_ev = ev["log_time_ns"] / 1e9
+        pose = (ev.get("data") or {}).get("pose", "n-pose")
+        doc = (ev.get("data") or {}).get("calibration")
+        cal = None
+        if mode in ("auto", "events"):
+            try:
+                grid = np.linspace(t_ev - w, t_ev, int(round(w * 100)) + 1)
+                live = [s for s in est.segments if s in model and est.t[s][0] <= grid[0] and est.t[s][-1] >= grid[-1] - 0.1]
+                quats = {s: resample_quats(est.t[s], est.q[s], grid) for s in live}
+                gyrs = {s: resample_linear(est.t[s], est.gyr[s], grid) for s in live}
+                if pose == "heading-reset":
+                    if previous is None:
+                        raise skeleton.CalibrationError("heading reset before any calibration")
+                    cal = previous.heading_reset(quats)
+                else:
+                    cal = skeleton.calibrate(model, pose, quats, gyrs)
+                steps.append(CalibrationStep(t_ev, cal, "event window"))
+                notes.append(f"calibration at {t_ev:.3f}: {pose} recomputed from its {w:g} s window")
+            except Exception as err:  # noqa: BLE001 — CalibrationError and friends: try the document
+                notes.append(f"calibration at {t_ev:.3f}: {pose} window did not calibrate ({err})")
+                cal = None
+        if cal is None and mode in ("auto", "recorded") and isinstance(doc, dict):
+            try:
+                cal = skeleton.Calibration.from_dict(doc)
+                steps.append(CalibrationStep(t_ev, cal, "recorded"))
+                notes.append(f"calibration at {t_ev:.3f}: recorded document used")
+            except Exception as err:  # noqa: BLE001
+                notes.append(f"calibration at {t_ev:.3f}: recorded document unusable ({err})")
+        if cal is not None:
+            previous = cal
+    if not steps and mode in ("auto", "recorded"):
+        doc = config.get("calibration")
+        if isinstance(doc, dict):
+            try:
+                steps.append(CalibrationStep(-np.inf, skeleton.Calibration.from_dict(doc), "recorded"))
+                notes.append("calibration: the session's recorded calibration, from the start")
+            except Exception as err:  # noqa: BLE001
+                notes.append(f"recorded calibration unusable ({err})")
+    if not steps:
+        notes.append("no calibration: segments are the sensor orientations (status uncalibrated)")
+    return steps, notes
+
+
+# ------------------------------------------------------------------------------------------
+# Frames
+# ------------------------------------------------------------------------------------------
+
+@dataclass
+class FrameSeries:
+    t: np.ndarray                                  # (T,) server time, s
+    q_sensor: dict[str, np.ndarray]                # (T,4)
+    q_segment: dict[str, np.ndarray]               # (T,4)
+    positions: dict[str, np.ndarray]               # (T,3)
+    status: dict[str, np.ndarray]                  # (T,) object: ok | uncalibrated | stale | missing
+    joints: dict[str, Any]                         # name → skeleton.JointAngleSeries (T,k)
+    rate_hz: float
+    model: Any
+
+
+def frames(est: Estimates, model, steps: list[CalibrationStep], rate_hz: float = 100.0) -> FrameSeries:
+    import skeleton
+
+    if not est.segments:
+        raise ValueError("the session holds no raw samples to reprocess")
+    t0 = min(float(est.t[s][0]) for s in est.segments)
+    t1 = max(float(est.t[s][-1]) for s in est.segments)
+    n = int(np.floor((t1 - t0) * rate_hz)) + 1
+    grid = t0 + np.arange(n) / rate_hz
+    q_sensor, q_segment, status = {}, {}, {}
+    for s in est.segments:
+        ts = est.t[s]
+        qs = resample_quats(ts, est.q[s], grid)
+        q_sensor[s] = qs
+        seg_q = qs.copy()
+        st = np.full(n, "uncalibrated", dtype=object)
+        for k, step in enumerate(steps):
+            until = steps[k + 1].time_s if k + 1 < len(steps) else np.inf
+            sel = (grid >= step.time_s) & (grid < until)
+            if s in step.calibration.segments and np.any(sel):
+                seg_q[sel] = step.calibration.apply(s, qs[sel])
+                st[sel] = "ok"
+        # freshness: nearest sample within STALE_AFTER_S, none yet → missing
+        i = np.clip(np.searchsorted(ts, grid), 0, len(ts) - 1)
+        prev = np.clip(i - 1, 0, len(ts) - 1)
+        gap = np.minimum(np.abs(ts[i] - grid), np.abs(grid - ts[prev]))
+        st[gap > STALE_AFTER_S] = "stale"
+        st[grid < ts[0] - STALE_AFTER_S] = "missing"
+        q_segment[s] = seg_q
+        status[s] = st
+    in_model = {s: q for s, q in q_segment.items() if s in model}
+    positions = skeleton.forward_kinematics(model, in_model)
+    joints = skeleton.joint_angles(model, in_model)
+    return FrameSeries(grid, q_sensor, q_segment, {s: positions[s] for s in in_model}, status, joints,
+                       rate_hz, model)
+
+
+# ------------------------------------------------------------------------------------------
+# Output
+# ------------------------------------------------------------------------------------------
+
+class _Seg:
+    __slots__ = ("orientation", "position")
+
+    def __init__(self, orientation, position):
+        self.orientation = orientation
+        self.position = position
+
+
+def write_session(out: Path, data: sessions.SessionData, series: FrameSeries, extra_config: dict, *,
+                  copy_raw: bool = True, copy_imu: bool = False,
+                  progress: Callable[[float], None] | None = None) -> None:
+    """A new session file: ``/raw`` copied verbatim (and ``/imu`` with ``copy_imu``), new
+    orientations, frames and joints."""
+    meta = data.metadata.get(fmt.META_SESSION, {})
+    start_ns = int(meta.get("start_time_ns", int(series.t[0] * 1e9)))
+    labels = data.metadata.get(fmt.META_LABELS, {})
+    config = {**sessions.decode_meta(data.metadata.get(fmt.META_CONFIG, {})), **extra_config}
+    writer = fmt.SessionWriter(out, suit=data.suit, session_id=out.stem, start_ns=start_ns, labels=labels,
+                               config=config, chunk_size=1024 * 1024)
+    try:
+        if copy_raw:
+            writer.copy_messages(sessions.iter_messages(data.path, prefixes=("/raw/", "/imu/") if copy_imu else ("/raw/",)))
+        for ev in data.events:
+            if ev.get("kind") not in ("session_start", "session_stop"):
+                writer.write_event(ev["kind"], ev.get("data") or {}, ev["log_time_ns"])
+        names = list(series.q_segment)
+        joint_names = list(series.joints)
+        T = len(series.t)
+        for k in range(T):
+            t = float(series.t[k])
+            writer.write_orientations(t, {s: series.q_sensor[s][k] for s in names})
+            segs = {}
+            seg_json = {}
+            for s in names:
+                q = series.q_segment[s][k].tolist()
+                p = series.positions[s][k].tolist() if s in series.positions else [0.0, 0.0, 0.0]
+                segs[s] = _Seg(q, p)
+                seg_json[s] = {"orientation": q, "position": p, "status": series.status[s][k]}
+            joints = {j: {"convention": series.joints[j].convention, "names": list(series.joints[j].names),
+                          "degrees": series.joints[j].degrees[k].tolist()} for j in joint_names}
+            frame_json = fmt.dumps({"suit": data.suit, "seq": k, "time": t, "segments": seg_json, "joints": joints})
+            writer.write_frame_parts(t, k, segs, joints, frame_json)
+            if progress and (k % 500 == 0 or k == T - 1):
+                progress((k + 1) / T)
+        writer.close()
+    except BaseException:
+        writer.abort()
+        raise
+
+
+@dataclass
+class Report:
+    output: str
+    method: str
+    params: dict
+    segments: int
+    samples: int
+    duration_s: float
+    frames: int
+    seconds: dict[str, float]
+    notes: list[str]
+
+    @property
+    def realtime_factor(self) -> float:
+        total = sum(self.seconds.values())
+        return self.duration_s / total if total > 0 else float("inf")
+
+    def text(self) -> str:
+        parts = ", ".join(f"{k} {v:.2f} s" for k, v in self.seconds.items())
+        lines = [f"reprocessed {self.segments} segments, {self.samples} samples, {self.duration_s:.1f} s of "
+                 f"recording with {self.method} {self.params or ''} → {self.output}",
+                 f"  {self.frames} frames; {parts}; {self.realtime_factor:.0f}× real time"]
+        lines += [f"  {n}" for n in self.notes]
+        return "\n".join(lines)
+
+
+def run(src: Path, out: Path, *, method: str = "two-stage-ekf", params: dict | None = None,
+        calibration: str = "auto", exact: bool = False, frame_rate_hz: float | None = None,
+        body: str | None = None, height_m: float | None = None, copy_raw: bool = True,
+        copy_imu: bool = False, progress_factory: Callable[[str], Callable[[float], None]] | None = None) -> Report:
+    """Reprocess ``src`` into a new session file ``out`` (must not exist)."""
+    src, out = Path(src), Path(out)
+    if out.exists():
+        raise FileExistsError(f"{out} exists: choose another output with -o or remove it")
+    if out.resolve() == src.resolve():
+        raise ValueError("the output must be a new file, not the input")
+    bar = progress_factory or (lambda label: None)
+    seconds = {}
+    t = time.perf_counter()
+    data = sessions.load_session(src, frames=False, orientations=False)
+    seconds["read"] = time.perf_counter() - t
+    if not data.segments:
+        raise ValueError(f"{src} holds no raw samples to reprocess")
+    t = time.perf_counter()
+    est = estimate(data, method, params, exact=exact, progress=bar("estimate"))
+    seconds["estimate"] = time.perf_counter() - t
+    t = time.perf_counter()
+    model = session_model(data.config, est.segments, body, height_m)
+    steps, notes = calibrate(data, est, model, calibration)
+    rate = float(frame_rate_hz or data.config.get("frame_rate_hz") or 100.0)
+    series = frames(est, model, steps, rate)
+    seconds["calibrate+kinematics"] = time.perf_counter() - t
+    t = time.perf_counter()
+    extra = {"reprocessed_from": src.name,
+             "estimator": {"method": method, "params": dict(params or {}), "exact": bool(exact)},
+             "frame_rate_hz": rate, "body_model": model.name, "body": model.to_dict(),
+             "calibration_mode": calibration}
+    if steps:
+        extra["calibration"] = steps[-1].calibration.to_dict()
+    write_session(out, data, series, extra, copy_raw=copy_raw, copy_imu=copy_imu, progress=bar("write"))
+    seconds["write"] = time.perf_counter() - t
+    samples = sum(len(v.t_us) for v in data.segments.values())
+    duration = float(series.t[-1] - series.t[0]) if len(series.t) > 1 else 0.0
+    return Report(str(out), method, dict(params or {}), len(est.segments), samples, duration, len(series.t),
+                  seconds, notes)
+
+
+# ------------------------------------------------------------------------------------------
+# Segment series of a session: recorded frames, else reprocessed (export, analyze)
+# ------------------------------------------------------------------------------------------
+
+def segment_series(data: sessions.SessionData, preset: str | None = None):
+    """``(t (T,), {segment: (T,4)}, model, source)`` of a session's segment orientations.
+
+    From its recorded ``/pose`` frames when it has some, else by reprocessing its raw samples.
+    """
+    segments = sorted({s for f in data.frames for s in f.get("segments", {})}) or sorted(data.segments)
+    model = session_model(data.config, segments, preset)
+    if data.frames:
+        t = np.array([f["time"] for f in data.frames], dtype=float)
+        q = {s: np.tile([1.0, 0.0, 0.0, 0.0], (len(t), 1)) for s in segments if s in model}
+        for i, f in enumerate(data.frames):
+            for s, sp in f.get("segments", {}).items():
+                if s in q:
+                    q[s][i] = sp["orientation"]
+        # a segment absent from early frames holds its first known value
+        return t, q, model, "recorded frames"
+    if not data.segments:
+        raise ValueError(f"{data.path} holds neither skeleton frames nor raw samples")
+    est = estimate(data)
+    steps, _ = calibrate(data, est, model)
+    series = frames(est, model, steps, float(data.config.get("frame_rate_hz") or 100.0))
+    return series.t, {s: q for s, q in series.q_segment.items() if s in model}, model, "reprocessed"
