@@ -197,7 +197,8 @@ def calibrate(model: BodyModel, pose: str, sensor_quats: dict[str, np.ndarray], 
     """Calibrate every segment of ``model`` from a window (≈ 2 s) of a held pose.
 
     ``sensor_quats[segment]``: (N, 4) sensor-to-earth estimates; ``gyr[segment]``: (M, 3) rad/s
-    over the same window.  ``heading_deg`` overrides the heading taken from the heading
+    over the same window.  Every segment of the model needs both; sensors of segments the model
+    does not have are ignored (they get no mount).  ``heading_deg`` overrides the heading taken from the heading
     segment's sensor (the subject's forward direction, degrees counter-clockwise from east).
     Raises :class:`CalibrationError` naming what is wrong and what to do.
     """
@@ -208,10 +209,7 @@ def calibrate(model: BodyModel, pose: str, sensor_quats: dict[str, np.ndarray], 
         raise CalibrationError(
             f"calibration refused: no data from the sensor of {', '.join(missing)}; "
             f"body model {model.name!r} needs a sensor on each of its {len(names)} segments")
-    unknown = sorted(set(sensor_quats) - set(names))
-    if unknown:
-        raise CalibrationError(
-            f"calibration refused: {', '.join(unknown)} not in body model {model.name!r}; choose a body model with these segments")
+    # sensors of segments the body model does not have are not calibrated (and not an error)
 
     means: dict[str, np.ndarray] = {}
     quality: dict[str, tuple[float, float]] = {}

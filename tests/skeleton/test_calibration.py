@@ -110,8 +110,14 @@ def test_bad_data_and_bad_requests_are_refused_clearly(model, walk):
         calibrate(model, "n-pose", {s: q[:3] for s, q in quats.items()}, {s: g[:3] for s, g in gyr.items()})
     with pytest.raises(CalibrationError, match="unknown calibration pose"):
         calibrate(model, "a-pose", quats, gyr)
-    with pytest.raises(CalibrationError, match="tail.*not in body model"):
-        calibrate(model, "n-pose", {**quats, "tail": quats["pelvis"]}, {**gyr, "tail": gyr["pelvis"]})
+
+
+def test_sensors_outside_the_body_model_are_not_calibrated(walk):
+    legs = load_preset("lower_body", 1.75)
+    quats, gyr = _window(walk, 0.5, 2.5)  # all 15 sensors of the full suit
+    cal = calibrate(legs, "n-pose", quats, gyr)
+    assert cal.segments == set(legs.names)
+    assert set(cal.apply_all(quats)) == set(legs.names)
 
 
 def test_a_pelvis_sensor_facing_up_gives_no_heading_and_is_refused(model, walk):
