@@ -1,0 +1,183 @@
+"""End to end through real processes: ``bodycap serve`` records what ``bodycap node sim`` publishes;
+``bodycap replay`` of that file through a fresh server yields the same fused orientations."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from mcap.reader import make_reader
+
+from server import keys, sessions, zenoh_config
+
+from tests.sessions.test_replay import free_port
+
+REPO = Path(__file__).resolve().parents[2]
+# the real CLI; while some other command module of server/cli.py is not there yet, the same
+# command modules are registered by hand so these tests do not depend on unrelated commands
+CLI = """
+import argparse, importlib, sys
+from server import cli
+try:
+    parser = cli.build_parser()
+except ModuleNotFoundError:
+    parser = argparse.ArgumentParser(prog="bodycap")
+    sub = parser.add_subparsers()
+    for name in ("serve", "node", "replay"):
+        importlib.import_module("server.commands." + name).register(sub)
+args = parser.parse_args()
+sys.exit(int(args.func(args) or 0))
+"""
+SUIT = "e2e"
+
+
+def bodycap(*args: str, **kw) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    return subprocess.Popen([sys.executable, "-c", CLI, *args], cwd=REPO, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+
+
+def serve(port: int, sessions_dir: Path) -> subprocess.Popen:
+    return bodycap("serve", "--zenoh-listen", f"tcp/127.0.0.1:{port}", "--http", "off",
+                   "--sessions", str(sessions_dir), "--auto-calibrate", "n-pose")
+
+
+def stop(proc: subprocess.Popen, timeout: float = 30.0) -> str:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+    try:
+        _, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        _, err = proc.communicate()
+        pytest.fail(f"process did not stop on SIGINT: {err[-2000:]}")
+    return err
+
+
+def wait_listening(port: int, proc: subprocess.Popen, timeout: float = 20.0) -> None:
+    """Until a zenoh client session can connect (the server is up)."""
+    import socket
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            pytest.fail(f"server exited: {proc.stderr.read()[-2000:]}")
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                time.sleep(0.5)  # subscriptions declared right after listening
+                return
+        time.sleep(0.1)
+    pytest.fail("server did not listen in time")
+
+
+def orientations(path: Path) -> dict[str, np.ndarray]:
+    out: dict[str, list] = {}
+    with open(path, "rb") as f:
+        for _, ch, m in make_reader(f).iter_messages(log_time_order=False):
+            if ch.topic.startswith("/orientation/"):
+                o = json.loads(m.data)["pose"]["orientation"]
+                out.setdefault(ch.topic[13:], []).append([o["w"], o["x"], o["y"], o["z"]])
+    return {k: np.array(v) for k, v in out.items()}
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """A 6 s simulated 15-segment suit recorded by a real server; (file, payloads seen by a subscriber)."""
+    tmp = tmp_path_factory.mktemp("e2e")
+    port = free_port()
+    server = serve(port, tmp / "a")
+    try:
+        wait_listening(port, server)
+        seen: dict[str, list[bytes]] = {}
+        lock = threading.Lock()
+
+        def on_sample(sample):
+            seg = keys.parse(str(sample.key_expr))[2]
+            with lock:
+                seen.setdefault(seg, []).append(bytes(sample.payload.to_bytes()))
+
+        # the test listens on its own port and the node connects to both (peers publish directly)
+        own = free_port()
+        conf = zenoh_config.build_config("server", listen=[f"tcp/127.0.0.1:{own}"])
+        with zenoh.open(conf) as z:
+            sub = z.declare_subscriber(keys.imu_pattern(SUIT), on_sample)
+            time.sleep(0.3)
+            node = bodycap("node", "sim", "--suit", SUIT, "--duration", "6", "--batch", "5",
+                           "--zenoh-connect", f"tcp/127.0.0.1:{port}", "--zenoh-connect", f"tcp/127.0.0.1:{own}")
+            _, node_err = node.communicate(timeout=60)
+            assert node.returncode == 0, node_err
+            time.sleep(1.0)
+            sub.undeclare()
+    finally:
+        server_err = stop(server)
+    assert server.returncode == 0, server_err[-3000:]
+    files = list((tmp / "a").glob(f"{SUIT}_*.mcap"))
+    assert len(files) == 1, (files, server_err[-2000:])
+    return files[0], seen, node_err, tmp
+
+
+def test_every_published_raw_sample_is_in_the_session_file(recorded):
+    path, seen, node_err, _ = recorded
+    assert sessions.is_complete(path), "the server closes its sessions on exit"
+    per_segment = int(node_err.split(":")[1].split()[0])  # "bodycap node sim: N samples per segment published"
+    assert per_segment >= 500
+    got: dict[str, list[bytes]] = {}
+    for topic, msg in sessions.iter_messages(path, prefixes=("/raw/",)):
+        got.setdefault(topic[5:], []).append(msg.data)
+    assert len(got) == 15 and set(got) == set(seen)
+    for seg in got:
+        assert got[seg] == seen[seg], f"{seg}: recorded payloads differ from the published ones"
+    data = sessions.load_session(path, frames=False, orientations=False)
+    for seg, s in data.segments.items():
+        assert list(s.seq) == list(range(per_segment)), f"{seg}: sequence numbers"
+
+
+def test_the_real_runtime_writes_foxglove_channels_and_events(recorded):
+    path, *_ = recorded
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        schema_of = {ch.topic: summary.schemas[ch.schema_id].name for ch in summary.channels.values() if ch.schema_id}
+        events = [json.loads(m.data)["kind"] for _, _, m in reader.iter_messages(topics=["/events"])]
+        tf = next(json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/skeleton"]))
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert schema_of["/skeleton"] == "foxglove.FrameTransforms"
+    assert schema_of["/orientation/pelvis"] == "foxglove.PoseInFrame"
+    assert schema_of["/imu/pelvis"] == "bodycap.ImuSample"
+    assert {"node_join", "calibration"} <= set(events)
+    by_child = {t["child_frame_id"]: t for t in tf["transforms"]}
+    assert by_child["pelvis"]["parent_frame_id"] == "world"
+    assert by_child["shank_l"]["parent_frame_id"] == "thigh_l"
+    assert tf["transforms"][0]["timestamp"]["sec"] > 0
+    assert meta["bodycap.config"]["body_model"] == "full_body"
+    assert "calibration" in meta["bodycap.config"]
+
+
+def test_replay_through_a_fresh_server_yields_the_same_fused_orientations(recorded):
+    path, _, _, tmp = recorded
+    port = free_port()
+    server = serve(port, tmp / "b")
+    try:
+        wait_listening(port, server)
+        player = bodycap("replay", str(path), "--speed", "2", "--zenoh-connect", f"tcp/127.0.0.1:{port}")
+        _, err = player.communicate(timeout=60)
+        assert player.returncode == 0, err
+        time.sleep(1.0)
+    finally:
+        server_err = stop(server)
+    files = list((tmp / "b").glob(f"{SUIT}_*.mcap"))
+    assert len(files) == 1, server_err[-2000:]
+    live, again = orientations(path), orientations(files[0])
+    assert set(live) == set(again) and len(live) == 15
+    for seg in live:
+        assert live[seg].shape == again[seg].shape, seg
+        assert np.max(np.abs(live[seg] - again[seg])) <= 1e-6, seg
