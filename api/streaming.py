@@ -6,11 +6,12 @@ event loop once (``call_soon_threadsafe``) and offers it to every subscriber of 
 
 * **credit mode** (a client that acknowledges, see docs/api.md): at most ``window`` frames are
   sent and not yet acknowledged; while the window is full only the newest frame is kept;
-* **without the client's cooperation**: before each send the transport's write buffer is
-  checked; when it is not empty (the kernel socket buffer is full, the client is not reading)
-  only the newest frame is kept; the kernel send buffer of each stream socket is kept small so
-  that this triggers early; a client whose send stays blocked for ``stall_timeout_s`` is
-  disconnected by the watchdog.
+* **without the client's cooperation**: before each send the transport's write buffer and the
+  socket's unsent kernel queue (SIOCOUTQ) are checked; when the write buffer is not empty or
+  more than ``UNSENT_LIMIT_BYTES`` wait for the peer (its receive buffer is full: the client is
+  not reading) only the newest frame is kept; the kernel send buffer of each stream socket is
+  kept small; a client that stays blocked for ``stall_timeout_s`` is disconnected by the
+  watchdog.
 
 This module must never block the event loop, never wait on a client without a bound, and never
 let one client's slowness delay another's frames.
@@ -19,9 +20,12 @@ let one client's slowness delay another's frames.
 from __future__ import annotations
 
 import asyncio
+import fcntl
 import json
 import logging
 import socket
+import struct
+import termios
 import time
 from collections import deque
 from typing import Callable
@@ -36,6 +40,10 @@ LATENCY_BUCKETS = (0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 0.5, 1.0, 2
 
 MAX_WINDOW = 64
 STREAM_SNDBUF_BYTES = 64 * 1024
+#: bytes the peer has not yet taken into its kernel (SIOCOUTQ) above which a client counts as
+#: not keeping up (on loopback this is ~0 while the client's receive buffer has room; on a real
+#: network it also holds the bytes in flight, hence the margin)
+UNSENT_LIMIT_BYTES = 64 * 1024
 
 
 class Outgoing:
@@ -109,6 +117,26 @@ def find_transport(send: Callable) -> asyncio.Transport | None:
     return None
 
 
+def socket_fd(transport: asyncio.Transport | None) -> int | None:
+    if transport is None:
+        return None
+    sock = transport.get_extra_info("socket")
+    try:
+        return sock.fileno() if sock is not None else None
+    except (OSError, ValueError):
+        return None
+
+
+def unsent_bytes(fd: int | None) -> int:
+    """Bytes in the kernel send queue not yet acknowledged by the peer (0 when unknown)."""
+    if fd is None or fd < 0:
+        return 0
+    try:
+        return struct.unpack("i", fcntl.ioctl(fd, termios.TIOCOUTQ, b"\0\0\0\0"))[0]
+    except OSError:
+        return 0
+
+
 def shrink_send_buffer(transport: asyncio.Transport | None, size: int = STREAM_SNDBUF_BYTES) -> None:
     """Keep the kernel send buffer of a stream socket small so a stalled reader shows up early."""
     if transport is None:
@@ -126,7 +154,7 @@ class Subscriber:
     """One client of one suit's frames (WebSocket or SSE)."""
 
     def __init__(self, hub: "FrameHub", suit: str, kind: str, *, segments: frozenset | None = None,
-                 rate_hz: float | None = None, window: int | None = None, queue_len: int = 4,
+                 rate_hz: float | None = None, window: int | None = None, queue_len: int = 16,
                  transport: asyncio.Transport | None = None):
         self.hub = hub
         self.suit = suit
@@ -142,6 +170,7 @@ class Subscriber:
         self.closed = False
         self.close_reason = "client"
         self.transport = transport
+        self.fd = socket_fd(transport)
         self.last_time = float("-inf")
         self.last_seq = -1
         self.send_started: float | None = None
@@ -212,7 +241,8 @@ class Subscriber:
             self._keep_newest("credit")
             return None
         transport = self.transport
-        if transport is not None and transport.get_write_buffer_size() > 0:
+        if transport is not None and (transport.get_write_buffer_size() > 0
+                                      or unsent_bytes(self.fd) > UNSENT_LIMIT_BYTES):
             self._keep_newest("write_buffer")
             if self.blocked_since is None:
                 self.blocked_since = time.monotonic()
