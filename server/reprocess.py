@@ -7,11 +7,10 @@ orientations, joint positions and joint angles on a regular frame grid (``skelet
 result is a new session file of the same layout (raw channels copied verbatim), so replay,
 analyze and export work on it.
 
-Speed: the causal ``two-stage-ekf`` runs in one ``estimators.FilterBank`` holding every segment;
-by default each segment's recording is cut into pieces of ``piece_s`` that run side by side as
-independent instances, each first warmed up on the ``warmup_s`` of data before it (its outputs
-over the warm-up are discarded), which makes the bank wide enough to be fast.  ``exact=True``
-runs each segment as one instance, sample after sample, as the live server does.
+Speed: the causal ``two-stage-ekf`` runs in one ``estimators.FilterBank`` holding every segment,
+stepped sample after sample with the node-clock ``dt`` as the live server steps it (the same
+parameters give the live orientations again, see tests/sessions); other methods run per segment through
+``estimators.estimate``.
 
 This module reads files and writes a new one; it never modifies its input, never talks to zenoh
 and never imports the API.
@@ -137,7 +136,6 @@ def nominal_rate(segs: dict[str, sessions.SegmentData]) -> float:
 
 
 def estimate(data: sessions.SessionData, method: str = "two-stage-ekf", params: dict | None = None, *,
-             exact: bool = False, piece_s: float = 20.0, warmup_s: float = 10.0,
              progress: Callable[[float], None] | None = None) -> Estimates:
     """Sensor orientations of every segment of the session."""
     import estimators
@@ -151,7 +149,7 @@ def estimate(data: sessions.SessionData, method: str = "two-stage-ekf", params: 
     times = {k: server_times(v) for k, v in segs.items()}
     out = {}
     if method == "two-stage-ekf":
-        out, skipped = _bank_estimate(segs, rate, params, exact, piece_s, warmup_s, progress)
+        out, skipped = _bank_estimate(segs, rate, params, progress)
     else:
         skipped = {}
         for i, (name, seg) in enumerate(segs.items()):
@@ -162,8 +160,13 @@ def estimate(data: sessions.SessionData, method: str = "two-stage-ekf", params: 
     return Estimates(names, times, out, {k: v.gyr for k, v in segs.items()}, rate, skipped)
 
 
-def _bank_estimate(segs, rate, params, exact, piece_s, warmup_s, progress):
-    """All segments (and, unless exact, pieces of them) as instances of one FilterBank."""
+def _bank_estimate(segs, rate, params, progress):
+    """Every segment as one instance of one FilterBank, stepped sample after sample as live.
+
+    (Cutting recordings into warmed-up pieces run side by side was tried to widen the bank:
+    the filter started mid-motion did not converge to the sequential estimate — up to 40° off
+    after 20 s — so it is not offered.)
+    """
     import estimators
 
     names = list(segs)
@@ -173,46 +176,21 @@ def _bank_estimate(segs, rate, params, exact, piece_s, warmup_s, progress):
     acc = np.concatenate([segs[k].acc for k in names])
     mag = np.concatenate([segs[k].mag for k in names])
     dt = np.concatenate([_dt(segs[k].t_us, rate) for k in names])
-    piece = max(1, int(round(piece_s * rate)))
-    warm = max(0, int(round(warmup_s * rate)))
-    starts, ends, keep_from, owner = [], [], [], []
-    for i, n in enumerate(lengths):
-        if exact or n <= piece + warm:
-            cuts = [0]
-        else:
-            cuts = list(range(0, n, piece))
-        for c in cuts:
-            lo = 0 if c == 0 else c - warm
-            hi = n if exact or len(cuts) == 1 else min(n, c + piece)
-            starts.append(offsets[i] + lo)
-            ends.append(offsets[i] + hi)
-            keep_from.append(offsets[i] + c)
-            owner.append(i)
-    starts, ends, keep_from = np.array(starts), np.array(ends), np.array(keep_from)
-    # a piece's first sample has no previous sample in the piece: use the nominal period
-    dt = dt.copy()
-    dt[starts] = 1.0 / rate
-    bank = estimators.FilterBank(rate, len(starts), **params)
-    q_out = np.tile([1.0, 0.0, 0.0, 0.0], (int(offsets[-1]), 1))
-    span = ends - starts
-    steps = int(span.max()) if len(span) else 0
-    order = np.argsort(-span, kind="stable")  # longest first: the active set is a prefix
-    starts_o, span_o, keep_o = starts[order], span[order], keep_from[order]
-    inst_o = order.astype(np.intp)
+    bank = estimators.FilterBank(rate, len(names), **params)
+    q_out = np.empty((int(offsets[-1]), 4))
+    steps = int(lengths.max()) if len(lengths) else 0
+    order = np.argsort(-lengths, kind="stable")  # longest first: the active set is a prefix
+    starts_o, len_o, inst_o = offsets[:-1][order], lengths[order], order.astype(np.intp)
     n_active = len(order)
     for j in range(steps):
-        while n_active and span_o[n_active - 1] <= j:
+        while n_active and len_o[n_active - 1] <= j:
             n_active -= 1
         idx = starts_o[:n_active] + j
-        q = bank.step(inst_o[:n_active], gyr[idx], acc[idx], mag[idx], dt[idx])
-        keep = idx >= keep_o[:n_active]
-        q_out[idx[keep]] = q[keep]
+        q_out[idx] = bank.step(inst_o[:n_active], gyr[idx], acc[idx], mag[idx], dt[idx])
         if progress and (j % 200 == 0 or j == steps - 1):
             progress((j + 1) / steps)
     out = {k: q_out[offsets[i]:offsets[i + 1]] for i, k in enumerate(names)}
-    skipped = {}
-    for i, k in enumerate(names):
-        skipped[k] = int(np.sum(bank.skipped[np.array(owner) == i]))
+    skipped = {k: int(bank.skipped[i]) for i, k in enumerate(names)}
     return out, skipped
 
 
@@ -448,7 +426,7 @@ class Report:
 
 
 def run(src: Path, out: Path, *, method: str = "two-stage-ekf", params: dict | None = None,
-        calibration: str = "auto", exact: bool = False, frame_rate_hz: float | None = None,
+        calibration: str = "auto", frame_rate_hz: float | None = None,
         body: str | None = None, height_m: float | None = None, copy_raw: bool = True,
         copy_imu: bool = False, progress_factory: Callable[[str], Callable[[float], None]] | None = None) -> Report:
     """Reprocess ``src`` into a new session file ``out`` (must not exist)."""
@@ -465,7 +443,7 @@ def run(src: Path, out: Path, *, method: str = "two-stage-ekf", params: dict | N
     if not data.segments:
         raise ValueError(f"{src} holds no raw samples to reprocess")
     t = time.perf_counter()
-    est = estimate(data, method, params, exact=exact, progress=bar("estimate"))
+    est = estimate(data, method, params, progress=bar("estimate"))
     seconds["estimate"] = time.perf_counter() - t
     t = time.perf_counter()
     model = session_model(data.config, est.segments, body, height_m)
@@ -475,7 +453,7 @@ def run(src: Path, out: Path, *, method: str = "two-stage-ekf", params: dict | N
     seconds["calibrate+kinematics"] = time.perf_counter() - t
     t = time.perf_counter()
     extra = {"reprocessed_from": src.name,
-             "estimator": {"method": method, "params": dict(params or {}), "exact": bool(exact)},
+             "estimator": {"method": method, "params": dict(params or {})},
              "frame_rate_hz": rate, "body_model": model.name, "body": model.to_dict(),
              "calibration_mode": calibration}
     if steps:

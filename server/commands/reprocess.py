@@ -25,9 +25,6 @@ def register(subparsers) -> None:
     p.add_argument("--calibration", default="auto", choices=("auto", "events", "recorded", "none"),
                    help="auto (default): recompute from the recorded calibration events' windows, "
                         "else the recorded calibration; events; recorded; none")
-    p.add_argument("--exact", action="store_true",
-                   help="run each segment as one filter, sample after sample (slower; default cuts "
-                        "long recordings into warmed-up pieces that run side by side)")
     p.add_argument("--frame-rate", type=float, default=None, help="frame rate of the output (default: recorded)")
     p.add_argument("--body", default=None, metavar="PRESET", help="body model preset (default: the recorded one)")
     p.add_argument("--copy-imu", action="store_true", help="also copy the per-sample /imu channels")
@@ -52,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         params = reprocess.parse_params(args.param)
         report = reprocess.run(args.file, args.output, method=args.method, params=params,
-                               calibration=args.calibration, exact=args.exact,
+                               calibration=args.calibration,
                                frame_rate_hz=args.frame_rate, body=args.body, copy_imu=args.copy_imu,
                                progress_factory=bar)
     except (ValueError, TypeError, FileExistsError, OSError) as err:

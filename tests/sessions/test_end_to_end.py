@@ -181,3 +181,15 @@ def test_replay_through_a_fresh_server_yields_the_same_fused_orientations(record
     for seg in live:
         assert live[seg].shape == again[seg].shape, seg
         assert np.max(np.abs(live[seg] - again[seg])) <= 1e-6, seg
+
+
+def test_reprocessing_with_the_live_settings_gives_the_live_orientations(recorded):
+    from server import reprocess
+
+    path, *_ = recorded
+    live = orientations(path)
+    est = reprocess.estimate(sessions.load_session(path, frames=False, orientations=False))
+    for seg, q_live in live.items():
+        q = est.q[seg][4::5][: len(q_live)]  # the live server records the last sample of each 5-sample batch
+        assert q.shape == q_live.shape
+        assert np.max(np.abs(q - q_live)) < 1e-6, seg
