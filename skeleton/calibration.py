@@ -30,7 +30,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from estimators import quaternion as quat
 from skeleton.model import BodyModel
-from skeleton.rotations import axis_rotation, mean_quaternion, tilt_angle, yaw_of_direction, yaw_quaternion
+from skeleton.rotations import axis_rotation, mean_quaternion, tilt_angle, unit_or_nan, yaw_of_direction, yaw_quaternion
 
 POSES = ("n-pose", "t-pose")
 DEFAULT_MAX_STILLNESS_DPS = 10.0
@@ -107,7 +107,7 @@ class Calibration:
         """Segment orientation from sensor orientation(s) ``(..., 4)``.
 
         ``frame="heading"`` (default): ``q_heading* ⊗ q_sensor ⊗ q_mount`` (body heading frame);
-        ``frame="earth"``: ``q_sensor ⊗ q_mount``.
+        ``frame="earth"``: ``q_sensor ⊗ q_mount``.  A zero or non-finite ``q_sensor`` gives NaN.
         """
         try:
             mount = self.mounts[segment]
@@ -118,7 +118,7 @@ class Calibration:
             q = quat.multiply(quat.conjugate(self.q_heading), q)
         elif frame != "earth":
             raise ValueError(f"frame must be 'heading' or 'earth', got {frame!r}")
-        return quat.normalize(q)
+        return unit_or_nan(q)
 
     def apply_all(self, sensor_quats: dict[str, np.ndarray], frame: Literal["heading", "earth"] = "heading") -> dict[str, np.ndarray]:
         """:meth:`apply` for every calibrated segment present in ``sensor_quats``."""

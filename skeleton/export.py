@@ -55,6 +55,8 @@ def _series(q_segments: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], i
             raise ValueError(f"orientations of {name!r} must have shape (T, 4), got {a.shape}")
         if not np.all(np.isfinite(a)):
             raise ValueError(f"orientations of {name!r} contain NaN or inf")
+        if np.any(np.linalg.norm(a, axis=1) < 1e-9):
+            raise ValueError(f"orientations of {name!r} contain a zero quaternion")
         if length is not None and len(a) != length:
             raise ValueError(f"orientation series differ in length: {name!r} has {len(a)} frames, others {length}")
         length = len(a)

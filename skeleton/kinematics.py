@@ -18,7 +18,7 @@ import numpy as np
 
 from estimators import quaternion as quat
 from skeleton.model import BodyModel
-from skeleton.rotations import from_sequence, to_sequence, unwrap_time
+from skeleton.rotations import from_sequence, to_sequence, unit_or_nan, unwrap_time
 
 AXES_NOTE = "segment axes in the N-pose: x anterior, y left, z up"
 
@@ -107,14 +107,15 @@ def joint_angles(model: BodyModel, q_segments: dict[str, np.ndarray], *, unwrap:
     """Angles (degrees) of every joint of ``model`` whose two segments are in ``q_segments``.
 
     With ``unwrap`` (default) the first and third angles are made continuous along axis 0
-    (time), so a movement through ±180° gives no jump.
+    (time), so a movement through ±180° gives no jump.  A zero or non-finite quaternion gives
+    NaN angles for its joints (never a silent zero).
     """
     out: dict[str, JointAngleSeries] = {}
     for j in model_joints(model):
         if j.parent not in q_segments or j.child not in q_segments:
             continue
-        qp = quat.normalize(np.asarray(q_segments[j.parent], dtype=float))
-        qc = quat.normalize(np.asarray(q_segments[j.child], dtype=float))
+        qp = unit_or_nan(q_segments[j.parent])
+        qc = unit_or_nan(q_segments[j.child])
         raw = to_sequence(j.sequence, quat.multiply(quat.conjugate(qp), qc))
         if unwrap:
             raw = unwrap_time(raw)
@@ -130,10 +131,11 @@ def forward_kinematics(model: BodyModel, q_segments: dict[str, np.ndarray],
     ``root_position`` defaults to ``(0, 0, model.root_height)``.  A segment missing from
     ``q_segments`` takes its parent's orientation (the root: identity).  Arrays broadcast over
     their leading axes, so a whole recording ``(T, 4)`` per segment gives ``(T, 3)`` positions.
+    A zero or non-finite quaternion makes the positions that depend on it NaN.
     """
     if root_position is None:
         root_position = (0.0, 0.0, model.root_height)
-    known = {k: quat.normalize(np.asarray(v, dtype=float)) for k, v in q_segments.items() if k in model}
+    known = {k: unit_or_nan(v) for k, v in q_segments.items() if k in model}
     shapes = [v.shape[:-1] for v in known.values()]
     lead = np.broadcast_shapes(*shapes, np.shape(root_position)[:-1]) if shapes else np.shape(root_position)[:-1]
     orient: dict[str, np.ndarray] = {}
@@ -159,6 +161,6 @@ def distal_positions(model: BodyModel, q_segments: dict[str, np.ndarray],
         q = q_segments.get(name)
         if q is None:
             q = orient.get(seg.parent) if seg.parent else quat.identity(positions[name].shape[:-1])
-        orient[name] = quat.normalize(np.asarray(q, dtype=float))
+        orient[name] = unit_or_nan(q)
         out[name] = positions[name] + quat.rotate(orient[name], seg.length * np.asarray(seg.axis))
     return out

@@ -53,7 +53,7 @@ def to_sequence(seq: str, q: np.ndarray) -> np.ndarray:
     at ±π/2 is the gimbal-lock singularity of the sequence.
     """
     i, j, k = _sequence(seq)
-    r = quat.to_matrix(quat.normalize(q))
+    r = quat.to_matrix(unit_or_nan(q))
     # parity: +1 for cyclic orders (xyz, yzx, zxy), −1 for the others
     s = 1.0 if (j - i) % 3 == 1 else -1.0
     middle = np.arcsin(np.clip(s * r[..., i, k], -1.0, 1.0))
@@ -62,11 +62,28 @@ def to_sequence(seq: str, q: np.ndarray) -> np.ndarray:
     return np.stack([first, middle, third], axis=-1)
 
 
+def unit_or_nan(q: np.ndarray) -> np.ndarray:
+    """Scale quaternions to unit norm; a zero or non-finite one becomes NaN (never a silent
+    identity), so bad input stays visible downstream."""
+    q = np.asarray(q, dtype=float)
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where((n > 1e-12) & np.isfinite(n), q / n, np.nan)
+
+
 def unwrap_time(angles: np.ndarray) -> np.ndarray:
     """Remove ±2π jumps along axis 0 (time) of an angle array ``(T, ..., k)``; 1 frame: unchanged."""
     angles = np.asarray(angles, dtype=float)
     if angles.ndim < 2 or angles.shape[0] < 2:
         return angles
+    if not np.all(np.isfinite(angles)):  # unwrap each column around its gaps
+        out = angles.copy()
+        flat = out.reshape(out.shape[0], -1)
+        for c in range(flat.shape[1]):
+            ok = np.isfinite(flat[:, c])
+            if ok.sum() > 1:
+                flat[ok, c] = np.unwrap(flat[ok, c])
+        return out
     return np.unwrap(angles, axis=0)
 
 

@@ -138,3 +138,19 @@ def test_joint_angles_ignore_a_common_rotation_of_the_whole_body():
     b = joint_angles(m, {s: quat.multiply(turn, v) for s, v in q.items()})
     for j in a:
         np.testing.assert_allclose(a[j].degrees, b[j].degrees, atol=1e-7)
+
+
+def test_bad_quaternions_give_nan_not_a_silent_identity():
+    m = load_preset("lower_body", H)
+    q = {s: quat.identity((5,)) for s in m.names}
+    q["shank_l"] = q["shank_l"].copy()
+    q["shank_l"][2] = [0.0, 0.0, 0.0, 0.0]
+    q["thigh_r"] = q["thigh_r"].copy()
+    q["thigh_r"][3, 0] = np.nan
+    ja = joint_angles(m, q)
+    assert np.all(np.isnan(ja["knee_l"].degrees[2])) and np.all(np.isnan(ja["ankle_l"].degrees[2]))
+    assert np.all(np.isfinite(np.delete(ja["knee_l"].degrees, 2, axis=0)))
+    assert np.all(np.isnan(ja["hip_r"].degrees[3]))
+    pos = forward_kinematics(m, q)
+    assert np.all(np.isnan(pos["foot_l"][2])) and np.all(np.isfinite(pos["shank_l"][2]))
+    assert np.all(np.isnan(pos["shank_r"][3])) and np.all(np.isfinite(pos["thigh_r"]))
