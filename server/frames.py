@@ -19,13 +19,12 @@ This module does arithmetic only: it must never touch zenoh, threads, the filter
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 
 import numpy as np
 
 from estimators import quaternion as qt
-from server.schemas import JointAngles, SegmentPose, SkeletonFrame
+from server.schemas import SkeletonFrame
 
 # rounding of published values: 1e-6 in a quaternion is ~1e-4 degrees; positions to 10 µm
 Q_DECIMALS = 6
@@ -72,7 +71,6 @@ class SegmentHistory:
 
     def append(self, t: np.ndarray, q: np.ndarray, gyr: np.ndarray) -> None:
         """Add outputs (``t`` (n,), ``q`` (n,4), ``gyr`` (n,3)); older ones fall out past capacity."""
-        t = np.asarray(t, dtype=np.float64)
         n = len(t)
         if n == 0:
             return
@@ -80,8 +78,10 @@ class SegmentHistory:
             t, q, gyr = t[-self.capacity:], q[-self.capacity:], gyr[-self.capacity:]
             n = self.capacity
         # keep time non-decreasing even if the clock estimate stepped back a little
-        floor = self._t[self._end - 1] if self._end > self._start else -np.inf
-        t = np.maximum.accumulate(np.maximum(t, floor))
+        if self._end > self._start and t[0] < self._t[self._end - 1]:
+            t = np.maximum(t, self._t[self._end - 1])
+        if n > 1 and np.any(t[1:] < t[:-1]):
+            t = np.maximum.accumulate(t)
         if self._end + n > 2 * self.capacity:
             keep = min(len(self), self.capacity - n)
             src = slice(self._end - keep, self._end)
@@ -98,6 +98,9 @@ class SegmentHistory:
 
     def bracket(self, t: float) -> tuple[np.ndarray, np.ndarray, float]:
         """``(q0, q1, u)`` with the orientation at ``t`` = slerp(q0, q1, u); held at the ends."""
+        if self._end > self._start and t >= self._t[self._end - 1]:  # the common live case
+            q = self._q[self._end - 1]
+            return q, q, 0.0
         times = self.times
         i = int(np.searchsorted(times, t, side="right"))
         if i >= len(times):
@@ -200,6 +203,23 @@ class AssembledFrame:
     q_segments: dict[str, np.ndarray]  # calibrated orientation per segment with data
 
 
+def _topological(parent: dict[str, str | None]) -> list[str]:
+    """Segment names with every parent before its children (model order kept otherwise)."""
+    order: list[str] = []
+    placed: set[str] = set()
+    pending = list(parent)
+    while pending:
+        rest = [n for n in pending if parent[n] is not None and parent[n] not in placed]
+        for n in pending:
+            if n not in rest:
+                order.append(n)
+                placed.add(n)
+        if len(rest) == len(pending):
+            raise ValueError(f"body model has no root for segments {rest}")
+        pending = rest
+    return order
+
+
 class FrameAssembler:
     """Builds frames for suits that share one body model (batched kinematics)."""
 
@@ -207,60 +227,55 @@ class FrameAssembler:
         self.model = model
         self._fk = forward_kinematics
         self._ja = joint_angles
-        self.names = [s.name for s in model.segments]
         self.parent = {s.name: s.parent for s in model.segments}
+        self.names = _topological(self.parent)
+        self.col = {name: j for j, name in enumerate(self.names)}
         self._joint_sets: dict[frozenset, frozenset] = {}
 
     def build(self, suits: list[SuitInput]) -> list[AssembledFrame]:
         if not suits:
             return []
-        n = len(suits)
-        # calibrated orientation per segment per suit; missing segments inherit their parent's
-        q_seg = {name: np.empty((n, 4)) for name in self.names}
-        have = {name: np.zeros(n, dtype=bool) for name in self.names}
+        n, names = len(suits), self.names
+        # calibrated orientation per suit and segment; segments without data inherit their parent's
+        q_all = np.empty((n, len(names), 4))
+        have = np.zeros((n, len(names)), dtype=bool)
         for k, s in enumerate(suits):
-            for name in self.names:
+            for j, name in enumerate(names):
                 q = s.q_sensor.get(name)
                 if q is not None:
-                    q_seg[name][k] = s.mounts.apply(name, q) if s.mounts is not None else q
-                    have[name][k] = True
-        for name in self.names:  # model.segments lists parents before children
-            parent = self.parent[name]
-            missing = ~have[name]
+                    q_all[k, j] = s.mounts.apply(name, q) if s.mounts is not None else q
+                    have[k, j] = True
+        for j, name in enumerate(names):  # parents come before their children (see __init__)
+            missing = ~have[:, j]
             if missing.any():
-                q_seg[name][missing] = q_seg[parent][missing] if parent else qt.identity()
+                parent = self.parent[name]
+                q_all[missing, j] = q_all[missing, self.col[parent]] if parent else qt.identity()
+        q_seg = {name: q_all[:, j] for j, name in enumerate(names)}
         root = suits[0].root_position
-        positions = self._fk(self.model, q_seg) if root is None else self._fk(self.model, q_seg, root_position=root)
+        fk = self._fk(self.model, q_seg) if root is None else self._fk(self.model, q_seg, root_position=root)
+        positions = np.stack([np.broadcast_to(fk[name], (n, 3)) for name in names], axis=1)
         joints = self._ja(self.model, q_seg)
+        q_list = np.round(q_all, Q_DECIMALS).tolist()
+        p_list = np.round(positions, POS_DECIMALS).tolist()
+        joint_rows = {j: (series.convention, list(series.names),
+                          np.round(np.broadcast_to(series.degrees, (n, len(series.names))), ANGLE_DECIMALS).tolist())
+                      for j, series in joints.items()}
         out = []
         for k, s in enumerate(suits):
-            present = frozenset(name for name in self.names if have[name][k])
+            present = frozenset(name for j, name in enumerate(names) if have[k, j])
             allowed = self._allowed_joints(present, joints)
             seg_json = {}
-            seg_models = {}
-            for name in self.names:
-                o = np.round(q_seg[name][k], Q_DECIMALS).tolist()
-                p = np.round(np.asarray(positions[name])[k] if np.ndim(positions[name]) > 1
-                             else positions[name], POS_DECIMALS).tolist()
-                st = s.status.get(name, "missing")
-                seg_json[name] = {"orientation": o, "position": p, "status": st}
-                seg_models[name] = SegmentPose.model_construct(orientation=o, position=p, status=st)
-            joint_json = {}
-            joint_models = {}
-            for jname, series in joints.items():
-                if jname not in allowed:
-                    continue
-                deg = np.asarray(series.degrees)
-                d = np.round(deg[k] if deg.ndim > 1 else deg, ANGLE_DECIMALS).tolist()
-                names = list(series.names)
-                joint_json[jname] = {"convention": series.convention, "names": names, "degrees": d}
-                joint_models[jname] = JointAngles.model_construct(convention=series.convention, names=names,
-                                                                  degrees=d)
+            for j, name in enumerate(names):
+                seg_json[name] = {"orientation": q_list[k][j], "position": p_list[k][j],
+                                  "status": s.status.get(name, "missing")}
+            joint_json = {jname: {"convention": convention, "names": angle_names, "degrees": rows[k]}
+                          for jname, (convention, angle_names, rows) in joint_rows.items() if jname in allowed}
             doc = {"suit": s.suit, "seq": s.seq, "time": s.time, "segments": seg_json, "joints": joint_json}
-            frame = SkeletonFrame.model_construct(suit=s.suit, seq=s.seq, time=s.time, segments=seg_models,
-                                                  joints=joint_models)
-            data = json.dumps(doc, separators=(",", ":"), allow_nan=False).encode()
-            out.append(AssembledFrame(frame, data, {name: q_seg[name][k] for name in present}))
+            # validating the plain dict and serialising the model (both in pydantic-core) is
+            # ~3x cheaper than model_construct per segment plus json.dumps, and proves the schema
+            frame = SkeletonFrame.model_validate(doc)
+            data = frame.model_dump_json().encode()
+            out.append(AssembledFrame(frame, data, {name: q_all[k, self.col[name]] for name in present}))
         return out
 
     def _allowed_joints(self, present: frozenset, joints: dict) -> frozenset:

@@ -111,6 +111,7 @@ class Ingest:
         self.suits = suits
         self.counters = IngestCounters()
         self._checkers: dict[tuple[str, str], wire.StreamChecker] = {}
+        self._nodes: dict[str, tuple[str, str]] = {}  # key → (suit, segment), parsed once
         self._subscribers: list = []
 
     # -- zenoh wiring ---------------------------------------------------------------------------
@@ -151,15 +152,20 @@ class Ingest:
     # -- the actual work (callable without zenoh, e.g. by tests and benchmarks) -----------------
     def handle_payload(self, key: str, payload: bytes, recv_time: float) -> bool:
         """Decode, validate and enqueue one payload; returns whether it was accepted."""
-        try:
-            suit, kind, segment = keys.parse(key)
-        except ValueError:
-            self.counters.drop(("?", "?"), "bad_key")
-            return False
-        if kind != "imu" or segment is None:
-            self.counters.drop((suit, segment or "?"), "bad_key")
-            return False
-        node = (suit, segment)
+        node = self._nodes.get(key)
+        if node is None:
+            try:
+                suit, kind, segment = keys.parse(key)
+            except ValueError:
+                self.counters.drop(("?", "?"), "bad_key")
+                return False
+            if kind != "imu" or segment is None:
+                self.counters.drop((suit, segment or "?"), "bad_key")
+                return False
+            node = (suit, segment)
+            if len(self._nodes) < 100_000:  # bounded: garbage keys cannot grow it forever
+                self._nodes[key] = node
+        suit, segment = node
         try:
             batch = wire.decode_batch(payload)
         except wire.WireError as err:

@@ -25,6 +25,7 @@ can do it.
 
 from __future__ import annotations
 
+import bisect
 import collections
 import logging
 import threading
@@ -53,7 +54,7 @@ log = logging.getLogger(__name__)
 NOMINAL_RATE_HZ = 100.0
 RESET_GAP_S = 0.5          # a node-time gap longer than this restarts the segment's filter
 RATE_WINDOW_S = 2.0        # sample rate is measured over this window
-LATENCY_BUCKETS_MS = (0.25, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 250.0, 1000.0)
+LATENCY_BUCKETS_MS = (0.1, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 5.0, 7.5, 10.0, 20.0, 50.0, 100.0, 250.0, 1000.0)
 
 
 @dataclass
@@ -262,17 +263,18 @@ class Runtime:
                 seg.aligner = self._ClockAligner()
                 seg.last_t_us = None
             prev = seg.last_t_us
-            dt = np.diff(t_us, prepend=t_us[0] if prev is None else prev) * 1e-6
-            if prev is None:
-                dt[0] = 1.0 / NOMINAL_RATE_HZ
-            seg.last_t_us = int(t_us[-1])
-            seg.aligner.observe(int(t_us[-1]), item.recv_time)
-            s0 = seg.aligner.to_server(int(t_us[0]))
-            if len(t_us) > 1:
-                s1 = seg.aligner.to_server(int(t_us[-1]))
-                times = s0 + (t_us - t_us[0]) * ((s1 - s0) / float(t_us[-1] - t_us[0]))
-            else:
-                times = np.array([s0])
+            n = len(t_us)
+            first = int(t_us[0])
+            last = int(t_us[-1]) if n > 1 else first
+            dt = np.empty(n)
+            dt[0] = 1.0 / NOMINAL_RATE_HZ if prev is None else (first - prev) * 1e-6
+            if n > 1:
+                dt[1:] = (t_us[1:] - t_us[:-1]) * 1e-6
+            seg.last_t_us = last
+            seg.aligner.observe(last, item.recv_time)
+            s0 = seg.aligner.to_server(first)
+            # within one batch the node clock's drift (ppm) is far below a microsecond
+            times = s0 + (t_us - first) * 1e-6 if n > 1 else np.array([s0])
             base = ranks.get(seg.index, 0)
             ranks[seg.index] = base + len(t_us)
             pending.append((item, suit, seg, dt, times, base))
@@ -330,10 +332,7 @@ class Runtime:
                 start += n
 
     def _count_latency(self, ms: float) -> None:
-        i = 0
-        while i < len(LATENCY_BUCKETS_MS) and ms > LATENCY_BUCKETS_MS[i]:
-            i += 1
-        self._latency_hist[i] += 1
+        self._latency_hist[bisect.bisect_left(LATENCY_BUCKETS_MS, ms)] += 1
         self._latency_sum_ms += ms
         self._latency_count += 1
 

@@ -24,6 +24,8 @@ from server import keys, zenoh_config
 
 log = logging.getLogger("bodycap.serve")
 
+SWITCH_INTERVAL_S = 0.0005
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("serve", help="run the server: zenoh ingest, fusion, frames, HTTP API, recording",
@@ -135,6 +137,9 @@ def run_server(args: argparse.Namespace, *, demo: bool = False,
         return 2
     if stop is None:
         stop = install_stop_signals()
+    # hand the GIL over every 0.5 ms (default 5 ms): the filter worker and the frame thread must
+    # not wait behind each other, or behind the API, for whole milliseconds
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     with ExitStack() as stack:
         recorder = None
         if not args.no_record:
