@@ -168,3 +168,14 @@ def test_apply_refuses_an_uncalibrated_segment(model, walk):
     cal = calibrate(model, "n-pose", quats, gyr)
     with pytest.raises(CalibrationError, match="'wing' is not calibrated"):
         cal.apply("wing", quat.identity())
+
+
+@pytest.mark.parametrize("motion", ["walk", "squat", "arm-swing"])
+def test_with_true_sensor_orientations_calibrated_joint_angles_are_exact(model, motion):
+    rec = simulate_suit(model, motion, 8.0, rate_hz=RATE, seed=12, n_pose_s=3.0)
+    quats, gyr = _window(rec, 0.8, 2.8)
+    cal = calibrate(model, "n-pose", quats, gyr)
+    got = joint_angles(model, cal.apply_all({s: c.q_sensor for s, c in rec.items()}))
+    ref = joint_angles(model, {s: c.q_segment for s, c in rec.items()})
+    for j in ref:
+        np.testing.assert_allclose(got[j].degrees, ref[j].degrees, atol=1e-6, err_msg=j)
