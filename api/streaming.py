@@ -186,7 +186,9 @@ class Subscriber:
             return
         self.last_time = item.time
         self.pending.append(item)
-        if len(self.pending) > self.queue_len:
+        if self.credit_mode and len(self.inflight) >= self.window:
+            self._keep_newest("credit")  # the window is full: only the newest frame waits
+        elif len(self.pending) > self.queue_len:
             self.pending.popleft()
             self.hub.stats.frames_dropped["queue"] += 1
         self.event.set()

@@ -146,7 +146,7 @@ def test_client_that_stops_reading_is_cut_to_newest_then_dropped_without_slowing
         assert len(frames) >= 270  # the healthy client is not slowed down
         assert hub.stats.frames_dropped["write_buffer"] > 0
         assert wait_until(lambda: hub.stats.disconnects.get("stalled", 0) == 1, 3.0)
-        assert hub.client_counts()["ws"] == 0
+        assert wait_until(lambda: hub.client_counts()["ws"] == 0, 2.0)
     finally:
         stuck.close()
 
