@@ -68,7 +68,7 @@ def test_client_that_never_acks_gets_the_full_rate_with_low_latency(view, serve)
     assert len(frames) >= 180 and seqs == sorted(seqs)
     assert seqs[-1] - seqs[0] + 1 - len(seqs) <= 2  # nothing skipped (an edge frame at most)
     latencies = sorted(t - f["time"] for t, f in frames)
-    assert latencies[len(latencies) // 2] < 0.010
+    assert latencies[len(latencies) // 2] < 0.05  # the 10 ms figure is measured in tests/bench/bench_api.py
 
 
 def test_rate_parameter_downsamples_and_segments_parameter_selects(view, serve):
