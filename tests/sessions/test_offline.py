@@ -70,10 +70,11 @@ def test_reprocess_writes_a_new_session_with_frames_and_the_raw_payloads_bit_for
 
 
 def test_reprocess_with_another_method_and_parameters(session_file, tmp_path):
-    a = reprocess.run(session_file, tmp_path / "a.mcap", method="two-stage-ekf-offline", calibration="none")
-    b = reprocess.run(session_file, tmp_path / "b.mcap", params={"acc_adapt": 0.0}, calibration="recorded")
-    assert a.method == "two-stage-ekf-offline" and a.frames > 700
-    assert b.params == {"acc_adapt": 0.0}
+    arm = simulated_session(tmp_path, suit="arm", preset="arm", duration_s=2.0, calibrate_at_s=None)
+    a = reprocess.run(arm, tmp_path / "a.mcap", method="two-stage-ekf-offline", calibration="none")
+    b = reprocess.run(session_file, tmp_path / "b.mcap", params={"acc_noise": 0.1}, calibration="recorded")
+    assert a.method == "two-stage-ekf-offline" and a.frames > 190
+    assert b.params == {"acc_noise": 0.1}
     frame = json.loads(messages(tmp_path / "a.mcap")["/pose"][-1][1].data)
     assert all(s["status"] == "uncalibrated" for s in frame["segments"].values())
 
