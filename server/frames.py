@@ -160,6 +160,7 @@ class MountMap:
         self.segments = [s for s in segments if s in calibration.segments]
         self.index = {s: i for i, s in enumerate(self.segments)}
         self.matrices: np.ndarray | None = None
+        self._stacked: dict[tuple[str, ...], np.ndarray] = {}
         if not self.segments:
             return
         basis = np.eye(4)
@@ -182,6 +183,20 @@ class MountMap:
             return np.asarray(self.calibration.apply(segment, q), dtype=np.float64)
         return q @ self.matrices[i].T
 
+    def apply_rows(self, names: list[str], q: np.ndarray) -> np.ndarray:
+        """``q`` (m,4) sensor orientations of segments ``names`` → segment orientations (m,4);
+        uncalibrated segments pass through unchanged."""
+        if self.matrices is None:
+            return np.stack([self.apply(n, row) for n, row in zip(names, q)]) if len(q) else q
+        key = tuple(names)
+        mats = self._stacked.get(key)
+        if mats is None:
+            eye = np.eye(4)
+            mats = np.stack([self.matrices[self.index[n]] if n in self.index else eye for n in names])
+            if len(self._stacked) < 64:
+                self._stacked[key] = mats
+        return np.einsum("nij,nj->ni", mats, q)
+
 
 @dataclass
 class SuitInput:
@@ -190,8 +205,9 @@ class SuitInput:
     suit: str
     seq: int
     time: float
-    q_sensor: dict[str, np.ndarray]   # segments with data (fresh or stale); (4,) each
-    status: dict[str, str]            # every segment of the model (and extras) → status name
+    names: list[str]                  # segments with data (fresh or stale), in assembler order
+    q_sensor: np.ndarray              # (len(names), 4) their sensor orientations at the frame time
+    status: dict[str, str]            # every segment of the model → status name
     mounts: MountMap | None           # calibration, or None
     root_position: tuple[float, float, float] | None = None
 
@@ -240,11 +256,12 @@ class FrameAssembler:
         q_all = np.empty((n, len(names), 4))
         have = np.zeros((n, len(names)), dtype=bool)
         for k, s in enumerate(suits):
-            for j, name in enumerate(names):
-                q = s.q_sensor.get(name)
-                if q is not None:
-                    q_all[k, j] = s.mounts.apply(name, q) if s.mounts is not None else q
-                    have[k, j] = True
+            if not s.names:
+                continue
+            cols = [self.col[name] for name in s.names]
+            q = s.q_sensor if s.mounts is None else s.mounts.apply_rows(s.names, s.q_sensor)
+            q_all[k, cols] = q
+            have[k, cols] = True
         for j, name in enumerate(names):  # parents come before their children (see __init__)
             missing = ~have[:, j]
             if missing.any():

@@ -64,7 +64,7 @@ class RuntimeConfig:
     suits: str = "*"                       # zenoh chunk expression of the suits this server owns
     frame_rate_hz: float = 100.0           # skeleton frames per second per suit
     frame_delay_s: float = 0.0             # frames show the pose this long ago (0: newest data)
-    orientation_rate_hz: float | None = None  # orientation/<segment> messages; None: frame rate
+    orientation_rate_hz: float | None = 25.0  # orientation/<segment> messages per s; None: every frame
     stale_after_s: float = 0.5             # no sample for this long → stale
     calibration_window_s: float = 2.0      # live window used by calibrate()
     history_capacity: int = 1024           # filter outputs kept per segment
@@ -378,31 +378,35 @@ class Runtime:
                 names = []
                 q0s, q1s, us = [], [], []
                 any_fresh = False
-                for name in suit.order:
+                for name in suit.assembler.names:
                     seg = suit.segments.get(name)
                     st = self._status_of(suit, seg, now)
                     status[name] = st
-                    any_fresh |= st in ("ok", "uncalibrated")
-                    if seg is not None and len(seg.history):
-                        q0, q1, u = seg.history.bracket(frame_time)
-                        names.append(name)
-                        q0s.append(q0)
-                        q1s.append(q1)
-                        us.append(u)
+                    if st == "missing":
+                        continue
+                    any_fresh |= st != "stale"
+                    q0, q1, u = seg.history.bracket(frame_time)
+                    names.append(name)
+                    q0s.append(q0)
+                    q1s.append(q1)
+                    us.append(u)
                 if not (any_fresh or suit.last_had_fresh):
                     continue
                 suit.last_had_fresh = any_fresh
-                q0 = np.array(q0s).reshape(-1, 4)  # copies: the worker may overwrite the rings
-                q1 = np.array(q1s).reshape(-1, 4)
-                entry = (suit, names, q0, q1, np.array(us), status, suit.seq, suit.mounts)
+                # copies: the worker may overwrite the rings once the lock is released
+                entry = (suit, names, np.array(q0s).reshape(-1, 4), np.array(q1s).reshape(-1, 4), us, status,
+                         suit.seq, suit.mounts)
                 suit.seq += 1
                 groups.setdefault((suit.preset, suit.height_m), []).append(entry)
         made = []
         for entries in groups.values():
-            inputs = []
-            for suit, names, q0, q1, u, status, seq, mounts in entries:
-                q = slerp_many(q0, q1, u)
-                inputs.append(SuitInput(suit.name, seq, now_wall, dict(zip(names, q)), status, mounts))
+            q = slerp_many(np.concatenate([e[2] for e in entries]), np.concatenate([e[3] for e in entries]),
+                           np.array([u for e in entries for u in e[4]], dtype=np.float64))
+            inputs, start = [], 0
+            for suit, names, _q0, _q1, _u, status, seq, mounts in entries:
+                inputs.append(SuitInput(suit.name, seq, now_wall, names, q[start:start + len(names)], status,
+                                        mounts))
+                start += len(names)
             assembler = entries[0][0].assembler
             for (suit, *_rest), assembled in zip(entries, assembler.build(inputs)):
                 self._emit(suit, assembled, now_wall)

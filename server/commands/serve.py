@@ -43,8 +43,9 @@ def add_server_arguments(p: argparse.ArgumentParser, *, demo: bool = False) -> N
     p.add_argument("--rate", type=float, default=100.0, metavar="HZ", help="frame rate per suit (default 100)")
     p.add_argument("--frame-delay", type=float, default=0.0, metavar="S",
                    help="frames show the pose this long ago, interpolated (default 0: newest data)")
-    p.add_argument("--orientation-rate", type=float, default=None, metavar="HZ",
-                   help="rate of bodycap/<suit>/orientation/<segment> messages (default: the frame rate)")
+    p.add_argument("--orientation-rate", type=float, default=25.0, metavar="HZ",
+                   help="rate of bodycap/<suit>/orientation/<segment> messages (default 25; pose frames "
+                        "carry every orientation at the full frame rate)")
     p.add_argument("--preset", default="full_body", help="body model of new suits (default full_body)")
     p.add_argument("--height", type=float, default=1.75, metavar="M", help="subject height (default 1.75)")
     p.add_argument("--auto-calibrate", choices=("n-pose", "t-pose"), default="n-pose" if demo else None,
