@@ -1,0 +1,84 @@
+"""Benchmark of ``bodycap reprocess`` on a simulated 15-segment session (target: ≥ 200× real time).
+
+Run: ``.venv/bin/python tests/bench/bench_reprocess.py [--seconds 60]``.
+
+Records a simulated full-body suit (15 segments × 100 Hz, walking) through the real Recorder,
+then times each phase of ``server.reprocess.run`` in this one process (one core): reading the
+raw payloads, estimation (one ``estimators.FilterBank`` of 15 instances, stepped sample after
+sample), calibration + kinematics, writing the output session.  Beside it, the peers: the bare
+FilterBank stepping the same arrays (the estimation floor of this design) and ``vqf.offlineVQF``
+(C++) over the same samples, one segment after another.  Prints figures only; asserts nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seconds", type=float, default=60.0, help="session length (default 60 s)")
+    args = ap.parse_args()
+
+    import numpy as np
+
+    from server import reprocess, sessions
+    from tests.sessions.helpers import simulated_session
+
+    with tempfile.TemporaryDirectory() as tmp:
+        t = time.perf_counter()
+        path = simulated_session(Path(tmp), duration_s=args.seconds, calibrate_at_s=2.5)
+        print(f"session: 15 segments x 100 Hz x {args.seconds:g} s, {path.stat().st_size / 1e6:.1f} MB "
+              f"(recorded in {time.perf_counter() - t:.1f} s)")
+        report = reprocess.run(path, Path(tmp) / "out.mcap")
+        dur = report.duration_s
+        compute = report.seconds["read"] + report.seconds["estimate"] + report.seconds["calibrate+kinematics"]
+        print(f"\n{'phase':24s} {'seconds':>8s} {'x real time':>12s}")
+        for phase, sec in report.seconds.items():
+            print(f"{phase:24s} {sec:8.2f} {dur / sec:12.0f}")
+        print(f"{'compute (no output)':24s} {compute:8.2f} {dur / compute:12.0f}")
+        print(f"{'end to end':24s} {sum(report.seconds.values()):8.2f} {report.realtime_factor:12.0f}")
+        print(f"{'target':24s} {'':8s} {200:12d}")
+
+        # peers on the same samples
+        data = sessions.load_session(path, frames=False, orientations=False)
+        import estimators
+
+        segs = [data.segments[k] for k in sorted(data.segments)]
+        n = min(len(s.t_us) for s in segs)
+        gyr = np.stack([s.gyr[:n] for s in segs], axis=1)
+        acc = np.stack([s.acc[:n] for s in segs], axis=1)
+        mag = np.stack([s.mag[:n] for s in segs], axis=1)
+        bank = estimators.FilterBank(100.0, len(segs))
+        idx = np.arange(len(segs))
+        dt = np.full(len(segs), 0.01)
+        t = time.perf_counter()
+        for j in range(n):
+            bank.step(idx, gyr[j], acc[j], mag[j], dt)
+        bank_s = time.perf_counter() - t
+        print(f"\n{'peer':24s} {'seconds':>8s} {'x real time':>12s} {'us/sample':>10s}")
+        print(f"{'FilterBank.step alone':24s} {bank_s:8.2f} {n / 100 / bank_s:12.0f} {bank_s / (n * len(segs)) * 1e6:10.1f}")
+        try:
+            from vqf import offlineVQF
+
+            t = time.perf_counter()
+            for s in segs:
+                offlineVQF(np.ascontiguousarray(s.gyr[:n]), np.ascontiguousarray(s.acc[:n]),
+                           np.ascontiguousarray(s.mag[:n]), 0.01)
+            v = time.perf_counter() - t
+            print(f"{'vqf.offlineVQF (C++)':24s} {v:8.2f} {n / 100 / v:12.0f} {v / (n * len(segs)) * 1e6:10.1f}")
+        except ImportError:
+            print("vqf not installed: peer skipped")
+        for note in report.notes:
+            print("note:", note)
+
+
+if __name__ == "__main__":
+    main()
