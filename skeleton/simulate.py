@@ -42,6 +42,7 @@ MOTIONS = ("walk", "arm-swing", "squat", "still")
 RAMP_S = 1.0  # blend from the N-pose into the motion
 DIFF_H = 1e-3  # s, central differences for angular velocity and acceleration
 SENSOR_SURFACE_M = 0.04  # sensor position: this far out of the segment axis
+MAX_TABLE = 5000  # samples: longest exact repeat of a steady motion that is tabulated
 
 
 @dataclass(frozen=True)
@@ -195,6 +196,7 @@ class SuitSimulator:
         self.noise = bool(noise)
         self.sensor_noise = sensor_noise
         self._k = 0  # index of the next sample
+        self._table: tuple[int, np.ndarray] | bool | None = None  # see _periodic_table
         rng = np.random.default_rng(seed)
 
         names = list(model.order)
@@ -321,27 +323,66 @@ class SuitSimulator:
         return q, r, pos
 
     # --- streaming ---------------------------------------------------------------------------
+    def _clean(self, k: np.ndarray) -> np.ndarray:
+        """Noise-free samples of sample indices ``k``: (n, S, 17) = gyr, acc, mag, q_sensor,
+        q_segment, computed from the motion."""
+        n = len(k)
+        t = k / self.rate_hz
+        h = DIFF_H
+        q_seg, r_seg, pos = self._pose(np.concatenate([t - h, t, t + h]))
+        out = np.empty((n, len(self.segments), 17))
+        # sensor position: proximal joint + R_seg · (its place on the segment)
+        p_sensor = pos + (r_seg @ self._sensor_local[None])[..., 0]
+        q0 = q_seg[n:2 * n]
+        out[..., 9:13] = _mul(q0, self._mounts_conj[None])  # q_sensor = q_segment ⊗ q_mount*
+        out[..., 13:17] = q0
+        # R_sensorᵀ = R_mount · R_segmentᵀ maps earth vectors into the sensor frame
+        to_sensor = self._r_mount[None] @ np.swapaxes(r_seg[n:2 * n], -1, -2)
+        omega_seg = quat.log_map(_mul(q_seg[:n] * self._conj_sign, q_seg[2 * n:])) / (2.0 * h)
+        out[..., 0:3] = (self._r_mount[None] @ omega_seg[..., None])[..., 0]
+        lin_acc = (p_sensor[2 * n:] - 2.0 * p_sensor[n:2 * n] + p_sensor[:n]) / (h * h)
+        lin_acc[..., 2] += GRAVITY
+        out[..., 3:6] = (to_sensor @ lin_acc[..., None])[..., 0]
+        out[..., 6:9] = to_sensor @ self._field
+        return out
+
+    def _periodic_table(self) -> tuple[int, np.ndarray] | None:
+        """Once the motion runs steadily it repeats exactly every ``m / f`` seconds; when that is
+        a whole number of samples (≤ MAX_TABLE), the clean samples of one repeat are computed
+        once and later reads index them.  Returns (first steady sample, table) or None."""
+        if self._table is None:
+            length = None
+            for m in range(1, 51):
+                exact = m * self.rate_hz / self._freq
+                if abs(exact - round(exact)) < 1e-9 * max(1.0, exact):
+                    length = int(round(exact))
+                    break
+            if length is None or length > MAX_TABLE:
+                self._table = False
+            else:
+                k0 = int(math.ceil((self.n_pose_s + RAMP_S + DIFF_H) * self.rate_hz)) + 1
+                self._table = (k0, self._clean(k0 + np.arange(length)))
+        return self._table or None
+
     def read(self, n: int) -> dict[str, SensorChunk]:
         """The next ``n`` samples of every sensor (continues where the last read stopped)."""
         n = int(n)
         if n < 0:
             raise ValueError(f"n must be ≥ 0, got {n}")
-        t = (self._k + np.arange(n)) / self.rate_hz
+        k = self._k + np.arange(n)
         self._k += n
-        h = DIFF_H
-        q_seg, r_seg, pos = self._pose(np.concatenate([t - h, t, t + h]))
-        # sensor position: proximal joint + R_seg · (its place on the segment)
-        p_sensor = pos + (r_seg @ self._sensor_local[None])[..., 0]
-        q0 = q_seg[n:2 * n]
-        q_sensor = _mul(q0, self._mounts_conj[None])  # q_segment ⊗ q_mount*
-        # R_sensorᵀ = R_mount · R_segmentᵀ maps earth vectors into the sensor frame
-        to_sensor = self._r_mount[None] @ np.swapaxes(r_seg[n:2 * n], -1, -2)
-        omega_seg = quat.log_map(_mul(q_seg[:n] * self._conj_sign, q_seg[2 * n:])) / (2.0 * h)
-        gyr = (self._r_mount[None] @ omega_seg[..., None])[..., 0]
-        lin_acc = (p_sensor[2 * n:] - 2.0 * p_sensor[n:2 * n] + p_sensor[:n]) / (h * h)
-        lin_acc[..., 2] += GRAVITY
-        acc = (to_sensor @ lin_acc[..., None])[..., 0]
-        mag = to_sensor @ self._field
+        t = k / self.rate_hz
+        table = self._periodic_table() if n and k[-1] >= 0 else None
+        if table is None or k[-1] < table[0]:
+            clean = self._clean(k)
+        else:
+            k0, values = table
+            late = k >= k0
+            clean = np.empty((n, len(self.segments), 17))
+            clean[late] = values[(k[late] - k0) % len(values)]
+            if not late.all():
+                clean[~late] = self._clean(k[~late])
+        gyr, acc, mag = clean[..., 0:3], clean[..., 3:6], clean[..., 6:9]
         if self.noise:
             w = self._noise_rng.standard_normal((n, len(self.segments), 9))
             nz = self.sensor_noise
@@ -349,7 +390,7 @@ class SuitSimulator:
             acc = acc + nz.acc_m_s2 * w[..., 3:6]
             mag = mag + nz.mag_ut * w[..., 6:9]
         return {
-            name: SensorChunk(t, gyr[:, i], acc[:, i], mag[:, i], q_sensor[:, i], q0[:, i])
+            name: SensorChunk(t, gyr[:, i], acc[:, i], mag[:, i], clean[:, i, 9:13], clean[:, i, 13:17])
             for i, name in enumerate(self.segments)
         }
 

@@ -13,6 +13,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
+import numpy as np  # noqa: E402
+
 from skeleton import load_preset  # noqa: E402
 from skeleton.simulate import SuitSimulator, simulate_suit  # noqa: E402
 
@@ -27,6 +29,10 @@ def main() -> None:
         budget = 10 / 100.0
         print(f"{motion:6s} read(10) × 15 segments: {per_read * 1e3:.3f} ms  "
               f"(real-time budget {budget * 1e3:.0f} ms, ratio {per_read / budget:.4f})")
+        k = np.arange(10) + 5000
+        direct = min(timeit.repeat(lambda: sim._clean(k), number=200, repeat=5)) / 200
+        print(f"{motion:6s} same samples computed directly (no table): {direct * 1e3:.3f} ms  "
+              f"(ratio to budget {direct / budget:.4f}, to the tabulated read {direct / per_read:.1f})")
     whole = min(timeit.repeat(lambda: simulate_suit(model, "walk", 63.0, seed=0), number=1, repeat=3))
     print(f"walk   simulate_suit 63 s × 15 segments: {whole:.2f} s  (ratio to real time {whole / 63.0:.4f})")
 

@@ -149,3 +149,19 @@ def test_bad_arguments_are_refused(model):
         SuitSimulator(model, rate_hz=0.0)
     with pytest.raises(ValueError, match="n must be"):
         SuitSimulator(model).read(-1)
+
+
+@pytest.mark.parametrize("motion", ["walk", "squat", "arm-swing"])
+def test_tabulated_steady_motion_equals_the_motion_computed_directly(model, motion):
+    sim = SuitSimulator(model, motion, rate_hz=RATE, seed=3, noise=False)
+    sim.read(2500)  # well past the first repeat of the steady motion (10 s for the walk)
+    later = sim.read(50)
+    assert sim._table and len(sim._table[1]) in (1000, 250, 100)
+    direct = sim._clean(2500 + np.arange(50))
+    names = list(sim.segments)
+    for s in ("pelvis", "foot_r", "hand_l"):
+        i = names.index(s)
+        np.testing.assert_allclose(later[s].gyr, direct[:, i, 0:3], atol=1e-6)
+        np.testing.assert_allclose(later[s].acc, direct[:, i, 3:6], atol=1e-5)
+        np.testing.assert_allclose(later[s].mag, direct[:, i, 6:9], atol=1e-9)
+        np.testing.assert_allclose(np.abs(np.sum(later[s].q_sensor * direct[:, i, 9:13], axis=1)), 1.0, atol=1e-12)
