@@ -277,7 +277,7 @@ def publisher_main(args) -> int:
     stop_event = threading.Event()
     signal.signal(signal.SIGTERM, lambda *a: stop_event.set())
     clock = NodeClock(offset_s=100.0, drift_ppm=20.0)
-    with zenoh.open(build_config("node", connect=[args.endpoint])) as session:
+    with zenoh.open(build_config("node", connect=args.endpoint.split(","))) as session:
         nodes = {(s, seg): NodePublisher(session, s, seg) for s in suits for seg in SEGMENTS}
         position = 0
 
@@ -300,18 +300,20 @@ def publisher_main(args) -> int:
 
 
 def bench_scale(n_suits: int = 20, duration_s: float = 20.0, batch: int = 10, processes: int = 4,
-                verbose: bool = True) -> dict:
+                servers: int = 1, verbose: bool = True) -> dict:
     if verbose:
         print(f"scale: {n_suits} suits × 15 segments × 100 Hz = {n_suits * 1500} samples/s, batch {batch}, "
-              f"{processes} publisher processes, {duration_s:g} s")
-    server = Server()
-    suits = [f"scale{i:02d}" for i in range(n_suits)]
+              f"{processes} publisher processes, {servers} server process(es) (--suits partitions), "
+              f"{duration_s:g} s")
+    # server j owns the suits named "p<j>-…" (--suits 'p<j>-$*'); publishers connect to every server
+    suits = [f"p{i % servers}-s{i:02d}" for i in range(n_suits)]
+    srv = [Server("--suits", f"p{j}-$*") for j in range(servers)]
     groups = [suits[i::processes] for i in range(processes) if suits[i::processes]]
     pubs = []
     frames_per_suit: dict[str, int] = {}
     try:
         time.sleep(1.5)
-        with zenoh.open(build_config("client", connect=[server.endpoint])) as obs:
+        with zenoh.open(build_config("client", connect=[x.endpoint for x in srv])) as obs:
             lock = threading.Lock()
             counting = threading.Event()
 
@@ -324,17 +326,18 @@ def bench_scale(n_suits: int = 20, duration_s: float = 20.0, batch: int = 10, pr
             sub = obs.declare_subscriber("bodycap/*/pose", on_frame)
             for g in groups:
                 pubs.append(subprocess.Popen(
-                    [sys.executable, __file__, "publisher", "--pub-suits", ",".join(g), "--endpoint", server.endpoint,
+                    [sys.executable, __file__, "publisher", "--pub-suits", ",".join(g),
+                     "--endpoint", ",".join(x.endpoint for x in srv),
                      "--duration", str(duration_s + 4.0), "--batch", str(batch)],
                     stdout=subprocess.PIPE, text=True, cwd=REPO))
             for p in pubs:
                 p.stdout.readline()  # "ready"
             time.sleep(3.0)  # warm-up
-            cpu0, t0 = cpu_seconds(server.proc.pid), time.time()
+            cpu0, t0 = sum(cpu_seconds(x.proc.pid) for x in srv), time.time()
             counting.set()
             time.sleep(duration_s)
             counting.clear()
-            cpu1, t1 = cpu_seconds(server.proc.pid), time.time()
+            cpu1, t1 = sum(cpu_seconds(x.proc.pid) for x in srv), time.time()
             results = [json.loads(p.communicate(timeout=60)[0].strip().splitlines()[-1]) for p in pubs]
             time.sleep(1.0)
             replies = [json.loads(r.ok.payload.to_bytes()) for r in obs.get("bodycap/*/status", timeout=10)
@@ -344,7 +347,8 @@ def bench_scale(n_suits: int = 20, duration_s: float = 20.0, batch: int = 10, pr
         for p in pubs:
             if p.poll() is None:
                 p.kill()
-        server.close()
+        for x in srv:
+            x.close()
     sent = sum(r["sent_per_segment"] * len(r["suits"]) * len(SEGMENTS) for r in results)
     fused = sum(seg["samples"] for st in replies for seg in st["segments"])
     drops: dict[str, int] = {}
@@ -362,15 +366,15 @@ def bench_scale(n_suits: int = 20, duration_s: float = 20.0, batch: int = 10, pr
         line("samples published", sent, "")
         line("samples fused (status)", fused, "")
         line("samples lost (published − fused)", sent - fused, "", None)
-        print(f"  drops by reason: {drops or 'none'}")
-        line("server CPU (fraction of one core)", cpu, "cores")
+        print(f"  drops by reason: {drops or 'none'}; suits answering status: {len(replies)} of {n_suits}")
+        line("server CPU (cores, all server processes)", cpu, "cores")
         line("server CPU per 1000 samples/s", out["cpu_per_1000"] * 100, "% of a core")
         line("frames per suit per second (mean)", out["frame_rate_mean"], "Hz", 100.0, "higher")
         line("frames per suit per second (worst suit)", out["frame_rate_min"], "Hz", 95.0, "higher")
     return out
 
 
-def bench_sweep(counts=(20, 30, 40, 50), duration_s: float = 10.0, batch: int = 10) -> None:
+def bench_sweep(counts=(6, 8, 10, 12, 14, 16, 20), duration_s: float = 10.0, batch: int = 10) -> None:
     print(f"sweep: largest number of segments sustained at 100 Hz (batch {batch}, {duration_s:g} s each)")
     best = None
     for n in counts:
@@ -392,6 +396,7 @@ def main() -> int:
                                                                "publisher"))
     p.add_argument("--suits", type=int, default=20)
     p.add_argument("--batch", type=int, default=10)
+    p.add_argument("--servers", type=int, default=1, help="scale: server processes sharing the suits")
     p.add_argument("--duration", type=float, default=20.0)
     p.add_argument("--pub-suits", default="")
     p.add_argument("--endpoint", default="")
@@ -403,7 +408,7 @@ def main() -> int:
     if args.part in ("all", "latency"):
         bench_latency(min(args.duration, 15.0))
     if args.part in ("all", "scale"):
-        bench_scale(args.suits, args.duration, args.batch)
+        bench_scale(args.suits, args.duration, args.batch, servers=args.servers)
     if args.part in ("all", "sweep"):
         bench_sweep(batch=args.batch)
     return 0
