@@ -117,3 +117,18 @@ def test_bad_or_traversing_session_ids_never_reach_a_file(served, path):
     r = http.get(path)
     assert r.status_code in (404, 422), (path, r.status_code, r.text)
     assert r.headers["content-type"].startswith("application/json")
+
+
+def test_analysis_endpoint_summarises_a_finished_session(served, tmp_path):
+    from tests.sessions.helpers import simulated_session
+
+    rec, http = served
+    path = simulated_session(rec.sessions_dir, suit="ana", duration_s=6.0, calibrate_at_s=2.5)
+    r = http.get(f"/sessions/{path.stem}/analysis", timeout=60)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["suit"] == "ana" and len(body["segments"]) == 15
+    knee = next(j for j in body["joints"] if j["joint"] == "knee_l" and j["angle"] == "flexion")
+    assert knee["range_of_motion_deg"] > 20
+    assert all(s["dropped"] == 0 for s in body["segments"])
+    assert http.get("/sessions/nope_20200101T000000Z/analysis").status_code == 404
