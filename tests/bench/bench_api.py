@@ -4,7 +4,8 @@ Run: ``.venv/bin/python tests/bench/bench_api.py [--clients 100] [--seconds 10]`
 
 A server process runs the real API (``api.create_app`` + ``api.HttpServer``) over a synthetic
 runtime view producing 15-segment frames at ``--rate`` Hz (the filter pipeline is left out so
-the figures are the API's own).  Client processes (asyncio, ``websockets``) hold the fast
+the figures are the API's own); ``--runtime real`` runs ``bodycap serve`` with a ``bodycap node
+sim`` suit instead (server CPU then includes fusion and frame assembly).  Client processes (asyncio, ``websockets``) hold the fast
 clients; each records, for every frame, its sequence number and its age on arrival (receive
 time − frame server time, same machine clock).  Three runs of ``--seconds`` each, printed side
 by side: the fast clients alone; with one slow client that acknowledges (window 1) and reads
@@ -121,8 +122,8 @@ def stream_drops(url: str) -> dict[str, float]:
 
 
 def run_scenario(url: str, server_pid: int, clients: int, seconds: float, slow: str | None,
-                 workers: int = 2) -> dict:
-    ws_url = url.replace("http://", "ws://") + "/api/v1/suits/s1/stream"
+                 workers: int = 2, suit: str = "s1") -> dict:
+    ws_url = url.replace("http://", "ws://") + f"/api/v1/suits/{suit}/stream"
     warmup = 3.0 + clients * 0.01
     t_start = time.time() + warmup
     t_end = t_start + seconds
@@ -176,11 +177,58 @@ def run_scenario(url: str, server_pid: int, clients: int, seconds: float, slow: 
     return out
 
 
+def stop_process(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def start_real_runtime(rate: float):
+    """``bodycap serve`` + ``bodycap node sim`` (suit ``bench``) on free loopback ports."""
+    import socket
+
+    import httpx
+
+    def free_port() -> int:
+        with socket.socket() as sock:
+            sock.bind(("127.0.0.1", 0))
+            return sock.getsockname()[1]
+
+    import shlex
+
+    cli = shlex.split(os.environ["BODYCAP_CLI"]) if os.environ.get("BODYCAP_CLI") else [sys.executable, "-m", "server.cli"]
+    endpoint, http_port = f"tcp/127.0.0.1:{free_port()}", free_port()
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    server = subprocess.Popen([*cli, "serve", "--zenoh-listen", endpoint, "--http", f"127.0.0.1:{http_port}",
+                               "--no-record", "--suits", "bench", "--rate", f"{rate:g}", "--auto-calibrate", "n-pose"],
+                              cwd=REPO, env=env, stdout=subprocess.DEVNULL)
+    node = subprocess.Popen([*cli, "node", "sim", "--suit", "bench", "--zenoh-connect", endpoint],
+                            cwd=REPO, env=env, stdout=subprocess.DEVNULL)
+    url = f"http://127.0.0.1:{http_port}"
+    deadline = time.time() + 60
+    while time.time() < deadline:
+        try:
+            if any(s["suit"] == "bench" and s["frames"] > 100 for s in httpx.get(url + "/api/v1/suits").json()):
+                return server, node, url
+        except (httpx.HTTPError, ValueError):
+            pass
+        time.sleep(0.5)
+    stop_process(node)
+    stop_process(server)
+    raise SystemExit("bench_api: the real runtime did not start streaming within 60 s")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--clients", type=int, default=100)
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--rate", type=float, default=100.0)
+    parser.add_argument("--runtime", choices=("synthetic", "real"), default="synthetic",
+                        help="synthetic frames (the API alone) or bodycap serve + node sim (the whole server)")
     parser.add_argument("--serve", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--worker", choices=("fast", "slow-ack", "slow-noack"), help=argparse.SUPPRESS)
     parser.add_argument("--url", help=argparse.SUPPRESS)
@@ -195,20 +243,32 @@ def main() -> int:
         print(json.dumps(results))
         return 0
 
-    server = subprocess.Popen([sys.executable, str(HERE), "--serve", "--rate", str(args.rate)],
-                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-    try:
+    node = None
+    if args.runtime == "real":
+        server, node, url = start_real_runtime(args.rate)
+        suit = "bench"
+    else:
+        server = subprocess.Popen([sys.executable, str(HERE), "--serve", "--rate", str(args.rate)],
+                                  stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         url = server.stdout.readline().strip()
-        print(f"bench_api: {args.clients} WebSocket clients, {args.rate:g} Hz, 15-segment frames, "
-              f"{args.seconds:g} s per run, server {url} (pid {server.pid}), {os.cpu_count()} cores")
+        suit = "s1"
+    try:
+        print(f"bench_api: {args.clients} WebSocket clients, {args.rate:g} Hz, 15-segment frames "
+              f"({args.runtime} runtime), {args.seconds:g} s per run, server {url} (pid {server.pid}), "
+              f"{os.cpu_count()} cores")
         runs = {
-            "fast only": run_scenario(url, server.pid, args.clients, args.seconds, None),
-            "+ slow (acks)": run_scenario(url, server.pid, args.clients, args.seconds, "slow-ack"),
-            "+ slow (no acks)": run_scenario(url, server.pid, args.clients, args.seconds, "slow-noack"),
+            "fast only": run_scenario(url, server.pid, args.clients, args.seconds, None, suit=suit),
+            "+ slow (acks)": run_scenario(url, server.pid, args.clients, args.seconds, "slow-ack", suit=suit),
+            "+ slow (no acks)": run_scenario(url, server.pid, args.clients, args.seconds, "slow-noack", suit=suit),
         }
     finally:
-        server.stdin.close()
-        server.wait(20)
+        if node is not None:
+            stop_process(node)
+        if args.runtime == "real":
+            stop_process(server)
+        else:
+            server.stdin.close()
+            server.wait(20)
     rows = [("fast clients", "clients", "{:.0f}"),
             ("min frames received / produced", "min_fraction", "{:.4f}"),
             ("mean frames received / produced", "mean_fraction", "{:.4f}"),
