@@ -45,6 +45,11 @@ def walk_result():
     cal = calibrate(model, "n-pose", {s: q[window] for s, q in est.items()}, {s: rec[s].gyr[window] for s in rec})
     segments = cal.apply_all(est)
     truth = {s: c.q_segment for s, c in rec.items()}
+    # the bank is the contract's estimator: estimate(..., "two-stage-ekf") gives the same numbers
+    head = slice(0, int(5 * RATE))
+    c = rec["foot_l"]
+    one = estimators.estimate(c.gyr[head], c.acc[head], c.mag[head], RATE, method="two-stage-ekf")
+    np.testing.assert_allclose(one, est["foot_l"][head], atol=1e-9)
     return model, t, cal, segments, truth
 
 
