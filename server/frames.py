@@ -26,6 +26,9 @@ import numpy as np
 from estimators import quaternion as qt
 from server.schemas import SkeletonFrame
 
+_VALIDATE = SkeletonFrame.__pydantic_validator__.validate_python
+_SERIALIZE = SkeletonFrame.__pydantic_serializer__.to_json
+
 # rounding of published values: 1e-6 in a quaternion is ~1e-4 degrees; positions to 10 µm
 Q_DECIMALS = 6
 POS_DECIMALS = 5
@@ -290,8 +293,8 @@ class FrameAssembler:
             doc = {"suit": s.suit, "seq": s.seq, "time": s.time, "segments": seg_json, "joints": joint_json}
             # validating the plain dict and serialising the model (both in pydantic-core) is
             # ~3x cheaper than model_construct per segment plus json.dumps, and proves the schema
-            frame = SkeletonFrame.model_validate(doc)
-            data = frame.model_dump_json().encode()
+            frame = _VALIDATE(doc)
+            data = _SERIALIZE(frame)
             out.append(AssembledFrame(frame, data, {name: q_all[k, self.col[name]] for name in present}))
         return out
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import logging
 
-import numpy as np
 import zenoh
 
 from server import keys
@@ -41,16 +40,18 @@ class Publishers:
             pub = self._pose[suit] = self.session.declare_publisher(keys.pose(suit), encoding=JSON)
         pub.put(data)
 
-    def orientations(self, suit: str, frame, q_segments: dict[str, np.ndarray]) -> None:
-        """One SegmentOrientation message per segment with data in ``frame``."""
-        for name, q in q_segments.items():
+    def orientations(self, suit: str, frame, names) -> None:
+        """One SegmentOrientation message per segment of ``names`` (segments with data in ``frame``)."""
+        head = f'{{"suit":"{suit}","segment":"'
+        tail_time = f'","time":{frame.time!r},"orientation":'
+        for name in names:
             pub = self._orientation.get((suit, name))
             if pub is None:
                 pub = self._orientation[(suit, name)] = self.session.declare_publisher(
                     keys.orientation(suit, name), encoding=JSON)
-            msg = {"suit": suit, "segment": name, "time": frame.time,
-                   "orientation": np.round(q, 6).tolist(), "status": frame.segments[name].status}
-            pub.put(json.dumps(msg, separators=(",", ":")).encode())
+            seg = frame.segments[name]
+            # the frame's rounded values, formatted by hand (the SegmentOrientation schema)
+            pub.put(f'{head}{name}{tail_time}{json.dumps(seg.orientation)},"status":"{seg.status}"}}'.encode())
 
     def _on_query(self, query: zenoh.Query) -> None:
         try:

@@ -17,7 +17,7 @@ import pytest
 
 from pipeline_helpers import FrameCollector, client_session, free_port, query_status, spawn, stop, wait_until
 from server import wire
-from server.schemas import SkeletonFrame, SuitStatus
+from server.schemas import SegmentOrientation, SkeletonFrame, SuitStatus
 
 SUIT = "t1"
 KILLED = "thigh_l"
@@ -103,6 +103,21 @@ def test_status_queryable_answers_with_the_suit_status(live):
         assert seg.clock_offset_s is not None and seg.latency_ms is not None
     wildcard = query_status(live.session, "bodycap/*/status")
     assert [k for k, _ in wildcard] == [f"bodycap/{SUIT}/status"]
+
+
+def test_orientation_messages_carry_each_segments_calibrated_orientation(live):
+    got = []
+    sub = live.session.declare_subscriber(f"bodycap/{SUIT}/orientation/*", lambda smp: got.append(
+        (str(smp.key_expr), smp.payload.to_bytes())))
+    try:
+        time.sleep(1.0)
+    finally:
+        sub.undeclare()
+    keys_seen = {k for k, _ in got}
+    assert keys_seen == {f"bodycap/{SUIT}/orientation/{s}" for s in FULL_BODY}
+    assert 15 <= len(got) / 15 <= 35, "about 25 messages per segment per second by default"
+    msg = SegmentOrientation.model_validate_json(got[-1][1])
+    assert msg.suit == SUIT and msg.status == "ok" and abs(np.linalg.norm(msg.orientation) - 1) < 1e-5
 
 
 def test_suits_outside_the_servers_keyexpr_are_ignored(live):
