@@ -1,8 +1,8 @@
 """A simulated IMU suit: known segment motions seen through randomly mounted sensors.
 
-The subject first stands still in the N-pose for ``n_pose_s`` seconds, then blends (over one
-second) into a periodic motion — ``walk`` (gait), ``arm-swing``, ``squat`` or ``still`` — that
-goes on forever.  Joint motions are scripted as short Fourier series of the anatomical joint
+The subject first stands still in the N-pose (or, with ``start_pose="t-pose"``, the T-pose)
+for ``n_pose_s`` seconds, then blends (over one second) into a periodic motion — ``walk``
+(gait), ``arm-swing``, ``squat`` or ``still`` — that goes on forever.  Joint motions are scripted as short Fourier series of the anatomical joint
 angles of :data:`skeleton.kinematics.JOINTS`, so the truth is exact and in the same
 conventions as :func:`skeleton.joint_angles`.
 
@@ -182,13 +182,16 @@ class SuitSimulator:
 
     def __init__(self, model: BodyModel, motion: str = "walk", rate_hz: float = 100.0, seed: int = 0,
                  n_pose_s: float = 3.0, noise: bool = True, sensor_noise: SensorNoise = SensorNoise(),
-                 earth_field_ut: tuple[float, float, float] = EARTH_FIELD_UT):
+                 earth_field_ut: tuple[float, float, float] = EARTH_FIELD_UT, start_pose: str = "n-pose"):
         if motion not in _MOTIONS:
             raise ValueError(f"unknown motion {motion!r}; choose one of {', '.join(MOTIONS)}")
         if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise ValueError(f"rate_hz must be a positive number, got {rate_hz!r}")
         if not (math.isfinite(n_pose_s) and n_pose_s >= 0):
             raise ValueError(f"n_pose_s must be ≥ 0 s, got {n_pose_s!r}")
+        if start_pose not in ("n-pose", "t-pose"):
+            raise ValueError(f"start_pose must be 'n-pose' or 't-pose', got {start_pose!r}")
+        self.start_pose = start_pose
         self.model = model
         self.motion = motion
         self.rate_hz = float(rate_hz)
@@ -222,6 +225,7 @@ class SuitSimulator:
         self._hnum = np.zeros((s_count, 3, harmonics))
         self._shift = np.zeros(s_count)
         self._signs = np.ones((s_count, 3))
+        self._start = np.zeros((s_count, 3))  # anatomical angles of the starting pose
         onehot = np.zeros((s_count, 3, 3))
         for i, n in enumerate(names):
             joint = JOINT_OF_CHILD.get(n)
@@ -235,6 +239,8 @@ class SuitSimulator:
             if alternate and n.endswith("_r"):
                 self._shift[i] = math.pi
             for slot, angle_name in enumerate(angle_names):
+                if start_pose == "t-pose" and kind == "shoulder" and angle_name == "abduction":
+                    self._start[i, slot] = math.pi / 2  # arms raised sideways, palms down
                 mean, terms = spec.get(kind, {}).get(angle_name, (0.0, [])) if kind else (0.0, [])
                 self._mean[i, slot] = math.radians(mean)
                 for h, (hn, amp, ph) in enumerate(terms):
@@ -296,6 +302,8 @@ class SuitSimulator:
         else:
             env = _envelope(tau)
             angles = env[:, None, None] * angles
+            if self.start_pose != "n-pose":
+                angles = angles + (1.0 - env)[:, None, None] * self._start[None]
             dist = self._speed * _envelope_integral(tau)
         half = (0.5 * angles) * self._signs[None]  # (T, S, 3), per slot of each segment's sequence
         elem = np.empty(half.shape + (4,))

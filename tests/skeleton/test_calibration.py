@@ -179,3 +179,14 @@ def test_with_true_sensor_orientations_calibrated_joint_angles_are_exact(model, 
     ref = joint_angles(model, {s: c.q_segment for s, c in rec.items()})
     for j in ref:
         np.testing.assert_allclose(got[j].degrees, ref[j].degrees, atol=1e-6, err_msg=j)
+
+
+def test_a_simulated_t_pose_start_calibrates_exactly(model):
+    rec = simulate_suit(model, "arm-swing", 7.0, rate_hz=RATE, seed=13, n_pose_s=3.0, start_pose="t-pose")
+    quats, gyr = _window(rec, 0.8, 2.8)
+    cal = calibrate(model, "t-pose", quats, gyr)
+    got = joint_angles(model, cal.apply_all({s: c.q_sensor for s, c in rec.items()}))
+    ref = joint_angles(model, {s: c.q_segment for s, c in rec.items()})
+    np.testing.assert_allclose(ref["shoulder_l"].degrees[:250, 0], 90.0, atol=1e-9)  # the T-pose held
+    for j in ref:
+        np.testing.assert_allclose(got[j].degrees, ref[j].degrees, atol=1e-6, err_msg=j)
