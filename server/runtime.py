@@ -102,6 +102,7 @@ class _Suit:
         self.order = [s.name for s in model.segments]
         self.segments: dict[str, _Segment] = {}
         self.calibration = None
+        self.calibrated: frozenset[str] = frozenset()  # segments of the calibration
         self.calibration_pose: str | None = None
         self.mounts: MountMap | None = None
         self.seq = 0
@@ -223,7 +224,7 @@ class Runtime:
             return "missing"
         if seg.alive is False or now - seg.last_recv > self.config.stale_after_s:
             return "stale"
-        if suit.calibration is not None and seg.name in suit.calibration.segments:
+        if seg.name in suit.calibrated:
             return "ok"
         return "uncalibrated"
 
@@ -371,6 +372,7 @@ class Runtime:
         t0 = time.perf_counter()
         now = time.monotonic()
         frame_time = now_wall - self.config.frame_delay_s
+        stale_before = now - self.config.stale_after_s
         groups: dict[tuple[str, float], list] = {}
         with self._lock:
             for suit in self._suits.values():
@@ -378,13 +380,17 @@ class Runtime:
                 names = []
                 q0s, q1s, us = [], [], []
                 any_fresh = False
-                for name in suit.assembler.names:
-                    seg = suit.segments.get(name)
-                    st = self._status_of(suit, seg, now)
-                    status[name] = st
-                    if st == "missing":
+                segments, calibrated = suit.segments, suit.calibrated
+                for name in suit.assembler.names:  # inlined _status_of: this loop runs per segment per tick
+                    seg = segments.get(name)
+                    if seg is None or seg.last_recv is None:
+                        status[name] = "missing"
                         continue
-                    any_fresh |= st != "stale"
+                    if seg.alive is False or seg.last_recv < stale_before:
+                        status[name] = "stale"
+                    else:
+                        status[name] = "ok" if name in calibrated else "uncalibrated"
+                        any_fresh = True
                     q0, q1, u = seg.history.bracket(frame_time)
                     names.append(name)
                     q0s.append(q0)
@@ -498,7 +504,7 @@ class Runtime:
                     latency_ms=round(float(np.median(seg.latency_ms)), 3) if seg.latency_ms else None,
                     clock_offset_s=_finite_or_none(getattr(aligner, "offset_s", None)),
                     clock_drift_ppm=_finite_or_none(getattr(aligner, "drift_ppm", None)),
-                    calibrated=s.calibration is not None and name in s.calibration.segments,
+                    calibrated=name in s.calibrated,
                 ))
             return SuitStatus(suit=suit, body_model=s.preset, height_m=s.height_m,
                               frame_rate_hz=self.config.frame_rate_hz, frames=s.seq,
@@ -555,6 +561,7 @@ class Runtime:
             if s.model is not model:
                 raise CalibrationRefused(f"the body model of suit {suit} changed during calibration: retry")
             s.calibration = calibration
+            s.calibrated = frozenset(calibration.segments)
             s.calibration_pose = calibration.pose if pose != "heading-reset" else s.calibration_pose
             s.mounts = mounts
         if self.recorder is not None:
@@ -587,6 +594,7 @@ class Runtime:
                 raise ValueError(f"unknown body model preset {preset!r}: {err}") from err
             if preset != s.preset:
                 s.calibration = None  # a different segment tree: the old calibration does not apply
+                s.calibrated = frozenset()
                 s.calibration_pose = None
                 s.mounts = None
             s.preset, s.height_m, s.model, s.assembler = preset, height, model, assembler

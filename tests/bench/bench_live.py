@@ -90,7 +90,7 @@ def bench_components() -> None:
     from server.runtime import Runtime, RuntimeConfig
     from skeleton.simulate import simulate_suit
 
-    print("components (in-process, no zenoh): filter worker and frame assembly")
+    print("components (in-process, no zenoh; CPU time of this process, robust to a busy machine)")
     model = skeleton.load_preset("full_body")
     chunks = simulate_suit(model, "walk", 3.0, seed=1)
     for suits, batch in ((1, 1), (20, 1), (20, 10)):
@@ -105,18 +105,18 @@ def bench_components() -> None:
                     b = wire.decode_batch(wire.encode_batch(7, i, t_us, c.gyr[sl], c.acc[sl], c.mag[sl]))
                     items.append(SampleItem(f"s{s}", seg, b, b"", time.time(), False))
             drains.append(items)
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         for items in drains:
             rt.process(items)
-        dt = time.perf_counter() - t0
+        dt = time.process_time() - t0
         n = 200 * suits * 15
         line(f"worker: {suits} suit(s), batch {batch}: µs per sample", dt / n * 1e6, "µs")
         for _ in range(3):
             rt.tick(time.time())
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         for _ in range(50):
             rt.tick(time.time())
-        tick = (time.perf_counter() - t0) / 50
+        tick = (time.process_time() - t0) / 50
         line(f"frames: {suits} suit(s): ms per tick", tick * 1e3, "ms")
     import estimators
 
@@ -125,18 +125,18 @@ def bench_components() -> None:
         idx = np.arange(k)
         g, a, m = np.zeros((k, 3)), np.tile([0, 0, 9.81], (k, 1)), np.tile([0, 20.0, -40.0], (k, 1))
         bank.step(idx, g, a, m, np.full(k, 0.01))
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         for _ in range(100):
             bank.step(idx, g, a, m, np.full(k, 0.01))
-        line(f"estimators.FilterBank.step with {k} instances", (time.perf_counter() - t0) / 100 * 1e3, "ms")
+        line(f"estimators.FilterBank.step with {k} instances", (time.process_time() - t0) / 100 * 1e3, "ms")
     q = {s: np.tile([1.0, 0, 0, 0], (20, 1)) for s in SEGMENTS}
     for name, fn in (("skeleton.forward_kinematics, 20 suits", lambda: skeleton.forward_kinematics(model, q)),
                      ("skeleton.joint_angles, 20 suits", lambda: skeleton.joint_angles(model, q, unwrap=False))):
         fn()
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         for _ in range(50):
             fn()
-        line(name, (time.perf_counter() - t0) / 50 * 1e3, "ms")
+        line(name, (time.process_time() - t0) / 50 * 1e3, "ms")
 
 
 # ------------------------------------------------------------------------------------------------
