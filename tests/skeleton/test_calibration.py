@@ -190,3 +190,18 @@ def test_a_simulated_t_pose_start_calibrates_exactly(model):
     np.testing.assert_allclose(ref["shoulder_l"].degrees[:250, 0], 90.0, atol=1e-9)  # the T-pose held
     for j in ref:
         np.testing.assert_allclose(got[j].degrees, ref[j].degrees, atol=1e-6, err_msg=j)
+
+
+@pytest.mark.parametrize("preset", ["lower_body", "upper_body", "arm"])
+def test_every_preset_simulates_and_calibrates(preset):
+    body = load_preset(preset, 1.62)
+    rec = simulate_suit(body, "arm-swing" if preset == "arm" else "walk", 6.0, rate_hz=RATE, seed=2)
+    assert set(rec) == set(body.names)
+    quats, gyr = _window(rec, 0.8, 2.8)
+    cal = calibrate(body, "n-pose", quats, gyr)
+    assert cal.heading_segment == ("torso" if preset == "arm" else "pelvis")
+    got = joint_angles(body, cal.apply_all({s: c.q_sensor for s, c in rec.items()}))
+    ref = joint_angles(body, {s: c.q_segment for s, c in rec.items()})
+    assert got and set(got) == set(ref)
+    for j in ref:
+        np.testing.assert_allclose(got[j].degrees, ref[j].degrees, atol=1e-6, err_msg=j)
