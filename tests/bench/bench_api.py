@@ -57,50 +57,55 @@ def _seq_time(message: str) -> tuple[int, float]:
     return seq, float(message[j:message.index(",", j)])
 
 
-async def fast_client(url: str, t_start: float, t_end: float) -> dict:
-    import websockets
+WINDOW = [float("inf"), float("inf")]  # measurement window, set once every client is connected
 
+
+async def fast_client(ws) -> dict:
     seqs, ages = [], []
-    async with websockets.connect(url, max_queue=None, open_timeout=30) as ws:
-        while True:
-            remaining = t_end - time.time()
-            if remaining <= 0:
-                break
-            try:
-                message = await asyncio.wait_for(ws.recv(), remaining)
-            except TimeoutError:
-                break
-            now = time.time()
-            seq, t = _seq_time(message)
-            if now >= t_start and t >= t_start:
-                seqs.append(seq)
-                ages.append(now - t)
+    while time.time() < WINDOW[1]:
+        try:
+            message = await asyncio.wait_for(ws.recv(), 1.0)
+        except TimeoutError:
+            continue
+        now = time.time()
+        seq, t = _seq_time(message)
+        if now >= WINDOW[0] and t >= WINDOW[0] and now < WINDOW[1]:
+            seqs.append(seq)
+            ages.append(now - t)
+    await ws.close()
     return {"seqs": seqs, "ages": ages}
 
 
-async def slow_client(url: str, t_start: float, t_end: float, ack: bool) -> dict:
+async def slow_client(ws, ack: bool) -> dict:
     """Reads 5 frames/s; with ``ack`` it uses window 1 and acknowledges each frame it consumed."""
-    import websockets
-
     lags = []
-    async with websockets.connect(url + ("?window=1" if ack else ""), open_timeout=30, max_queue=16) as ws:
-        while time.time() < t_end:
-            message = await ws.recv()
-            now = time.time()
-            seq, t = _seq_time(message)
-            if now >= t_start:
-                lags.append(now - t)  # the newest frame is at most one frame period old
-            await asyncio.sleep(0.2)
-            if ack:
-                await ws.send(json.dumps({"ack": seq}))
+    while time.time() < WINDOW[1]:
+        message = await ws.recv()
+        now = time.time()
+        seq, t = _seq_time(message)
+        if WINDOW[0] <= now < WINDOW[1]:
+            lags.append(now - t)  # the newest frame is at most one frame period old
+        await asyncio.sleep(0.2)
+        if ack:
+            await ws.send(json.dumps({"ack": seq}))
+    await ws.close()
     return {"lags": lags}
 
 
-async def worker_main(url: str, mode: str, clients: int, t_start: float, t_end: float) -> list[dict]:
+async def worker_main(url: str, mode: str, clients: int) -> list[dict]:
+    """Connect every client, say ``ready``, read the window ``t_start t_end`` from stdin, measure."""
+    import websockets
+
     if mode == "fast":
-        tasks = [fast_client(url, t_start, t_end) for _ in range(clients)]
+        sockets = [await websockets.connect(url, max_queue=None, open_timeout=60) for _ in range(clients)]
+        tasks = [asyncio.create_task(fast_client(ws)) for ws in sockets]
     else:
-        tasks = [slow_client(url, t_start, t_end, ack=(mode == "slow-ack"))]
+        ws = await websockets.connect(url + ("?window=1" if mode == "slow-ack" else ""), open_timeout=60,
+                                      max_queue=16)
+        tasks = [asyncio.create_task(slow_client(ws, ack=(mode == "slow-ack")))]
+    print("ready", flush=True)
+    line = await asyncio.get_running_loop().run_in_executor(None, sys.stdin.readline)
+    WINDOW[0], WINDOW[1] = map(float, line.split())
     return await asyncio.gather(*tasks)
 
 
@@ -108,6 +113,16 @@ async def worker_main(url: str, mode: str, clients: int, t_start: float, t_end: 
 def cpu_seconds(pid: int) -> float:
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def stream_clients(url: str) -> float:
+    import httpx
+
+    time.sleep(1.0)
+    for line in httpx.get(url + "/metrics", timeout=10).text.splitlines():
+        if line.startswith('bodycap_stream_clients{transport="ws"}'):
+            return float(line.rsplit(" ", 1)[1])
+    return float("nan")
 
 
 def stream_drops(url: str) -> dict[str, float]:
@@ -124,19 +139,21 @@ def stream_drops(url: str) -> dict[str, float]:
 def run_scenario(url: str, server_pid: int, clients: int, seconds: float, slow: str | None,
                  workers: int = 2, suit: str = "s1") -> dict:
     ws_url = url.replace("http://", "ws://") + f"/api/v1/suits/{suit}/stream"
-    warmup = 3.0 + clients * 0.01
-    t_start = time.time() + warmup
-    t_end = t_start + seconds
     procs = []
     per = [clients // workers + (1 if i < clients % workers else 0) for i in range(workers)]
-    for n in per:
-        procs.append(subprocess.Popen([sys.executable, str(HERE), "--worker", "fast", "--url", ws_url,
-                                       "--clients", str(n), "--t-start", str(t_start), "--t-end", str(t_end)],
-                                      stdout=subprocess.PIPE, text=True))
-    if slow:
-        procs.append(subprocess.Popen([sys.executable, str(HERE), "--worker", slow, "--url", ws_url,
-                                       "--clients", "1", "--t-start", str(t_start), "--t-end", str(t_end)],
-                                      stdout=subprocess.PIPE, text=True))
+    modes = [("fast", n) for n in per] + ([(slow, 1)] if slow else [])
+    for mode, n in modes:
+        procs.append(subprocess.Popen([sys.executable, str(HERE), "--worker", mode, "--url", ws_url,
+                                       "--clients", str(n)],
+                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True))
+    for p in procs:
+        if p.stdout.readline().strip() != "ready":
+            raise SystemExit("bench_api: a client worker failed to connect")
+    t_start = time.time() + 2.0  # let every client settle
+    t_end = t_start + seconds
+    for p in procs:
+        p.stdin.write(f"{t_start!r} {t_end!r}\n")
+        p.stdin.flush()
     time.sleep(max(0.0, t_start - time.time()))
     cpu0, wall0, drops0 = cpu_seconds(server_pid), time.time(), stream_drops(url)
     time.sleep(max(0.0, t_end - time.time()))
@@ -144,7 +161,7 @@ def run_scenario(url: str, server_pid: int, clients: int, seconds: float, slow: 
     results = []
     for p in procs:
         out, _ = p.communicate(timeout=120)
-        results.extend(json.loads(out))
+        results.extend(json.loads(out.strip().splitlines()[-1]))
     fast = [r for r in results if "seqs" in r]
     fractions, medians, ages = [], [], []
     for r in fast:
@@ -229,17 +246,17 @@ def main() -> int:
     parser.add_argument("--rate", type=float, default=100.0)
     parser.add_argument("--runtime", choices=("synthetic", "real"), default="synthetic",
                         help="synthetic frames (the API alone) or bodycap serve + node sim (the whole server)")
+    parser.add_argument("--scenarios", default="fast,ack,noack",
+                        help="runs, in order: fast (fast clients only), ack / noack (plus one slow client)")
     parser.add_argument("--serve", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--worker", choices=("fast", "slow-ack", "slow-noack"), help=argparse.SUPPRESS)
     parser.add_argument("--url", help=argparse.SUPPRESS)
-    parser.add_argument("--t-start", type=float, help=argparse.SUPPRESS)
-    parser.add_argument("--t-end", type=float, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.serve:
         serve(args.rate)
         return 0
     if args.worker:
-        results = asyncio.run(worker_main(args.url, args.worker, args.clients, args.t_start, args.t_end))
+        results = asyncio.run(worker_main(args.url, args.worker, args.clients))
         print(json.dumps(results))
         return 0
 
@@ -256,11 +273,13 @@ def main() -> int:
         print(f"bench_api: {args.clients} WebSocket clients, {args.rate:g} Hz, 15-segment frames "
               f"({args.runtime} runtime), {args.seconds:g} s per run, server {url} (pid {server.pid}), "
               f"{os.cpu_count()} cores")
-        runs = {
-            "fast only": run_scenario(url, server.pid, args.clients, args.seconds, None, suit=suit),
-            "+ slow (acks)": run_scenario(url, server.pid, args.clients, args.seconds, "slow-ack", suit=suit),
-            "+ slow (no acks)": run_scenario(url, server.pid, args.clients, args.seconds, "slow-noack", suit=suit),
-        }
+        scenarios = {"fast": ("fast only", None), "ack": ("+ slow (acks)", "slow-ack"),
+                     "noack": ("+ slow (no acks)", "slow-noack")}
+        runs = {}
+        for key in args.scenarios.split(","):
+            name, slow = scenarios[key]
+            runs[name] = run_scenario(url, server.pid, args.clients, args.seconds, slow, suit=suit)
+            runs[name]["clients_left"] = stream_clients(url)
     finally:
         if node is not None:
             stop_process(node)
@@ -277,6 +296,7 @@ def main() -> int:
             ("worst client's median (ms)", "worst_client_median_ms", "{:.2f}"),
             ("server CPU (% of one core)", "server_cpu_pct", "{:.1f}"),
             ("machine load average (1 min)", "machine_load", "{:.2f}"),
+            ("stream clients left 1 s after the run", "clients_left", "{:.0f}"),
             ("skipped: queue full (frames)", "dropped_queue", "{:.0f}"),
             ("skipped: credit window (frames)", "dropped_credit", "{:.0f}"),
             ("skipped: write buffer (frames)", "dropped_write_buffer", "{:.0f}"),
@@ -288,9 +308,11 @@ def main() -> int:
     for label, key, fmt in rows:
         cells = [fmt.format(runs[n][key]) if key in runs[n] else "-" for n in names]
         print(f"{label:36s}" + "".join(f"{c:>18s}" for c in cells))
-    base = runs["fast only"]["median_latency_ms"]
-    for n in names[1:]:
-        print(f"ratio median age {n!r} / 'fast only': {runs[n]['median_latency_ms'] / base:.2f}")
+    if "fast only" in runs:
+        base = runs["fast only"]["median_latency_ms"]
+        for n in names:
+            if n != "fast only":
+                print(f"ratio median age {n!r} / 'fast only': {runs[n]['median_latency_ms'] / base:.2f}")
     return 0
 
 
