@@ -32,7 +32,8 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
-from mcap.writer import CompressionType, Writer
+
+from server.mcap_writer import LeanWriter
 
 FORMAT_VERSION = "1"
 PROFILE = "bodycap"
@@ -334,7 +335,7 @@ class SessionWriter:
         self._parents: dict[str, str | None] = body_parents(self.config)
         self._file = open(self.path, "xb", buffering=256 * 1024)
         try:
-            self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+            self._writer = LeanWriter(self._file, chunk_size=chunk_size)
             self._writer.start(profile=PROFILE, library=f"bodycap {_version()}")
             self._schemas: dict[str, int] = {}
             self._channels: dict[str, int] = {}
@@ -374,42 +375,51 @@ class SessionWriter:
 
     # -- records ---------------------------------------------------------------------------
     def write_raw(self, segment: str, payload: bytes, batch: Any, recv_ns: int) -> None:
-        """One wire batch: the exact bytes on ``/raw/<segment>``, each sample on ``/imu/<segment>``."""
-        meta = {"suit": self.suit, "segment": segment}
-        raw_cid = self._channel(f"/raw/{segment}", None, {**meta, "format": "docs/wire-format.md"})
-        imu_cid = self._channel(f"/imu/{segment}", "bodycap.ImuSample", meta)
-        self.segments.add(segment)
+        """One wire batch: the exact bytes on ``/raw/<segment>``, each sample on ``/imu/<segment>``.
+
+        Plain Python per sample (no numpy call per batch): batches are small and many.
+        """
+        topic = "/raw/" + segment
+        raw_cid = self._channels.get(topic)
+        if raw_cid is None:
+            meta = {"suit": self.suit, "segment": segment}
+            raw_cid = self._channel(topic, None, {**meta, "format": "docs/wire-format.md"})
+            self._channel("/imu/" + segment, "bodycap.ImuSample", meta)
+            self.segments.add(segment)
+        imu_cid = self._channels["/imu/" + segment]
         recv_ns = int(recv_ns)
-        self._add(raw_cid, recv_ns, bytes(payload), int(batch.seq))
-        t_us = np.asarray(batch.t_us, dtype=np.int64)
-        n = len(t_us)
+        seq0 = int(batch.seq)
+        self._add(raw_cid, recv_ns, bytes(payload), seq0)
+        t_list = batch.t_us.tolist()
+        n = len(t_list)
         if n == 0:
             return
-        # sample time on the server clock: receive time minus how long before the last sample
-        # of the batch it was taken (node clock); good enough to plot, exact values are in t_us
-        sample_ns = recv_ns - (int(t_us[-1]) - t_us) * 1000
-        gyr = np.asarray(batch.gyr, dtype=float).reshape(n, 3)
-        acc = np.asarray(batch.acc, dtype=float).reshape(n, 3)
-        mag = None if batch.mag is None else np.asarray(batch.mag, dtype=float).reshape(n, 3)
-        finite = bool(np.isfinite(gyr).all() and np.isfinite(acc).all())
-        mag_ok = None if mag is None else np.isfinite(mag).all(axis=1).tolist()
-        seqs = sample_seqs(batch, payload).tolist()
+        g, a = batch.gyr.tolist(), batch.acc.tolist()
+        m = None if batch.mag is None else batch.mag.tolist()
+        seqs = sample_seqs(batch, payload).tolist() if getattr(batch, "dropped", 0) else None
         clock_id = int(batch.clock_id)
-        t_list, s_list, g, a = t_us.tolist(), sample_ns.tolist(), gyr.tolist(), acc.tolist()
-        m = None if mag is None else mag.tolist()
+        t_last = t_list[-1]
+        isfinite = math.isfinite
+        add = self._add
         for i in range(n):
-            s_ns = max(s_list[i], 0)
-            if finite:
-                head = _IMU_FMT % (s_ns // 1_000_000_000, s_ns % 1_000_000_000, t_list[i], seqs[i],
-                                   clock_id, recv_ns, *g[i], *a[i])
-                body = head + ('"mag":null}' if m is None or not mag_ok[i] else _MAG_FMT % tuple(m[i]))
+            s_ns = recv_ns - (t_last - t_list[i]) * 1000
+            if s_ns < 0:
+                s_ns = 0
+            seq = seq0 + i if seqs is None else seqs[i]
+            gi, ai = g[i], a[i]
+            mi = None if m is None else m[i]
+            mag_ok = mi is not None and isfinite(mi[0] + mi[1] + mi[2])
+            if isfinite(gi[0] + gi[1] + gi[2] + ai[0] + ai[1] + ai[2]):
+                body = _IMU_FMT % (s_ns // 1_000_000_000, s_ns % 1_000_000_000, t_list[i], seq,
+                                   clock_id, recv_ns, gi[0], gi[1], gi[2], ai[0], ai[1], ai[2])
+                body += _MAG_FMT % (mi[0], mi[1], mi[2]) if mag_ok else '"mag":null}'
                 data = body.encode()
             else:  # never expected (the wire drops non-finite samples); keep it valid JSON
                 data = json.dumps({
-                    "timestamp": stamp(s_ns), "t_us": t_list[i], "seq": seqs[i], "clock_id": clock_id,
-                    "recv_time_ns": recv_ns, "gyr": _xyz(g[i]), "acc": _xyz(a[i]),
-                    "mag": None if m is None or not mag_ok[i] else _xyz(m[i])}).encode()
-            self._add(imu_cid, s_ns, data, seqs[i], recv_ns)
+                    "timestamp": stamp(s_ns), "t_us": t_list[i], "seq": seq, "clock_id": clock_id,
+                    "recv_time_ns": recv_ns, "gyr": _xyz(gi), "acc": _xyz(ai),
+                    "mag": _xyz(mi) if mag_ok else None}).encode()
+            add(imu_cid, s_ns, data, seq, recv_ns)
         self.raw_samples += n
 
     def write_orientations(self, time_s: float, orientations: Mapping[str, Any]) -> None:

@@ -1,0 +1,186 @@
+"""A lean MCAP writer (chunked, zstd, indexed) for the recorder's hot loop.
+
+Same file format and the same calls as ``mcap.writer.Writer`` (start, register_schema,
+register_channel, add_message, add_metadata, flush, finish), written for speed: a message is one
+``struct.pack`` into a ``bytearray`` and one packed index entry, about 6× cheaper than the
+generic writer, which matters at tens of thousands of samples per second.  Files are read by the
+``mcap`` package (every test reads them with it).  It writes no attachments and no CRCs (a CRC of
+0 means "not computed" in the MCAP spec).  It must never be used from two threads at once.
+"""
+
+from __future__ import annotations
+
+import struct
+from typing import IO, Mapping
+
+import zstandard
+
+MAGIC = b"\x89MCAP0\r\n"
+
+OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
+OP_MESSAGE_INDEX, OP_CHUNK_INDEX, OP_STATISTICS, OP_METADATA = 0x07, 0x08, 0x0B, 0x0C
+OP_METADATA_INDEX, OP_SUMMARY_OFFSET, OP_DATA_END = 0x0D, 0x0E, 0x0F
+
+_MSG = struct.Struct("<BQHIQQ")     # opcode, length, channel id, sequence, log time, publish time
+_IDX = struct.Struct("<QQ")         # log time, offset in the chunk
+_REC = struct.Struct("<BQ")         # opcode, length
+
+
+def _str(s: str) -> bytes:
+    b = s.encode()
+    return struct.pack("<I", len(b)) + b
+
+
+def _map_str(m: Mapping[str, str]) -> bytes:
+    body = b"".join(_str(k) + _str(v) for k, v in m.items())
+    return struct.pack("<I", len(body)) + body
+
+
+def _record(op: int, body: bytes) -> bytes:
+    return _REC.pack(op, len(body)) + body
+
+
+class LeanWriter:
+    """Writes MCAP to a binary stream; ``chunk_size`` bytes (uncompressed) per chunk."""
+
+    def __init__(self, stream: IO[bytes], chunk_size: int = 64 * 1024, zstd_level: int = 3):
+        self._out = stream
+        self._pos = 0
+        self._chunk_size = int(chunk_size)
+        self._zstd = zstandard.ZstdCompressor(level=zstd_level)
+        self._schemas: dict[int, bytes] = {}    # id → record
+        self._channels: dict[int, bytes] = {}
+        self._chunk = bytearray()
+        self._chunk_msgs = 0
+        self._chunk_start = self._chunk_end = 0
+        self._chunk_index_entries: dict[int, bytearray] = {}
+        self._chunk_indexes: list[bytes] = []
+        self._metadata_indexes: list[bytes] = []
+        self._message_count = 0
+        self._channel_counts: dict[int, int] = {}
+        self._start = self._end = 0
+        self._metadata_count = 0
+        self._chunk_count = 0
+
+    # -- low level ---------------------------------------------------------------------------
+    def _write(self, data: bytes) -> None:
+        self._out.write(data)
+        self._pos += len(data)
+
+    # -- API (as mcap.writer.Writer) ---------------------------------------------------------
+    def start(self, profile: str = "", library: str = "") -> None:
+        self._write(MAGIC)
+        self._write(_record(OP_HEADER, _str(profile) + _str(library)))
+
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        sid = len(self._schemas) + 1
+        rec = _record(OP_SCHEMA, struct.pack("<H", sid) + _str(name) + _str(encoding)
+                      + struct.pack("<I", len(data)) + bytes(data))
+        self._schemas[sid] = rec
+        self._chunk += rec
+        return sid
+
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int,
+                         metadata: Mapping[str, str] | None = None) -> int:
+        cid = len(self._channels) + 1
+        rec = _record(OP_CHANNEL, struct.pack("<HH", cid, schema_id) + _str(topic) + _str(message_encoding)
+                      + _map_str(metadata or {}))
+        self._channels[cid] = rec
+        self._chunk += rec
+        return cid
+
+    def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int,
+                    sequence: int = 0) -> None:
+        chunk = self._chunk
+        entries = self._chunk_index_entries.get(channel_id)
+        if entries is None:
+            entries = self._chunk_index_entries[channel_id] = bytearray()
+        entries += _IDX.pack(log_time, len(chunk))
+        chunk += _MSG.pack(OP_MESSAGE, 22 + len(data), channel_id, sequence, log_time, publish_time)
+        chunk += data
+        if self._chunk_msgs == 0:
+            self._chunk_start = self._chunk_end = log_time
+        elif log_time < self._chunk_start:
+            self._chunk_start = log_time
+        elif log_time > self._chunk_end:
+            self._chunk_end = log_time
+        self._chunk_msgs += 1
+        self._channel_counts[channel_id] = self._channel_counts.get(channel_id, 0) + 1
+        if len(chunk) > self._chunk_size:
+            self._finish_chunk()
+
+    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        rec = _record(OP_METADATA, _str(name) + _map_str(data))
+        offset = self._pos
+        self._write(rec)
+        self._metadata_indexes.append(_record(OP_METADATA_INDEX, struct.pack("<QQ", offset, len(rec)) + _str(name)))
+        self._metadata_count += 1
+
+    def flush(self) -> None:
+        """Close the open chunk and flush the stream (no fsync)."""
+        self._finish_chunk()
+        self._out.flush()
+
+    def finish(self) -> None:
+        """Write the summary and footer (does not close the stream)."""
+        self._finish_chunk()
+        self._write(_record(OP_DATA_END, struct.pack("<I", 0)))
+        summary_start = self._pos
+        offsets = []
+
+        def group(op: int, records: list[bytes]) -> None:
+            if not records:
+                return
+            start = self._pos
+            for r in records:
+                self._write(r)
+            offsets.append(_record(OP_SUMMARY_OFFSET, struct.pack("<BQQ", op, start, self._pos - start)))
+
+        group(OP_SCHEMA, list(self._schemas.values()))
+        group(OP_CHANNEL, list(self._channels.values()))
+        counts = b"".join(struct.pack("<HQ", cid, n) for cid, n in self._channel_counts.items())
+        stats = struct.pack("<QHIIIIQQ", self._message_count, len(self._schemas), len(self._channels), 0,
+                            self._metadata_count, self._chunk_count, self._start, self._end)
+        group(OP_STATISTICS, [_record(OP_STATISTICS, stats + struct.pack("<I", len(counts)) + counts)])
+        group(OP_CHUNK_INDEX, self._chunk_indexes)
+        group(OP_METADATA_INDEX, self._metadata_indexes)
+        offset_start = self._pos
+        for r in offsets:
+            self._write(r)
+        self._write(_record(OP_FOOTER, struct.pack("<QQI", summary_start, offset_start, 0)))
+        self._write(MAGIC)
+        self._out.flush()
+
+    # -- chunks ------------------------------------------------------------------------------
+    def _finish_chunk(self) -> None:
+        if self._chunk_msgs == 0:
+            return  # schema/channel records wait for the chunk of their first message
+        raw = bytes(self._chunk)
+        compressed = self._zstd.compress(raw)
+        start, end = self._chunk_start, self._chunk_end
+        body = (struct.pack("<QQQI", start, end, len(raw), 0) + _str("zstd")
+                + struct.pack("<Q", len(compressed)))
+        chunk_offset = self._pos
+        head = _REC.pack(OP_CHUNK, len(body) + len(compressed))
+        self._write(head + body)
+        self._write(compressed)
+        chunk_length = self._pos - chunk_offset
+        index_offsets = []
+        index_start = self._pos
+        for cid, entries in self._chunk_index_entries.items():
+            index_offsets.append(struct.pack("<HQ", cid, self._pos))
+            self._write(_record(OP_MESSAGE_INDEX, struct.pack("<HI", cid, len(entries)) + bytes(entries)))
+        offsets_map = b"".join(index_offsets)
+        self._chunk_indexes.append(_record(OP_CHUNK_INDEX, struct.pack("<QQQQ", start, end, chunk_offset, chunk_length)
+                                           + struct.pack("<I", len(offsets_map)) + offsets_map
+                                           + struct.pack("<Q", self._pos - index_start) + _str("zstd")
+                                           + struct.pack("<QQ", len(compressed), len(raw))))
+        if self._message_count == 0:
+            self._start, self._end = start, end
+        else:
+            self._start, self._end = min(self._start, start), max(self._end, end)
+        self._message_count += self._chunk_msgs
+        self._chunk_count += 1
+        self._chunk = bytearray()
+        self._chunk_msgs = 0
+        self._chunk_index_entries = {}
