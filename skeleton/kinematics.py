@@ -18,7 +18,7 @@ import numpy as np
 
 from estimators import quaternion as quat
 from skeleton.model import BodyModel
-from skeleton.rotations import from_sequence, to_sequence, unit_or_nan, unwrap_time
+from skeleton.rotations import from_sequence, unit_or_nan, unwrap_time
 
 AXES_NOTE = "segment axes in the N-pose: x anterior, y left, z up"
 
@@ -103,25 +103,55 @@ def joint_rotation(joint: Joint, anatomical_rad: np.ndarray) -> np.ndarray:
     return from_sequence(joint.sequence, np.asarray(anatomical_rad, dtype=float) * np.asarray(joint.signs))
 
 
+def _stack(arrays: list[np.ndarray]) -> np.ndarray:
+    """Stack ``(..., 4)`` arrays of broadcastable leading shapes into ``(..., n, 4)``."""
+    return np.stack(np.broadcast_arrays(*arrays), axis=-2)
+
+
+def _tait_bryan(seq: str, r: np.ndarray) -> np.ndarray:
+    """Intrinsic angles (rad) of rotation matrices ``(..., 3, 3)`` — as :func:`to_sequence`."""
+    i, j, k = ("xyz".index(c) for c in seq)
+    sgn = 1.0 if (j - i) % 3 == 1 else -1.0
+    middle = np.arcsin(np.clip(sgn * r[..., i, k], -1.0, 1.0))
+    first = np.arctan2(-sgn * r[..., j, k], r[..., k, k])
+    third = np.arctan2(-sgn * r[..., i, j], r[..., i, i])
+    return np.stack([first, middle, third], axis=-1)
+
+
 def joint_angles(model: BodyModel, q_segments: dict[str, np.ndarray], *, unwrap: bool = True) -> dict[str, JointAngleSeries]:
     """Angles (degrees) of every joint of ``model`` whose two segments are in ``q_segments``.
 
     With ``unwrap`` (default) the first and third angles are made continuous along axis 0
     (time), so a movement through ±180° gives no jump.  A zero or non-finite quaternion gives
-    NaN angles for its joints (never a silent zero).
+    NaN angles for its joints (never a silent zero).  All joints are computed together (one
+    relative rotation and one matrix per joint, stacked).
     """
-    out: dict[str, JointAngleSeries] = {}
-    for j in model_joints(model):
-        if j.parent not in q_segments or j.child not in q_segments:
-            continue
-        qp = unit_or_nan(q_segments[j.parent])
-        qc = unit_or_nan(q_segments[j.child])
-        raw = to_sequence(j.sequence, quat.multiply(quat.conjugate(qp), qc))
-        if unwrap:
-            raw = unwrap_time(raw)
-        deg = np.degrees(raw * np.asarray(j.signs))
-        out[j.name] = JointAngleSeries(convention=j.convention, names=list(j.names), degrees=deg)
-    return out
+    joints = [j for j in model_joints(model) if j.parent in q_segments and j.child in q_segments]
+    if not joints:
+        return {}
+    unit = {name: unit_or_nan(q_segments[name]) for name in {j.parent for j in joints} | {j.child for j in joints}}
+    parents = _stack([unit[j.parent] for j in joints])
+    children = _stack([unit[j.child] for j in joints])
+    r = quat.to_matrix(quat.multiply(quat.conjugate(parents), children))  # (..., J, 3, 3)
+    raw = np.empty(r.shape[:-2] + (3,))
+    for seq in {j.sequence for j in joints}:
+        cols = [n for n, j in enumerate(joints) if j.sequence == seq]
+        raw[..., cols, :] = _tait_bryan(seq, r[..., cols, :, :])
+    if unwrap and raw.ndim >= 3:  # (T, ..., J, 3): axis 0 is time
+        raw = unwrap_time(raw)
+    deg = np.degrees(raw * np.array([j.signs for j in joints]))
+    return {j.name: JointAngleSeries(convention=j.convention, names=list(j.names), degrees=deg[..., n, :])
+            for n, j in enumerate(joints)}
+
+
+def _orientations(model: BodyModel, q_segments: dict[str, np.ndarray], lead: tuple[int, ...]) -> np.ndarray:
+    """``(..., S, 4)`` orientations in ``model.order``; a missing segment takes its parent's."""
+    known = {k: unit_or_nan(v) for k, v in q_segments.items() if k in model}
+    orient: dict[str, np.ndarray] = {}
+    for name in model.order:
+        parent = model.segment(name).parent
+        orient[name] = known.get(name, orient[parent] if parent else quat.identity(lead))
+    return np.stack([np.broadcast_to(orient[n], lead + (4,)) for n in model.order], axis=-2)
 
 
 def forward_kinematics(model: BodyModel, q_segments: dict[str, np.ndarray],
@@ -135,20 +165,16 @@ def forward_kinematics(model: BodyModel, q_segments: dict[str, np.ndarray],
     """
     if root_position is None:
         root_position = (0.0, 0.0, model.root_height)
-    known = {k: unit_or_nan(v) for k, v in q_segments.items() if k in model}
-    shapes = [v.shape[:-1] for v in known.values()]
-    lead = np.broadcast_shapes(*shapes, np.shape(root_position)[:-1]) if shapes else np.shape(root_position)[:-1]
-    orient: dict[str, np.ndarray] = {}
-    pos: dict[str, np.ndarray] = {}
-    for name in model.order:
-        seg = model.segment(name)
-        if seg.parent is None:
-            orient[name] = known.get(name, quat.identity(lead))
-            pos[name] = np.broadcast_to(np.asarray(root_position, dtype=float), lead + (3,)).copy()
-        else:
-            orient[name] = known.get(name, orient[seg.parent])
-            pos[name] = pos[seg.parent] + quat.rotate(orient[seg.parent], model.offset_of(name))
-    return pos
+    root_position = np.asarray(root_position, dtype=float)
+    shapes = [np.shape(v)[:-1] for k, v in q_segments.items() if k in model]
+    lead = np.broadcast_shapes(*shapes, root_position.shape[:-1])
+    r = quat.to_matrix(_orientations(model, q_segments, lead))  # (..., S, 3, 3)
+    col = {n: i for i, n in enumerate(model.order)}
+    pos: dict[str, np.ndarray] = {model.root.name: np.broadcast_to(root_position, lead + (3,)).copy()}
+    for name in model.order[1:]:
+        parent = model.segment(name).parent
+        pos[name] = pos[parent] + r[..., col[parent], :, :] @ model.offset_of(name)
+    return {n: pos[n] for n in model.order}
 
 
 def distal_positions(model: BodyModel, q_segments: dict[str, np.ndarray],

@@ -154,3 +154,16 @@ def test_bad_quaternions_give_nan_not_a_silent_identity():
     pos = forward_kinematics(m, q)
     assert np.all(np.isnan(pos["foot_l"][2])) and np.all(np.isfinite(pos["shank_l"][2]))
     assert np.all(np.isnan(pos["shank_r"][3])) and np.all(np.isfinite(pos["thigh_r"]))
+
+
+def test_a_single_frame_gives_principal_values_equal_to_each_frame_of_a_series():
+    m = load_preset("full_body", H)
+    rng = np.random.default_rng(9)
+    q = {s: quat.normalize(rng.standard_normal((30, 4))) for s in m.names}
+    series = joint_angles(m, q, unwrap=False)
+    for k in (0, 13, 29):
+        one = joint_angles(m, {s: v[k] for s, v in q.items()})
+        for j, a in one.items():
+            assert a.degrees.shape == (3,)
+            assert np.all(np.abs(a.degrees) <= 180.0 + 1e-9)
+            np.testing.assert_allclose(a.degrees, series[j].degrees[k], atol=1e-9, err_msg=j)
