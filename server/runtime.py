@@ -68,8 +68,10 @@ class RuntimeConfig:
     stale_after_s: float = 0.5             # no sample for this long → stale
     calibration_window_s: float = 2.0      # live window used by calibrate()
     history_capacity: int = 1024           # filter outputs kept per segment
+    coalesce_s: float = 0.0005             # the filter worker gathers a burst this long before fusing
     preset: str = "full_body"              # body model of a new suit
     height_m: float = 1.75
+    suit_presets: dict[str, str] = field(default_factory=dict)  # body model of named suits
     auto_calibrate: str | None = None      # "n-pose" / "t-pose": calibrate each suit once, when still
     filter_params: dict = field(default_factory=dict)
 
@@ -195,8 +197,9 @@ class Runtime:
     def _suit_state(self, name: str) -> _Suit:
         suit = self._suits.get(name)
         if suit is None:
-            model, assembler = self._model(self.config.preset, self.config.height_m)
-            suit = _Suit(name, self.config.preset, self.config.height_m, model, assembler)
+            preset = self.config.suit_presets.get(name, self.config.preset)
+            model, assembler = self._model(preset, self.config.height_m)
+            suit = _Suit(name, preset, self.config.height_m, model, assembler)
             self._suits[name] = suit
             if self.recorder is not None:
                 self.recorder.set_config(name, self._suit_config(suit))
@@ -232,7 +235,12 @@ class Runtime:
     # filter worker
     # ==========================================================================================
     def _worker_loop(self) -> None:
+        coalesce = self.config.coalesce_s
         while not self._stop.is_set():
+            if coalesce > 0 and self.queue.ready.wait(0.1):
+                # every bank.step call has a fixed cost (~1 ms): let a burst of messages (a node
+                # process publishes all its segments at once) arrive, then fuse it in one call
+                time.sleep(coalesce)
             items = self.queue.drain(timeout=0.1)
             if items:
                 try:

@@ -51,12 +51,13 @@ def _connect_args(args: argparse.Namespace) -> list[str]:
     return out
 
 
-def _broad_trial(directory: str | None) -> Path | None:
+def _broad_trial(directory: str | None, quiet: bool = False) -> Path | None:
     if not directory:
         return None
     path = Path(directory)
     if not path.is_dir():
-        print(f"bodycap demo: BROAD directory {path} not found; replaying no trial", file=sys.stderr)
+        if not quiet:
+            print(f"bodycap demo: BROAD directory {path} not found; replaying no trial", file=sys.stderr)
         return None
     trials = sorted(path.glob("*.hdf5"))
     return trials[0] if trials else None
@@ -66,6 +67,8 @@ def main(args: argparse.Namespace) -> int:
     if args.zenoh_config:
         print("bodycap demo: --zenoh-config is not supported by the demo (use bodycap serve)", file=sys.stderr)
         return 2
+    if _broad_trial(args.broad, quiet=True) is not None:
+        args.suit_preset = [*args.suit_preset, "broad=arm"]  # one forearm sensor: show an arm
     stop = install_stop_signals()
     children: list[subprocess.Popen] = []
 

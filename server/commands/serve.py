@@ -47,6 +47,8 @@ def add_server_arguments(p: argparse.ArgumentParser, *, demo: bool = False) -> N
                    help="rate of bodycap/<suit>/orientation/<segment> messages (default 25; pose frames "
                         "carry every orientation at the full frame rate)")
     p.add_argument("--preset", default="full_body", help="body model of new suits (default full_body)")
+    p.add_argument("--suit-preset", action="append", default=[], metavar="SUIT=PRESET",
+                   help="body model of one suit (repeatable), e.g. broad=arm")
     p.add_argument("--height", type=float, default=1.75, metavar="M", help="subject height (default 1.75)")
     p.add_argument("--auto-calibrate", choices=("n-pose", "t-pose"), default="n-pose" if demo else None,
                    help="calibrate each suit once, as soon as it has streamed long enough while still"
@@ -68,6 +70,21 @@ def parse_http(value: str) -> tuple[str, int] | None:
     if not sep or not host or not port.isdigit() or not (0 <= int(port) < 65536):
         raise ValueError(f"--http must be HOST:PORT (e.g. 127.0.0.1:8000) or 'off', got {value!r}")
     return host, int(port)
+
+
+def parse_suit_presets(values: list[str]) -> dict[str, str]:
+    """``["broad=arm", …]`` → ``{"broad": "arm"}`` (presets are checked when the suit appears)."""
+    import skeleton
+
+    out = {}
+    for value in values:
+        suit, sep, preset = value.partition("=")
+        if not sep:
+            raise ValueError(f"--suit-preset must be SUIT=PRESET, got {value!r}")
+        if preset not in skeleton.PRESETS:
+            raise ValueError(f"--suit-preset {value!r}: unknown preset {preset!r} (known: {', '.join(skeleton.PRESETS)})")
+        out[keys.check_name(suit, "suit")] = preset
+    return out
 
 
 def check_suits(expr: str) -> str:
@@ -132,7 +149,8 @@ def run_server(args: argparse.Namespace, *, demo: bool = False,
         conf = zenoh_config.from_args(args, "server")
         config = RuntimeConfig(suits=args.suits, frame_rate_hz=args.rate, frame_delay_s=args.frame_delay,
                                orientation_rate_hz=args.orientation_rate, preset=args.preset,
-                               height_m=args.height, auto_calibrate=args.auto_calibrate)
+                               height_m=args.height, auto_calibrate=args.auto_calibrate,
+                               suit_presets=parse_suit_presets(args.suit_preset))
     except ValueError as err:
         print(f"bodycap: {err}", file=sys.stderr)
         return 2
