@@ -73,6 +73,11 @@ class _Session:
         )
 
 
+def _raise_vanished(path: Path) -> None:
+    raise FileNotFoundError(2, "the file was removed while recording (was the sessions directory deleted?)",
+                            str(path))
+
+
 class Recorder:
     """Records suit sessions to ``sessions_dir``; thread-safe and never blocking (see module doc)."""
 
@@ -447,6 +452,8 @@ class Recorder:
         for suit, s in list(self._active.items()):
             if s.writer is not None and s.state in ("recording", "stopping"):
                 self._io(s, s.writer.flush)
+                if s.state != "failed" and not s.path.exists():  # removed under us: writes go nowhere
+                    self._io(s, _raise_vanished, s.path)
             if now - s.last_raw > self.idle_timeout_s and self._active.get(suit) is s:
                 self._end(suit, f"no data for {self.idle_timeout_s:g} s")
         for suit, last in list(self._paused.items()):

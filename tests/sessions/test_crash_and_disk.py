@@ -165,3 +165,18 @@ def test_disk_full_stops_recording_with_a_clear_error_and_keeps_what_was_written
     for seg, got in seqs.items():
         assert got == list(range(len(got)))
     assert max(len(v) for v in seqs.values()) >= 50
+
+
+def test_a_session_file_removed_while_recording_is_reported_not_silently_lost(tmp_path):
+    rec = Recorder(tmp_path / "s", flush_interval_s=0.05)
+    try:
+        p = make_payload(0, 0, 5)
+        rec.raw("gone", "pelvis", p, wire.decode_batch(p), time.time_ns())
+        path = wait_for(lambda: next((tmp_path / "s").glob("gone_*.mcap"), None))
+        path.unlink()
+        assert wait_for(lambda: rec.status()["error"])
+        assert "removed while recording" in rec.status()["error"]
+        p = make_payload(0, 5, 5)
+        rec.raw("gone", "pelvis", p, wire.decode_batch(p), time.time_ns())  # never raises
+    finally:
+        rec.close()
