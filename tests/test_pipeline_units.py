@@ -113,3 +113,26 @@ def test_frames_mark_never_seen_segments_missing_and_give_them_their_parents_ori
     present = skeleton.joint_angles(model, {"pelvis": qt.identity(), "torso": qt.identity()})
     assert set(made.frame.joints) == set(present)
     assert SkeletonFrame.model_validate_json(made.json).segments["head"].status == "missing"
+
+
+def test_zenoh_config_defaults_server_listens_nodes_connect_no_multicast_and_files_are_overridable(tmp_path):
+    import json as _json
+
+    from server.zenoh_config import DEFAULT_ENDPOINT, build_config
+
+    server = build_config("server")
+    assert _json.loads(server.get_json("listen/endpoints")) == [DEFAULT_ENDPOINT]
+    assert _json.loads(server.get_json("mode")) == "peer"
+    assert _json.loads(server.get_json("scouting/multicast/enabled")) is False
+    node = build_config("node")
+    assert _json.loads(node.get_json("connect/endpoints")) == [DEFAULT_ENDPOINT]
+    assert _json.loads(node.get_json("listen/endpoints")) == []
+    f = tmp_path / "z.json5"
+    f.write_text('{ mode: "client", connect: { endpoints: ["tcp/10.0.0.1:7447"] } }')
+    from_file = build_config("node", connect=["tcp/127.0.0.1:9"], config_file=f)
+    assert _json.loads(from_file.get_json("mode")) == "client"
+    assert _json.loads(from_file.get_json("connect/endpoints")) == ["tcp/127.0.0.1:9"]
+    with pytest.raises(ValueError, match="invalid zenoh endpoint"):
+        build_config("node", connect=["127.0.0.1:7447"])
+    with pytest.raises(ValueError, match="not found"):
+        build_config("server", config_file=tmp_path / "missing.json5")

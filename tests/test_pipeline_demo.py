@@ -1,0 +1,57 @@
+"""``bodycap demo`` as a user runs it: server + API + recorder + a simulated suit in a child
+process, calibrated during its N-pose, printing a live status, and gone cleanly on Ctrl-C."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+import urllib.request
+
+from pipeline_helpers import REPO, bodycap_command, free_port, wait_until
+
+
+def _get(url: str):
+    try:
+        with urllib.request.urlopen(url, timeout=2) as r:
+            return json.loads(r.read())
+    except OSError:
+        return None
+
+
+def test_demo_streams_a_calibrated_suit_records_it_and_exits_cleanly_on_ctrl_c(tmp_path):
+    http = free_port()
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    log = open(tmp_path / "demo.log", "wb")
+    demo = subprocess.Popen(
+        bodycap_command("demo", "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}", "--http", f"127.0.0.1:{http}",
+                        "--n-pose-s", "6", "--broad", str(tmp_path / "no-such-dir")),
+        cwd=tmp_path, env=env, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        def calibrated():
+            suits = _get(f"http://127.0.0.1:{http}/api/v1/suits") or []
+            demo_suit = next((s for s in suits if s["suit"] == "demo"), None)
+            if demo_suit and all(seg["status"] == "ok" for seg in demo_suit["segments"]):
+                return demo_suit
+            return None
+
+        suit = wait_until(calibrated, 40.0, interval=0.25)
+        assert suit is not None, (tmp_path / "demo.log").read_text()
+        assert suit["calibration"] == "n-pose" and len(suit["segments"]) == 15
+        pose = _get(f"http://127.0.0.1:{http}/api/v1/suits/demo/pose")
+        assert pose and pose["suit"] == "demo"
+        time.sleep(1.5)  # at least one status line
+    finally:
+        t0 = time.time()
+        demo.send_signal(signal.SIGINT)
+        rc = demo.wait(20)
+        log.close()
+    output = (tmp_path / "demo.log").read_text()
+    assert rc == 0, output
+    assert time.time() - t0 < 12.0
+    assert "demo: 15/15 ok" in output, "a one-line live status is printed"
+    assert "drops" in output and "latency" in output
+    assert list((tmp_path / "sessions").glob("demo_*.mcap")), "the session was recorded to ./sessions"
