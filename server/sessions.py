@@ -8,6 +8,7 @@ This module must never talk to zenoh or import the API.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import struct
@@ -101,7 +102,7 @@ class Msg(NamedTuple):
 _MSG_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 
 
-def _chunk_bytes(chunk: Chunk) -> bytes:
+def _chunk_bytes(chunk) -> bytes:
     if chunk.compression == "zstd":
         return zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
     if chunk.compression == "lz4":
@@ -111,6 +112,60 @@ def _chunk_bytes(chunk: Chunk) -> bytes:
     if chunk.compression == "":
         return bytes(chunk.data)
     raise ValueError(f"unsupported chunk compression {chunk.compression!r}")
+
+
+_TOP_HEAD = struct.Struct("<BQ")
+_PARSED = {0x03: Schema, 0x04: Channel, 0x05: Message, 0x0C: Metadata}
+
+
+@dataclass
+class _RawChunk:
+    compression: str
+    data: bytes
+    uncompressed_size: int
+
+
+def _iter_top(path: Path, result: ScanResult | None) -> Iterator[Any]:
+    """Top-level records of an MCAP file, parsing only chunks, schemas, channels, messages and
+    metadata (indexes and summary records are skipped by seeking); stops at a torn record."""
+    from mcap.data_stream import ReadDataStream
+
+    result = result if result is not None else ScanResult()
+    with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        if f.read(len(MAGIC)) != MAGIC:
+            result.error = "not an MCAP file (bad magic)"
+            return
+        pos = len(MAGIC)
+        while True:
+            head = f.read(9)
+            if len(head) < 9:
+                result.error = None if not head else "torn record header"
+                return
+            op, length = _TOP_HEAD.unpack(head)
+            if pos + 9 + length > size:
+                result.error = f"record at offset {pos} runs past the end of the file"
+                return
+            if op == 0x06:
+                body = f.read(length)
+                start = 8 + 8 + 8 + 4
+                uncompressed = int.from_bytes(body[16:24], "little")
+                clen = int.from_bytes(body[start:start + 4], "little")
+                compression = body[start + 4:start + 4 + clen].decode()
+                rstart = start + 4 + clen + 8
+                yield _RawChunk(compression, body[rstart:], uncompressed)
+            elif op in _PARSED:
+                body = f.read(length)
+                stream = ReadDataStream(io.BytesIO(body))
+                yield _PARSED[op].read(stream, length) if op == 0x05 else _PARSED[op].read(stream)
+            elif op == 0x02:  # footer: the file is complete
+                result.complete = True
+                result.good_bytes = size
+                return
+            else:
+                f.seek(length, os.SEEK_CUR)
+            pos += 9 + length
+            result.good_bytes = pos
 
 
 def iter_messages(path: Path, topics: set[str] | None = None, prefixes: tuple[str, ...] = (), *,
@@ -128,8 +183,8 @@ def iter_messages(path: Path, topics: set[str] | None = None, prefixes: tuple[st
 
     channels: dict[int, str] = {}
     wanted: dict[int, bool] = {}
-    for record in iter_records(path, result, emit_chunks=True):
-        if isinstance(record, Chunk):
+    for record in _iter_top(path, result):
+        if isinstance(record, _RawChunk):
             try:
                 data = _chunk_bytes(record)
             except Exception:  # noqa: BLE001 — a corrupt chunk: stop like a truncation
@@ -165,7 +220,7 @@ def iter_messages(path: Path, topics: set[str] | None = None, prefixes: tuple[st
 def read_metadata(path: Path) -> dict[str, dict[str, str]]:
     """Metadata name → record; when a name was written several times the last one wins."""
     out: dict[str, dict[str, str]] = {}
-    for record in iter_records(path, emit_chunks=True):
+    for record in _iter_top(Path(path), None):
         if isinstance(record, Metadata):
             out[record.name] = dict(record.metadata)
     return out
