@@ -27,6 +27,7 @@ import socket
 import struct
 import termios
 import time
+from bisect import bisect_left
 from collections import deque
 from typing import Callable
 
@@ -87,11 +88,7 @@ class StreamStats:
     def observe_latency(self, seconds: float) -> None:
         self.latency_sum += seconds
         self.latency_n += 1
-        for i, bound in enumerate(LATENCY_BUCKETS):
-            if seconds <= bound:
-                self.latency_counts[i] += 1
-                return
-        self.latency_counts[-1] += 1
+        self.latency_counts[bisect_left(LATENCY_BUCKETS, seconds)] += 1
 
 
 def find_transport(send: Callable) -> asyncio.Transport | None:

@@ -124,7 +124,7 @@ class SkeletonView {
       }
     }
     for (const [key, mesh] of this.bones) mesh.visible = mesh.visible && seen.has(key);
-    const root = proximal.pelvis;
+    const root = proximal.pelvis || Object.values(proximal)[0];
     if (root) {  // follow the subject smoothly
       const target = new THREE.Vector3(root.x, root.y, Math.max(0.5, root.z));
       const shift = target.clone().sub(this.controls.target).multiplyScalar(0.05);
