@@ -9,6 +9,7 @@ never open session files itself except through the path the store returns.
 
 # no `from __future__ import annotations`: FastAPI must see the closure-local Store annotation
 
+import logging
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Path, Request
@@ -23,12 +24,18 @@ from api.models import ErrorBody
 from server.interface import SessionBusy, SessionInfo, SessionLabels, SessionStore, UnknownSession
 from server.schemas import NAME_PATTERN
 
+log = logging.getLogger("bodycap.api.sessions")
+
 SessionId = Annotated[str, Path(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,200}$", max_length=201,
                                 description="session id (the MCAP file name without .mcap)")]
 
-_ERR_SESSION_READ = {**ERR_READ, 404: {"model": ErrorBody, "description": "unknown session"}}
-_ERR_SESSION_ADMIN = {**ERR_ADMIN, 404: {"model": ErrorBody, "description": "unknown session"},
-                      409: {"model": ErrorBody, "description": "the session is recording"}}
+_OFF = {503: {"model": ErrorBody, "description": "this server does not record sessions"}}
+_ERR_LIST = {**ERR_READ, **_OFF}
+_ERR_START = {**ERR_ADMIN, **_OFF}
+_ERR_SESSION_READ = {**ERR_READ, **_OFF, 404: {"model": ErrorBody, "description": "unknown session"},
+                     409: {"model": ErrorBody, "description": "the session is recording or unreadable"}}
+_ERR_SESSION_ADMIN = {**ERR_ADMIN, **_OFF, 404: {"model": ErrorBody, "description": "unknown session"},
+                      409: {"model": ErrorBody, "description": "the session is recording or unreadable"}}
 
 
 class StartSession(BaseModel):
@@ -64,12 +71,12 @@ def sessions_router(store: SessionStore | None = None) -> APIRouter:
         except (ValueError, OSError) as exc:  # e.g. a file that is not a readable session
             raise ApiError(409, "session_unreadable", f"the session file cannot be read: {exc}") from None
 
-    @router.get("/sessions", response_model=list[SessionInfo], responses=ERR_READ,
+    @router.get("/sessions", response_model=list[SessionInfo], responses=_ERR_LIST,
                 dependencies=[Depends(require_read)], summary="Recorded and recording sessions, newest first")
     async def list_sessions(s: Store) -> list[SessionInfo]:
         return await run_in_threadpool(s.list_sessions)
 
-    @router.post("/sessions", response_model=SessionInfo, status_code=201, responses=ERR_ADMIN,
+    @router.post("/sessions", response_model=SessionInfo, status_code=201, responses=_ERR_START,
                  dependencies=[Depends(require_admin)],
                  summary="Start a new session for a suit (ends its current one)")
     async def start_session(body: StartSession, s: Store) -> SessionInfo:
@@ -100,7 +107,7 @@ def sessions_router(store: SessionStore | None = None) -> APIRouter:
         await call(s.delete_session, session_id)
         return Response(status_code=204)
 
-    @router.get("/sessions/{session_id}/file", responses={**_ERR_SESSION_READ, 409: {"model": ErrorBody}},
+    @router.get("/sessions/{session_id}/file", responses=_ERR_SESSION_READ,
                 dependencies=[Depends(require_read)], response_class=FileResponse,
                 summary="Download the session's MCAP file")
     async def session_file(session_id: SessionId, s: Store) -> FileResponse:
@@ -112,7 +119,7 @@ def sessions_router(store: SessionStore | None = None) -> APIRouter:
         path = await call(s.session_path, session_id)
         return FileResponse(path, media_type="application/octet-stream", filename=path.name)
 
-    @router.get("/sessions/{session_id}/analysis", responses={**_ERR_SESSION_READ, 409: {"model": ErrorBody}},
+    @router.get("/sessions/{session_id}/analysis", responses=_ERR_SESSION_READ,
                 dependencies=[Depends(require_read)],
                 summary="Analytics: per joint range of motion, per segment data quality")
     async def session_analysis(session_id: SessionId, s: Store) -> dict:
@@ -120,6 +127,13 @@ def sessions_router(store: SessionStore | None = None) -> APIRouter:
         if info.state in ("recording", "stopping"):
             raise ApiError(409, "session_recording", f"session {session_id} is still recording; "
                            "analysis is available once it has ended")
-        return await call(s.session_analysis, session_id)
+        try:
+            return await call(s.session_analysis, session_id)
+        except ApiError:
+            raise
+        except Exception as exc:  # noqa: BLE001 — a file this analysis cannot read: say so, log why
+            log.exception("analysis of session %s failed", session_id)
+            raise ApiError(409, "session_unreadable",
+                           f"session {session_id} could not be analysed: {type(exc).__name__}: {exc}") from None
 
     return router
