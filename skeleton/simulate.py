@@ -282,10 +282,113 @@ class SuitSimulator:
         self._field = np.asarray(earth_field_ut, dtype=float)
         self._noise_rng = np.random.default_rng(rng.integers(2**63))
         self._anchor = None
+        self._legs: list = []
         if motion == "squat" and "foot_l" in idx:
             self._anchor_index = idx["foot_l"]
             _, _, pos = self._pose(np.array([0.0]), anchored=False)
             self._anchor = pos[0, self._anchor_index].copy()
+        self._legs = self._leg_chains(idx) if motion == "walk" else []
+        if self._legs:
+            self._setup_gait()
+
+    # --- walking with planted feet --------------------------------------------------------------
+    def _leg_chains(self, idx: dict[str, int]) -> list[tuple[int, int, int, float, float]]:
+        """(thigh, shank, foot, side +1 left / −1 right, phase shift) of each full leg under the root."""
+        legs = []
+        root = self.model.root.name
+        for side, sign, shift in (("l", 1.0, 0.0), ("r", -1.0, math.pi)):
+            names = (f"thigh_{side}", f"shank_{side}", f"foot_{side}")
+            parents = (root, names[0], names[1])
+            if all(n in idx and self.model.segment(n).parent == p for n, p in zip(names, parents)):
+                legs.append((idx[names[0]], idx[names[1]], idx[names[2]], sign, shift))
+        return legs if len(legs) == 2 else []
+
+    def _setup_gait(self) -> None:
+        """Gait geometry: stride, pelvis height and bob such that both legs reach the ground.
+
+        Each ankle stays planted (foot flat) for 60 % of the stride and swings forward one
+        stride length in the other 40 %; the pelvis travels at stride × frequency, lowest at
+        double support; thigh, shank and foot orientations follow from two-link inverse
+        kinematics, so the stance foot does not slide.
+        """
+        m = self.model
+        thigh, shank = m.segment("thigh_l"), m.segment("shank_l")
+        self._l1, self._l2 = thigh.length, shank.length
+        reach = self._l1 + self._l2
+        self._stride = 0.55 * m.height_m
+        self._bob = 0.007 * m.height_m
+        self._lift = 0.04 * m.height_m  # swing-foot clearance
+        self._toe_pitch = math.radians(20.0)
+        hip_z = m.offset_of("thigh_l")[2]
+        self._ankle_z = self._root_height + hip_z - reach  # standing ankle height
+        low = math.sqrt((0.97 * reach) ** 2 - (0.3 * self._stride) ** 2) + 0.81 * self._bob
+        self._pelvis_drop = low - reach  # mean pelvis height while walking, relative to standing
+        self._hip_y = {1.0: m.offset_of("thigh_l")[1], -1.0: m.offset_of("thigh_r")[1]}
+
+    def _walk_targets(self, tau: np.ndarray, env, steady: bool) -> tuple[np.ndarray, np.ndarray, list]:
+        """Heading-frame pelvis position actually taken (blended in by ``env``, (T, 3)), the
+        pelvis position of the full gait (T, 3), and per leg the full-gait ankle target (T, 3)
+        and foot pitch (T,)."""
+        f = self._freq
+        travel = (tau - 0.5 * RAMP_S) if steady else _envelope_integral(tau)
+        phi = 2.0 * math.pi * f * (tau if steady else np.maximum(tau, 0.0))
+        gait = np.empty(tau.shape + (3,))
+        gait[:, 0] = self._stride * f * travel
+        gait[:, 1] = 0.0085 * self.model.height_m * np.sin(phi)  # lateral sway over the stance foot
+        gait[:, 2] = self._root_height + self._pelvis_drop + self._bob * np.cos(2.0 * (phi - 0.6 * math.pi))
+        if steady:
+            pelvis = gait
+        else:
+            pelvis = gait.copy()
+            pelvis[:, 1:] = np.where(env[:, None] >= 1.0, gait[:, 1:],
+                                     np.array([0.0, self._root_height]) + env[:, None] * (gait[:, 1:] - np.array([0.0, self._root_height])))
+        legs = []
+        for _, _, _, sign, shift in self._legs:
+            u = np.mod((phi + shift) / (2.0 * math.pi), 1.0)  # stride fraction, 0 = heel strike
+            swing = u >= 0.6
+            sw = np.clip((u - 0.6) / 0.4, 0.0, 1.0)
+            smooth = sw ** 3 * (sw * (6.0 * sw - 15.0) + 10.0)
+            rel_x = np.where(swing, self._stride * smooth - self._stride * (u - 0.3), self._stride * (0.3 - u))
+            bump = np.where(swing, np.sin(math.pi * sw) ** 4, 0.0)
+            ankle = np.empty(tau.shape + (3,))
+            ankle[:, 0] = gait[:, 0] + rel_x
+            ankle[:, 1] = self._hip_y[sign]
+            ankle[:, 2] = self._ankle_z + self._lift * bump
+            legs.append((ankle, self._toe_pitch * bump))
+        return pelvis, gait, legs
+
+    def _leg_ik(self, q: np.ndarray, env, steady: bool, gait_world: np.ndarray, legs: list) -> None:
+        """Thigh, shank and foot orientations by two-link IK on the full gait, blended in from
+        the N-pose by ``env`` (joint by joint, along the shortest arc); written into ``q``."""
+        y_axis = np.array([0.0, 1.0, 0.0])
+        r_h = quat.to_matrix(self._q_heading)
+        q_root = q[:, 0]
+        r_root = _matrix(q_root)
+        reach = self._l1 + self._l2
+        for (thigh, shank, foot, sign, _), (ankle_h, pitch) in zip(self._legs, legs):
+            hip = gait_world + r_root @ self._offsets[thigh]
+            d = (np.swapaxes(r_root, -1, -2) @ ((ankle_h @ r_h.T) - hip)[..., None])[..., 0]  # pelvis frame
+            length = np.linalg.norm(d, axis=-1, keepdims=True)
+            dn = d / length
+            length = np.clip(length, abs(self._l1 - self._l2) + 1e-6, reach)
+            k = y_axis - np.sum(dn * y_axis, axis=-1, keepdims=True) * dn  # knee axis ⊥ hip-ankle line
+            k /= np.linalg.norm(k, axis=-1, keepdims=True)
+            cos_a = np.clip((self._l1 ** 2 + length ** 2 - self._l2 ** 2) / (2.0 * self._l1 * length), -1.0, 1.0)
+            u = cos_a * dn - np.sqrt(1.0 - cos_a ** 2) * np.cross(k, dn)  # thigh, knee forward
+            w = dn * length - self._l1 * u
+            w /= np.linalg.norm(w, axis=-1, keepdims=True)  # shank
+            frames = [np.stack([np.cross(k, -v), k, -v], axis=-1) for v in (u, w)]  # axes in the pelvis frame
+            q_thigh = quat.from_matrix(frames[0])  # relative to the pelvis
+            q_shank = quat.from_matrix(np.swapaxes(frames[0], -1, -2) @ frames[1])  # relative to the thigh
+            q_foot_w = _mul(self._q_heading, quat.from_axis_angle(y_axis, pitch))
+            q_foot = _mul(quat.conjugate(_mul(q_root, _mul(q_thigh, q_shank))), q_foot_w)  # relative to the shank
+            rels = [q_thigh, q_shank, quat.canonical(q_foot)]
+            if not steady:
+                blend = env[:, None]
+                rels = [np.where(blend >= 1.0, rel, quat.exp_map(blend * quat.log_map(rel))) for rel in rels]
+            q[:, thigh] = _mul(q_root, rels[0])
+            q[:, shank] = _mul(q[:, thigh], rels[1])
+            q[:, foot] = _mul(q[:, shank], rels[2])
 
     # --- the true motion -----------------------------------------------------------------------
     def _pose(self, t: np.ndarray, anchored: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -315,14 +418,20 @@ class SuitSimulator:
         q[:, 0] = _mul(self._q_heading, rel[:, 0])
         for level in self._levels:
             q[:, level] = _mul(q[:, self._parent[level]], rel[:, level])
-        r = _matrix(q)
         pos = np.empty(rel.shape[:-1] + (3,))
-        pos[:, 0] = dist[:, None] * self._forward + np.array([0.0, 0.0, self._root_height])
-        if self.motion == "walk":
-            bob = env * (-0.02 + 0.02 * np.cos(2.0 * phi))
-            sway = env * 0.015 * np.sin(phi)
-            pos[:, 0, 2] += bob
-            pos[:, 0] += sway[:, None] * self._left
+        if self._legs:
+            pelvis_h, gait_h, legs = self._walk_targets(tau, env, steady)
+            r_h = quat.to_matrix(self._q_heading)
+            pos[:, 0] = pelvis_h @ r_h.T
+            self._leg_ik(q, env, steady, gait_h @ r_h.T, legs)
+        r = _matrix(q)
+        if not self._legs:
+            pos[:, 0] = dist[:, None] * self._forward + np.array([0.0, 0.0, self._root_height])
+            if self.motion == "walk":  # a body without legs: the pelvis just bobs and sways
+                bob = env * (-0.02 + 0.02 * np.cos(2.0 * phi))
+                sway = env * 0.015 * np.sin(phi)
+                pos[:, 0, 2] += bob
+                pos[:, 0] += sway[:, None] * self._left
         for level, offsets in zip(self._levels, self._level_offsets):
             parents = self._parent[level]
             pos[:, level] = pos[:, parents] + (r[:, parents] @ offsets)[..., 0]

@@ -113,9 +113,25 @@ def test_walking_has_a_normal_gait_pattern(model):
     steady = t > 5.0
     knee = ja["knee_l"].degrees[steady, 0]
     hip = ja["hip_r"].degrees[steady, 0]
-    assert 0.0 < knee.min() < 10.0 and 55.0 < knee.max() < 70.0
-    assert -15.0 < hip.min() < -5.0 and 25.0 < hip.max() < 35.0
+    assert 5.0 < knee.min() < 20.0 and 55.0 < knee.max() < 70.0
+    assert -15.0 < hip.min() < -5.0 and 30.0 < hip.max() < 45.0
     assert np.all(ja["knee_l"].degrees[t < 3.0] == pytest.approx(0.0, abs=1e-9))  # the N-pose first
+
+
+def test_walking_plants_each_stance_foot(model):
+    sim = SuitSimulator(model, "walk", seed=3, noise=False)
+    t = np.arange(6.0, 6.0 + 10 / 0.9, 0.005)  # ten steady strides
+    _, _, pos = sim._pose(t)
+    names = list(sim.segments)
+    for foot in ("foot_l", "foot_r"):
+        ankle = pos[:, names.index(foot)]
+        speed = np.linalg.norm(np.diff(ankle, axis=0), axis=1) / 0.005
+        still = speed < 1e-3
+        assert 0.55 < still.mean() < 0.65, foot  # stance: 60 % of the stride
+        assert np.ptp(ankle[1:][still, 2]) < 1e-6  # on the ground
+        assert ankle[:, 2].max() > ankle[:, 2].min() + 0.05  # and lifted in swing
+    travel = pos[-1, 0, :2] - pos[0, 0, :2]
+    assert np.linalg.norm(travel) / (t[-1] - t[0]) == pytest.approx(0.55 * 1.75 * 0.9, rel=0.01)
 
 
 def test_squat_bends_the_knees_and_keeps_the_left_foot_planted(model):
