@@ -10,9 +10,9 @@ never open session files itself except through the path the store returns.
 # no `from __future__ import annotations`: FastAPI must see the closure-local Store annotation
 
 import logging
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Depends, Path, Request
+from fastapi import APIRouter, Depends, Path, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, Response
 from pydantic import BaseModel, Field
@@ -118,6 +118,19 @@ def sessions_router(store: SessionStore | None = None) -> APIRouter:
                            f"(POST /api/v1/sessions/{session_id}/stop)")
         path = await call(s.session_path, session_id)
         return FileResponse(path, media_type="application/octet-stream", filename=path.name)
+
+    @router.get("/sessions/{session_id}/export", responses=_ERR_SESSION_READ,
+                dependencies=[Depends(require_read)], response_class=FileResponse,
+                summary="The session's segment orientations as BVH, CSV (with joint angles) or OpenSim .sto")
+    async def session_export(session_id: SessionId, s: Store,
+                             format: Literal["bvh", "csv", "sto"] = Query(description="bvh | csv | sto")) -> FileResponse:
+        info = await call(s.get_session, session_id)
+        if info.state in ("recording", "stopping"):
+            raise ApiError(409, "session_recording", f"session {session_id} is still recording; "
+                           "exports are available once it has ended")
+        path = await call(s.session_export, session_id, format)
+        media = {"csv": "text/csv", "bvh": "text/plain", "sto": "text/plain"}[format]
+        return FileResponse(path, media_type=media, filename=f"{session_id}.{format}")
 
     @router.get("/sessions/{session_id}/analysis", responses=_ERR_SESSION_READ,
                 dependencies=[Depends(require_read)],

@@ -134,5 +134,9 @@ class SessionStore(Protocol):
     def session_analysis(self, session_id: str) -> dict:
         """Analytics summary (per joint range of motion, per segment data quality)."""
 
+    def session_export(self, session_id: str, fmt: str) -> Path:
+        """A file of the session in ``fmt`` (bvh, csv, sto), made on demand and cached; raises
+        UnknownSession, or ValueError (unknown format, nothing to export)."""
+
     def recording_status(self) -> dict:
         """Recorder health: recording or not, error, queue depth, drops (for status/metrics)."""

@@ -234,6 +234,22 @@ class Recorder:
 
         return analyze.summary(self.session_path(session_id))
 
+    def session_export(self, session_id: str, fmt: str) -> Path:
+        from server.commands.export import FORMATS, export
+
+        if fmt not in FORMATS:
+            raise ValueError(f"unknown export format {fmt!r}: choose {', '.join(FORMATS)}")
+        path = self.session_path(session_id)
+        cache = self.sessions_dir / ".exports"
+        cache.mkdir(exist_ok=True)
+        out = cache / f"{path.stem}.{fmt}"
+        if out.exists() and out.stat().st_mtime_ns >= path.stat().st_mtime_ns:
+            return out
+        tmp = cache / f".{path.stem}.{fmt}.tmp"
+        export(path, fmt, tmp)
+        os.replace(tmp, out)
+        return out
+
     def recording_status(self) -> dict:
         """Metric-friendly health (the API's /metrics prefixes each name with ``recording_``)."""
         st = self.status()

@@ -132,3 +132,17 @@ def test_analysis_endpoint_summarises_a_finished_session(served, tmp_path):
     assert knee["range_of_motion_deg"] > 20
     assert all(s["dropped"] == 0 for s in body["segments"])
     assert http.get("/sessions/nope_20200101T000000Z/analysis").status_code == 404
+
+
+def test_exports_are_downloadable_in_each_format(served):
+    from tests.sessions.helpers import simulated_session
+
+    rec, http = served
+    path = simulated_session(rec.sessions_dir, suit="exp", duration_s=4.0, calibrate_at_s=2.5)
+    for fmt, first in (("bvh", "HIERARCHY"), ("csv", "time_s"), ("sto", None)):
+        r = http.get(f"/sessions/{path.stem}/export", params={"format": fmt}, timeout=60)
+        assert r.status_code == 200, r.text
+        assert first is None or r.text.startswith(first)
+        assert f'filename="{path.stem}.{fmt}"' in r.headers["content-disposition"]
+    assert http.get(f"/sessions/{path.stem}/export", params={"format": "c3d"}).status_code == 422
+    assert [i.id for i in rec.list_sessions()] == [path.stem]  # the export cache is not a session
