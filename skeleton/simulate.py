@@ -200,6 +200,7 @@ class SuitSimulator:
         self.sensor_noise = sensor_noise
         self._k = 0  # index of the next sample
         self._table: tuple[int, np.ndarray] | bool | None = None  # see _periodic_table
+        self._still: np.ndarray | None = None  # the clean sample of the held starting pose
         rng = np.random.default_rng(seed)
 
         names = list(model.order)
@@ -489,16 +490,23 @@ class SuitSimulator:
         k = self._k + np.arange(n)
         self._k += n
         t = k / self.rate_hz
-        table = self._periodic_table() if n and k[-1] >= 0 else None
-        if table is None or k[-1] < table[0]:
-            clean = self._clean(k)
-        else:
-            k0, values = table
-            late = k >= k0
-            clean = np.empty((n, len(self.segments), 17))
-            clean[late] = values[(k[late] - k0) % len(values)]
-            if not late.all():
-                clean[~late] = self._clean(k[~late])
+        clean = np.empty((n, len(self.segments), 17))
+        # the held starting pose is one constant sample; the steady motion comes from its table
+        still = k < int(math.floor((self.n_pose_s - DIFF_H) * self.rate_hz))
+        if still.any():
+            if self._still is None:
+                self._still = self._clean(np.zeros(1))[0]
+            clean[still] = self._still
+        todo = ~still
+        if todo.any():
+            table = self._periodic_table()
+            if table is not None:
+                k0, values = table
+                late = todo & (k >= k0)
+                clean[late] = values[(k[late] - k0) % len(values)]
+                todo &= ~late
+            if todo.any():
+                clean[todo] = self._clean(k[todo])
         gyr, acc, mag = clean[..., 0:3], clean[..., 3:6], clean[..., 6:9]
         if self.noise:
             w = self._noise_rng.standard_normal((n, len(self.segments), 9))

@@ -181,3 +181,14 @@ def test_tabulated_steady_motion_equals_the_motion_computed_directly(model, moti
         np.testing.assert_allclose(later[s].acc, direct[:, i, 3:6], atol=1e-5)
         np.testing.assert_allclose(later[s].mag, direct[:, i, 6:9], atol=1e-9)
         np.testing.assert_allclose(np.abs(np.sum(later[s].q_sensor * direct[:, i, 9:13], axis=1)), 1.0, atol=1e-12)
+
+
+def test_the_held_pose_is_static_and_equal_to_the_motion_at_its_start(model):
+    sim = SuitSimulator(model, "walk", rate_hz=RATE, seed=5, noise=False)
+    held = sim.read(250)
+    direct = sim._clean(np.arange(250))
+    names = list(sim.segments)
+    for s in ("pelvis", "shank_r"):
+        i = names.index(s)
+        np.testing.assert_array_equal(held[s].acc, direct[:, i, 3:6])
+        np.testing.assert_array_equal(held[s].q_segment, direct[:, i, 13:17])
