@@ -33,6 +33,26 @@ INIT_HEADING_SIGMA_NOMAG = np.pi  # rad: heading unknown until a magnetometer sa
 CALM_AT_START = 1e9  # s: the field is trusted from the start (it defines the reference)
 
 
+def butter2(tau, dt):
+    """Coefficients ``(b0, b1, b2, a1, a2)`` of a 2nd-order Butterworth low-pass (bilinear transform).
+
+    Cutoff ``f_c = √2 / (2π·tau)`` (so a step settles like a first-order filter of time constant
+    ``tau``); ``tau <= 0`` gives a pass-through.  Vectorised over ``tau`` and ``dt``.
+    """
+    tau = np.asarray(tau, dtype=float)
+    dt = np.asarray(dt, dtype=float)
+    through = tau <= 0.0
+    fc = np.sqrt(2.0) / (2.0 * np.pi * np.where(through, 1.0, tau))
+    k = np.tan(np.pi * np.minimum(fc * dt, 0.45))
+    norm = 1.0 / (1.0 + np.sqrt(2.0) * k + k * k)
+    b0 = np.where(through, 1.0, k * k * norm)
+    a1 = np.where(through, 0.0, 2.0 * (k * k - 1.0) * norm)
+    a2 = np.where(through, 0.0, (1.0 - np.sqrt(2.0) * k + k * k) * norm)
+    b1 = np.where(through, 0.0, 2.0 * b0)
+    b2 = np.where(through, 0.0, b0)
+    return b0, b1, b2, a1, a2
+
+
 def initial_orientation(acc: np.ndarray, mag: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
     """Orientation from one accelerometer (and magnetometer) sample, vectorised over rows.
 
@@ -83,7 +103,7 @@ class FilterBank:
         self.initialized = np.zeros(n, dtype=bool)
         self.gyr_lp = np.zeros((n, 3))
         self.acc_lp = np.zeros((n, 3))
-        self.acc_earth_lp = np.zeros((n, 3))
+        self.acc_earth_lp = np.zeros((n, 2, 3))  # Butterworth states z1, z2 (earth frame)
         self.rest_t = np.zeros(n)
         self.lp_started = np.zeros(n, dtype=bool)
         self.mag_ref = np.zeros((n, 2))  # (norm, dip)
@@ -192,7 +212,10 @@ class FilterBank:
         self.initialized[idx] = True
         self.gyr_lp[idx] = 0.0
         self.acc_lp[idx] = acc
-        self.acc_earth_lp[idx] = quat.rotate(q0, acc)
+        b0, _, b2, _, a2 = butter2(self._param("acc_tau", idx), 1.0 / self.rate_hz)
+        x0 = quat.rotate(q0, acc)  # start the low-pass at steady state on the first sample
+        self.acc_earth_lp[idx, 0] = (1.0 - np.asarray(b0))[..., None] * x0
+        self.acc_earth_lp[idx, 1] = (np.asarray(b2) - np.asarray(a2))[..., None] * x0
         self.mag_calm_t[idx] = CALM_AT_START
         self.lp_started[idx] = True
 
@@ -253,11 +276,13 @@ class FilterBank:
         bias_keep = 1.0 if self.params.estimate_bias else 0.0
         # stage 1: accelerometer, tilt only (eqs. 14, 17-20): innovation = horizontal part of
         # the low-passed up direction in the earth frame; gain rows of heading zeroed
-        beta_acc = (dt / (p("acc_tau") + dt))[:, None]
-        acc_e = self.acc_earth_lp[idx]
-        acc_e = acc_e + beta_acc * (quat.rotate(q, acc) - acc_e)
-        up_e = acc_e / np.linalg.norm(acc_e, axis=1, keepdims=True)
-        dev = np.abs(an - GRAVITY)
+        b0, b1, b2, a1, a2 = (np.asarray(c)[..., None] for c in butter2(p("acc_tau"), dt))
+        lp = self.acc_earth_lp[idx]
+        x = quat.rotate(q, acc)
+        y = b0 * x + lp[:, 0]
+        acc_e = np.stack([b1 * x - a1 * y + lp[:, 1], b2 * x - a2 * y], axis=1)  # new states
+        up_e = y / np.linalg.norm(y, axis=1, keepdims=True)
+        dev = np.abs(np.linalg.norm(y, axis=1) - GRAVITY)  # eq. (17) on the low-passed specific force
         r1 = (p("acc_noise") ** 2 + p("acc_adapt") * dev) * scale_meas
         use_acc = dev <= p("acc_reject")
         delta = np.zeros((k, 6))
@@ -270,7 +295,7 @@ class FilterBank:
             P[use_acc], delta[use_acc] = Pa, da
         rot = quat.exp_map(delta[:, :3])
         q = quat.normalize(quat.multiply(rot, q))
-        acc_e = quat.rotate(rot, acc_e)  # the low-pass state follows the corrected frame
+        acc_e = quat.rotate(rot[:, None, :], acc_e)  # the low-pass state follows the corrected frame
         b = b + delta[:, 3:]
 
         # stage 2: magnetometer, heading only (eq. 16): innovation = heading of the measured
@@ -319,7 +344,7 @@ class FilterBank:
             P[use_mag], delta[use_mag] = Pm, dm
         rot = quat.exp_map(delta[:, :3])
         q = quat.normalize(quat.multiply(rot, q))
-        acc_e = quat.rotate(rot, acc_e)
+        acc_e = quat.rotate(rot[:, None, :], acc_e)
         b = b + delta[:, 3:]
 
         # at rest the gyroscope measures its bias directly: z = ω − δ, H = [0 I]
@@ -333,7 +358,7 @@ class FilterBank:
             P[at_rest] = Pr
             rot = quat.exp_map(dr[:, :3])
             q[at_rest] = quat.normalize(quat.multiply(rot, q[at_rest]))
-            acc_e[at_rest] = quat.rotate(rot, acc_e[at_rest])
+            acc_e[at_rest] = quat.rotate(rot[:, None, :], acc_e[at_rest])
             b[at_rest] = b[at_rest] + dr[:, 3:]
 
         P = 0.5 * (P + np.swapaxes(P, 1, 2))

@@ -37,6 +37,7 @@ import numpy as np
 
 from estimators.bank import (
     CALM_AT_START,
+    butter2,
     INIT_HEADING_SIGMA_MAG,
     INIT_HEADING_SIGMA_NOMAG,
     INIT_TILT_SIGMA,
@@ -57,7 +58,7 @@ class State:
     initialized: bool = False
     gyr_lp: list = field(default_factory=lambda: [0.0, 0.0, 0.0])
     acc_lp: list = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    acc_earth_lp: list = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    acc_earth_lp: list = field(default_factory=lambda: [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
     rest_t: float = 0.0
     mag_ref: list = field(default_factory=lambda: [0.0, 0.0])
     mag_ref_ok: bool = False
@@ -76,7 +77,7 @@ class State:
         return State(
             q=list(self.q), bias=list(self.bias), P=[list(r) for r in self.P],
             initialized=self.initialized, gyr_lp=list(self.gyr_lp), acc_lp=list(self.acc_lp),
-            acc_earth_lp=list(self.acc_earth_lp),
+            acc_earth_lp=[list(z) for z in self.acc_earth_lp],
             rest_t=self.rest_t, mag_ref=list(self.mag_ref), mag_ref_ok=self.mag_ref_ok,
             mag_cand=list(self.mag_cand), mag_cand_t=self.mag_cand_t, mag_cand_ok=self.mag_cand_ok,
             mag_calm_t=self.mag_calm_t, skipped=self.skipped,
@@ -220,7 +221,9 @@ class TwoStageEKF:
         s.initialized = True
         s.gyr_lp = [0.0, 0.0, 0.0]
         s.acc_lp = list(acc)
-        s.acc_earth_lp = _rotate(s.q, acc)
+        b0, _, b2, _, a2 = (float(c) for c in butter2(self.params.acc_tau, 1.0 / self.rate_hz))
+        x0 = _rotate(s.q, acc)  # the low-pass starts at steady state on the first sample
+        s.acc_earth_lp = [[(1.0 - b0) * v for v in x0], [(b2 - a2) * v for v in x0]]
         s.mag_calm_t = CALM_AT_START
 
     def _update(self, gyr, acc, an, mag, dt) -> None:
@@ -266,12 +269,15 @@ class TwoStageEKF:
         P = Pn
 
         # stage 1: accelerometer, tilt only, on the earth-frame low-pass of the specific force
-        beta_acc = dt / (p.acc_tau + dt)
-        a_now = _rotate(q, acc)
-        acc_e = [s.acc_earth_lp[j] + beta_acc * (a_now[j] - s.acc_earth_lp[j]) for j in range(3)]
-        ne = math.sqrt(acc_e[0] ** 2 + acc_e[1] ** 2 + acc_e[2] ** 2)
-        up_e = [acc_e[0] / ne, acc_e[1] / ne, acc_e[2] / ne]
-        dev = abs(an - GRAVITY)
+        # (2nd-order Butterworth, direct form II transposed; its states z1, z2 follow corrections)
+        b0, b1, b2, a1, a2 = (float(c) for c in butter2(p.acc_tau, dt))
+        x = _rotate(q, acc)
+        z1, z2 = s.acc_earth_lp
+        y = [b0 * x[j] + z1[j] for j in range(3)]
+        acc_e = [[b1 * x[j] - a1 * y[j] + z2[j] for j in range(3)], [b2 * x[j] - a2 * y[j] for j in range(3)]]
+        ny = math.sqrt(y[0] ** 2 + y[1] ** 2 + y[2] ** 2)
+        up_e = [y[0] / ny, y[1] / ny, y[2] / ny]
+        dev = abs(ny - GRAVITY)  # eq. (17) on the low-passed specific force
         use_acc = dev <= p.acc_reject
         if use_acc:
             r1 = (p.acc_noise**2 + p.acc_adapt * dev) * scale_meas
@@ -281,7 +287,7 @@ class TwoStageEKF:
             _scalar_update(P, delta, 0, 1.0, up_e[1], r1, keep1)
             rot = _qexp(delta[0], delta[1], delta[2])
             q = _qnorm(_qmul(rot, q))
-            acc_e = _rotate(rot, acc_e)
+            acc_e = [_rotate(rot, z) for z in acc_e]
             b = [b[j] + delta[3 + j] for j in range(3)]
 
         # stage 2: magnetometer, heading only, adaptive R2
@@ -341,7 +347,7 @@ class TwoStageEKF:
                 _scalar_update(P, delta, 2, 1.0, math.atan2(m_e[0], m_e[1]), r2, keep2)
                 rot = _qexp(delta[0], delta[1], delta[2])
                 q = _qnorm(_qmul(rot, q))
-                acc_e = _rotate(rot, acc_e)
+                acc_e = [_rotate(rot, z) for z in acc_e]
                 b = [b[j] + delta[3 + j] for j in range(3)]
         else:
             cand_t = 0.0
@@ -355,7 +361,7 @@ class TwoStageEKF:
                 _scalar_update(P, delta, 3 + j, 1.0, innov[j], rr, _KEEP_ALL)
             rot = _qexp(delta[0], delta[1], delta[2])
             q = _qnorm(_qmul(rot, q))
-            acc_e = _rotate(rot, acc_e)
+            acc_e = [_rotate(rot, z) for z in acc_e]
             b = [b[j] + delta[3 + j] for j in range(3)]
 
         for i in range(6):

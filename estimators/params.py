@@ -41,18 +41,18 @@ class Params:
     """keep the gyro bias δ of eq. 12 as EKF states (False: the bias stays at its initial value)."""
 
     # --- stage 1: accelerometer, tilt only (eqs. 14-20) ---
-    acc_tau: float = 2.0
+    acc_tau: float = 3.0
     """time constant (s) of the low-pass through which stage 1 sees gravity, in the earth frame:
     linear accelerations of a bounded-velocity movement average out there (0: raw samples)."""
-    acc_noise: float = 0.07
+    acc_noise: float = 0.02
     """σ of the gravity-direction measurement per 100 Hz sample, rad (≈ unit-vector components)."""
-    acc_adapt: float = 0.15
+    acc_adapt: float = 0.01
     """k_a of eq. 17: variance added per m/s² of |‖a‖ − g|, rad² per (m/s²)."""
     acc_reject: float = 3.0
     """|‖a‖ − g| above this (m/s²) skips the accelerometer stage for that sample."""
 
     # --- stage 2: magnetometer, heading only (eq. 16) ---
-    mag_noise: float = 0.25
+    mag_noise: float = 0.8
     """σ of the heading measurement per 100 Hz sample, rad."""
     mag_norm_tol: float = 0.1
     """relative deviation of ‖m‖ from the learned reference that counts as one unit of disturbance."""
@@ -106,7 +106,7 @@ class PaperParams:
 
     gyr_noise: float = 0.002
     """σ_ω of eq. 7 per 100 Hz sample, rad/s; Q = σ_ω²·(Δt/2)²·Ξ Ξᵀ."""
-    acc_noise: float = 0.05
+    acc_noise: float = 0.02
     """σ_a: floor of R1 (normalised accelerometer units) so R1 is not singular at rest."""
     acc_adapt: float = 0.5
     """k_a of eq. 17 (per m/s² of |‖a‖ − g|); 0 gives the DKF of Sabatelli et al. 2013."""
