@@ -54,6 +54,7 @@ log = logging.getLogger(__name__)
 NOMINAL_RATE_HZ = 100.0
 RESET_GAP_S = 0.5          # a node-time gap longer than this restarts the segment's filter
 RATE_WINDOW_S = 2.0        # sample rate is measured over this window
+LEFT_GRACE_S = 0.2         # samples arriving this long after a node's token vanished revive it
 LATENCY_BUCKETS_MS = (0.1, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 5.0, 7.5, 10.0, 20.0, 50.0, 100.0, 250.0, 1000.0)
 
 
@@ -68,7 +69,8 @@ class RuntimeConfig:
     stale_after_s: float = 0.5             # no sample for this long → stale
     calibration_window_s: float = 2.0      # live window used by calibrate()
     history_capacity: int = 1024           # filter outputs kept per segment
-    coalesce_s: float = 0.0005             # the filter worker gathers a burst this long before fusing
+    coalesce_s: float = 0.0005             # under load the filter worker gathers a burst this long
+    coalesce_above_hz: float = 2000.0      # "under load": more messages per second than this
     preset: str = "full_body"              # body model of a new suit
     height_m: float = 1.75
     suit_presets: dict[str, str] = field(default_factory=dict)  # body model of named suits
@@ -78,7 +80,7 @@ class RuntimeConfig:
 
 class _Segment:
     __slots__ = ("name", "index", "history", "aligner", "last_t_us", "last_recv", "first_recv", "alive",
-                 "samples", "rate_log", "latency_ms", "bank_skipped")
+                 "left_at", "samples", "rate_log", "latency_ms")
 
     def __init__(self, name: str, index: int, capacity: int):
         self.name = name
@@ -89,6 +91,7 @@ class _Segment:
         self.last_recv: float | None = None    # monotonic time of the last valid batch
         self.first_recv: float | None = None   # monotonic time the current stream started
         self.alive: bool | None = None         # liveliness token state (None: never heard of)
+        self.left_at = 0.0                     # server time its token vanished
         self.samples = 0
         self.rate_log: collections.deque = collections.deque()  # (monotonic, n)
         self.latency_ms: collections.deque = collections.deque(maxlen=512)
@@ -236,10 +239,17 @@ class Runtime:
     # ==========================================================================================
     def _worker_loop(self) -> None:
         coalesce = self.config.coalesce_s
+        window_start, window_batches, busy = time.monotonic(), self.ingest.counters.accepted_batches, False
         while not self._stop.is_set():
-            if coalesce > 0 and self.queue.ready.wait(0.1):
-                # every bank.step call has a fixed cost (~1 ms): let a burst of messages (a node
-                # process publishes all its segments at once) arrive, then fuse it in one call
+            now = time.monotonic()
+            if now - window_start >= 1.0:  # re-decide once a second from the message rate
+                batches = self.ingest.counters.accepted_batches
+                busy = (batches - window_batches) / (now - window_start) > self.config.coalesce_above_hz
+                window_start, window_batches = now, batches
+            if busy and coalesce > 0 and self.queue.ready.wait(0.1):
+                # every bank.step call has a fixed cost (~1 ms): under load, let a burst of
+                # messages arrive (a node process publishes all its segments at once), then fuse
+                # it in one call; at low rates fuse at once (latency first)
                 time.sleep(coalesce)
             items = self.queue.drain(timeout=0.1)
             if items:
@@ -325,6 +335,8 @@ class Runtime:
                 if seg.last_recv is None or seg.first_recv is None or now - seg.last_recv > self.config.stale_after_s:
                     seg.first_recv = now
                 seg.last_recv = now
+                if seg.alive is False and item.recv_time > seg.left_at + LEFT_GRACE_S:
+                    seg.alive = None  # data keeps coming without a token: the node is there
                 seg.samples += n
                 seg.rate_log.append((now, n))
                 while seg.rate_log and now - seg.rate_log[0][0] > RATE_WINDOW_S:
@@ -351,6 +363,8 @@ class Runtime:
             seg = self._segment_state(suit, item.segment)
             changed = seg.alive is not item.alive
             seg.alive = item.alive
+            if not item.alive:
+                seg.left_at = item.recv_time
         if changed and self.recorder is not None:
             kind = "node_join" if item.alive else "node_leave"
             self.recorder.event(item.suit, kind, {"segment": item.segment}, time_ns=int(item.recv_time * 1e9))

@@ -247,6 +247,9 @@ def bench_latency(duration_s: float = 15.0) -> dict:
     expected = (n - warm) * len(SEGMENTS)
     fuse = [seg["latency_ms"] for st in status for seg in st["segments"] if seg["latency_ms"] is not None]
     print(f"  samples traced into frames: {len(incl)} of {expected} ({len(incl) / max(expected, 1):.1%})")
+    drift = [seg["clock_drift_ppm"] for st in status for seg in st["segments"] if seg["clock_drift_ppm"] is not None]
+    if drift:
+        print(f"  server clock estimate: drift median {np.median(drift):.1f} ppm (true: 0)")
     line("publish → ready for the next tick, p50", ready_quantile(0.5), "ms")
     line("publish → ready for the next tick, p99", ready_quantile(0.99), "ms")
     line("  of which server receive → fused (status median)", float(np.median(fuse)) if fuse else np.nan, "ms")
