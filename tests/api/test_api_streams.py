@@ -196,3 +196,13 @@ def test_sse_stream_sends_frame_events_with_seq_ids(view, serve):
     assert all(set(f["segments"]) == {"torso"} for f in frames)
     r = httpx.get(server.url + "/api/v1/suits/nosuch/events")
     assert r.status_code == 404 and r.json()["error"] == "unknown_suit"
+
+
+def test_frames_are_not_compressed_per_client(view, serve):
+    server = serve(view, demo=True)
+
+    async def extensions():
+        async with websockets.connect(ws_url(server), open_timeout=5) as ws:  # offers permessage-deflate
+            return ws.response.headers.get("Sec-WebSocket-Extensions")
+
+    assert asyncio.run(extensions()) is None
