@@ -72,6 +72,8 @@ class SensorChunk:
 # Per joint kind: angle name -> (mean°, [(harmonic, amplitude°, phase°), ...]); angle(φ) =
 # mean + Σ A·sin(h·φ + phase), φ = 2π f τ (+π for the right side when the motion alternates).
 # "pelvis" holds the root's intrinsic y, x, z angles (°) relative to the subject's heading.
+# While walking, a body with both full legs takes its leg angles from the planted-feet inverse
+# kinematics instead (SuitSimulator._leg_ik); the hip/knee/ankle series serve other bodies.
 Spec = dict[str, tuple[float, list[tuple[int, float, float]]]]
 
 _WALK: dict[str, Spec] = {
