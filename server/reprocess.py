@@ -171,25 +171,29 @@ def _bank_estimate(segs, rate, params, progress):
 
     names = list(segs)
     lengths = np.array([len(segs[k].t_us) for k in names])
-    offsets = np.concatenate([[0], np.cumsum(lengths)])
-    gyr = np.concatenate([segs[k].gyr for k in names])
-    acc = np.concatenate([segs[k].acc for k in names])
-    mag = np.concatenate([segs[k].mag for k in names])
-    dt = np.concatenate([_dt(segs[k].t_us, rate) for k in names])
-    bank = estimators.FilterBank(rate, len(names), **params)
-    q_out = np.empty((int(offsets[-1]), 4))
-    steps = int(lengths.max()) if len(lengths) else 0
     order = np.argsort(-lengths, kind="stable")  # longest first: the active set is a prefix
-    starts_o, len_o, inst_o = offsets[:-1][order], lengths[order], order.astype(np.intp)
+    steps = int(lengths.max()) if len(lengths) else 0
+    # (step, instance, 3) stacks in that order, so each step reads contiguous views
+    G = np.zeros((steps, len(names), 3))
+    A = np.zeros((steps, len(names), 3))
+    M = np.full((steps, len(names), 3), np.nan)
+    D = np.full((steps, len(names)), 1.0 / rate)
+    for col, i in enumerate(order):
+        seg, n = segs[names[i]], lengths[i]
+        G[:n, col], A[:n, col], M[:n, col], D[:n, col] = seg.gyr, seg.acc, seg.mag, _dt(seg.t_us, rate)
+    bank = estimators.FilterBank(rate, len(names), **params)
+    Q = np.empty((steps, len(names), 4))
+    inst = order.astype(np.intp)
+    len_o = lengths[order]
     n_active = len(order)
     for j in range(steps):
         while n_active and len_o[n_active - 1] <= j:
             n_active -= 1
-        idx = starts_o[:n_active] + j
-        q_out[idx] = bank.step(inst_o[:n_active], gyr[idx], acc[idx], mag[idx], dt[idx])
+        Q[j, :n_active] = bank.step(inst[:n_active], G[j, :n_active], A[j, :n_active], M[j, :n_active],
+                                    D[j, :n_active])
         if progress and (j % 200 == 0 or j == steps - 1):
             progress((j + 1) / steps)
-    out = {k: q_out[offsets[i]:offsets[i + 1]] for i, k in enumerate(names)}
+    out = {names[i]: Q[:lengths[i], col].copy() for col, i in enumerate(order)}
     skipped = {k: int(bank.skipped[i]) for i, k in enumerate(names)}
     return out, skipped
 
