@@ -37,7 +37,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from server import session_format as fmt
-from server.interface import SessionBusy, SessionInfo, SessionLabels, UnknownSession
+from server.interface import SessionBusy, SessionInfo, SessionLabels
 from server.keys import check_name
 
 log = logging.getLogger("bodycap.recorder")
