@@ -174,8 +174,9 @@ def run_server(args: argparse.Namespace, *, demo: bool = False,
             return 1
         stack.callback(session.close)
         runtime = Runtime(session, config, recorder=recorder)
-        runtime.start()
         stack.callback(runtime.close)
+        # the HTTP app first (importing and starting it takes the GIL for a while), then the
+        # zenoh subscriptions and threads, so the first samples do not queue behind start-up
         if http is not None:
             import api
 
@@ -192,6 +193,7 @@ def run_server(args: argparse.Namespace, *, demo: bool = False,
                 return 1
             stack.callback(server.stop)
             print(f"bodycap: HTTP API on {server.url}", flush=True)
+        runtime.start()
         listen = args.zenoh_listen or ([zenoh_config.DEFAULT_ENDPOINT] if not args.zenoh_config else ["(config)"])
         print(f"bodycap: serving suits '{args.suits}' on zenoh {', '.join(listen)}", flush=True)
         if stopping is not None:
