@@ -100,6 +100,7 @@ class Recorder:
         self._pending_events: dict[str, list] = {}    # suit → events seen before its session
         self._dropped: dict[str, int] = {}
         self._not_recorded = 0
+        self._paused_samples = 0
         self._bad_input = 0
         self._error: str | None = None
         self._blocked = False  # after an I/O error: no automatic new sessions
@@ -261,6 +262,7 @@ class Recorder:
             "queue_capacity": st["queue_capacity"],
             "dropped_by_kind_total": st["dropped"],
             "not_recorded_total": st["not_recorded"],
+            "paused_batches_total": st["paused"],
             "bad_input_total": st["bad_input"],
         }
 
@@ -281,6 +283,7 @@ class Recorder:
             "queue_capacity": self.max_queue,
             "dropped": dict(self._dropped),
             "not_recorded": self._not_recorded,
+            "paused": self._paused_samples,
             "bad_input": self._bad_input,
         }
 
@@ -409,6 +412,7 @@ class Recorder:
         now = time.monotonic()
         if suit in self._paused:
             self._paused[suit] = now
+            self._paused_samples += 1
             return None
         if self._blocked:
             self._not_recorded += 1

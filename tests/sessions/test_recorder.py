@@ -171,8 +171,8 @@ def test_stop_pauses_the_suit_and_start_opens_a_new_session(tmp_path):
             rec.delete_session(sid)
         rec.stop_session(sid)
         assert wait_for(lambda: rec.get_session(sid).state == "finished")
-        feed(rec, "s1", ["pelvis"], batches=1)  # paused: not recorded into a new session
-        time.sleep(0.2)
+        feed(rec, "s1", ["pelvis"], batches=1)  # paused: not recorded into a new session, counted
+        assert wait_for(lambda: rec.status()["paused"] == 1)
         assert [i.id for i in rec.list_sessions()] == [sid]
         new = rec.start_session("s1", SessionLabels(subject="bob"))
         assert new.id != sid and new.state == "recording"
