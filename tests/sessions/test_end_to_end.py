@@ -193,3 +193,47 @@ def test_reprocessing_with_the_live_settings_gives_the_live_orientations(recorde
         q = est.q[seg][4::5][: len(q_live)]  # the live server records the last sample of each 5-sample batch
         assert q.shape == q_live.shape
         assert np.max(np.abs(q - q_live)) < 1e-6, seg
+
+
+def test_sigkilled_server_loses_at_most_about_a_second_and_the_file_recovers(tmp_path):
+    port, own = free_port(), free_port()
+    server = serve(port, tmp_path / "k")
+    seen: dict[str, list[tuple[float, bytes]]] = {}
+    lock = threading.Lock()
+
+    def on_sample(sample):
+        with lock:
+            seen.setdefault(keys.parse(str(sample.key_expr))[2], []).append(
+                (time.monotonic(), bytes(sample.payload.to_bytes())))
+
+    try:
+        wait_listening(port, server)
+        conf = zenoh_config.build_config("server", listen=[f"tcp/127.0.0.1:{own}"])
+        with zenoh.open(conf) as z:
+            z.declare_subscriber(keys.imu_pattern("kill"), on_sample)
+            node = bodycap("node", "sim", "--suit", "kill", "--segments", "pelvis,thigh_l,shank_l",
+                           "--duration", "8", "--batch", "5", "--zenoh-connect", f"tcp/127.0.0.1:{port}",
+                           "--zenoh-connect", f"tcp/127.0.0.1:{own}")
+            time.sleep(4.5)
+            server.send_signal(signal.SIGKILL)
+            killed_at = time.monotonic()
+            server.wait(10)
+            node.kill()
+            node.wait(10)
+    finally:
+        if server.poll() is None:
+            server.kill()
+        server.communicate()
+    (path,) = list((tmp_path / "k").glob("kill_*.mcap"))
+    assert not sessions.is_complete(path)
+    got: dict[str, list[bytes]] = {}
+    for topic, msg in sessions.iter_messages(path, prefixes=("/raw/",)):
+        got.setdefault(topic[5:], []).append(msg.data)
+    assert set(got) == {"pelvis", "thigh_l", "shank_l"}
+    for seg, recorded in got.items():
+        before_kill = [p for t, p in seen[seg] if t < killed_at]
+        assert recorded == before_kill[: len(recorded)], f"{seg}: the file is not a prefix of what was sent"
+        lost_s = (len(before_kill) - len(recorded)) * 5 / 100.0
+        assert lost_s <= 1.5, f"{seg}: {lost_s:.2f} s lost"
+    report = sessions.recover(path)
+    assert report.messages > 0 and sessions.read_session_info(Path(report.output)).state == "finished"
