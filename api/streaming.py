@@ -267,11 +267,11 @@ class Subscriber:
                 except TimeoutError:
                     pass
                 continue
+            if self.credit_mode:
+                self.inflight.append(item.seq)  # before the send: its ack may come right after
             self.send_started = loop.time()
             await send_text(item.text_for(self.segments))
             self.send_started = None
-            if self.credit_mode:
-                self.inflight.append(item.seq)
             self.sent += 1
             stats.frames_sent[self.kind] += 1
             stats.observe_latency(time.time() - item.time)
