@@ -426,13 +426,17 @@ class SessionWriter:
         """``foxglove.PoseInFrame`` per segment (frame ``world``, position 0), full float precision."""
         t_ns = int(round(float(time_s) * 1e9))
         sec, nsec = divmod(max(t_ns, 0), 1_000_000_000)
+        bad = []
         for segment, q in orientations.items():
             w, x, y, z = (float(v) for v in (q.tolist() if isinstance(q, np.ndarray) else q))
+            if not (math.isfinite(w) and math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+                bad.append(segment)  # never a NaN in a file (the filter contract excludes it anyway)
+                continue
             cid = self._channels.get(f"/orientation/{segment}") or self._channel(
                 f"/orientation/{segment}", "foxglove.PoseInFrame", {"suit": self.suit, "segment": segment})
-            if not (math.isfinite(w) and math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
-                continue  # never a NaN in a file; the filter contract excludes it anyway
             self._add(cid, t_ns, (_POSE_FMT % (sec, nsec, x, y, z, w)).encode())
+        if bad:
+            raise ValueError(f"non-finite orientation of {', '.join(bad)} not recorded")
 
     def write_frame(self, frame: Any, json_bytes: bytes | None = None) -> None:
         """A skeleton frame: ``/pose`` (as published), ``/skeleton`` and ``/joints``."""

@@ -222,3 +222,20 @@ def test_unwritable_sessions_directory_is_an_error_in_status_not_an_exception(tm
         assert st["error"] and "cannot create sessions directory" in st["error"]
         assert st["recording"] is False
         assert rec.list_sessions() == []
+
+
+def test_bad_input_is_counted_and_the_recorder_keeps_recording(tmp_path):
+    with Recorder(tmp_path, flush_interval_s=0.05) as rec:
+        feed(rec, "s1", ["pelvis"], batches=1)
+        rec.raw("s1", "pelvis", b"junk", None, time.time_ns())                   # no batch
+        rec.raw("Bad Suit!", "pelvis", b"x", object(), time.time_ns())         # invalid suit name
+        rec.orientations("s1", time.time(), {"pelvis": [float("nan")] * 4})    # skipped, never written
+        rec.orientations("s1", time.time(), {"pelvis": [1, 2]})                # wrong shape
+        rec.event("s1", "calibration", {"oops": object()})                     # not JSON-able: stored as text
+        feed(rec, "s1", ["thigh_l"], batches=2)
+        assert wait_for(lambda: rec.status()["bad_input"] == 4)
+    path = next(tmp_path.glob("s1_*.mcap"))
+    msgs = messages(path)
+    assert len(msgs["/raw/pelvis"]) == 1 and len(msgs["/raw/thigh_l"]) == 2
+    assert "/orientation/pelvis" not in msgs
+    assert sessions.is_complete(path)
