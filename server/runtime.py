@@ -294,6 +294,10 @@ class Runtime:
             s0 = seg.aligner.to_server(first)
             # within one batch the node clock's drift (ppm) is far below a microsecond
             times = s0 + (t_us - first) * 1e-6 if n > 1 else np.array([s0])
+            # no sample was taken after it arrived: a clock estimate still settling (e.g. after a
+            # stall at start-up) must not push samples into the future, where frames would show
+            # older data as "now"
+            np.minimum(times, item.recv_time, out=times)
             base = ranks.get(seg.index, 0)
             ranks[seg.index] = base + len(t_us)
             pending.append((item, suit, seg, dt, times, base))
