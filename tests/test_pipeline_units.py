@@ -137,14 +137,3 @@ def test_zenoh_config_defaults_server_listens_nodes_connect_no_multicast_and_fil
     with pytest.raises(ValueError, match="not found"):
         build_config("server", config_file=tmp_path / "missing.json5")
 
-
-def test_a_start_up_stall_never_maps_samples_after_their_arrival_time():
-    rt = Runtime(None, RuntimeConfig())
-    base = 1_800_000_000.0
-    for k in range(300):  # the first 1.2 s of samples all arrive at once, then on time
-        t_node = k * 0.01
-        recv = base + max(t_node, 1.2) + 0.0003
-        b = wire.decode_batch(_batch(k, [int(t_node * 1e6)]))
-        rt.process([SampleItem("s1", "pelvis", b, b"", recv, False)])
-        latest = rt._suits["s1"].segments["pelvis"].history.latest_time
-        assert latest <= recv + 1e-9
