@@ -219,7 +219,7 @@ class SuitInput:
 class AssembledFrame:
     frame: SkeletonFrame
     json: bytes
-    q_segments: dict[str, np.ndarray]  # calibrated orientation per segment with data
+    names: list[str]  # segments with data (their values are in frame.segments)
 
 
 def _topological(parent: dict[str, str | None]) -> list[str]:
@@ -282,7 +282,7 @@ class FrameAssembler:
                       for j, series in joints.items()}
         out = []
         for k, s in enumerate(suits):
-            present = frozenset(name for j, name in enumerate(names) if have[k, j])
+            present = frozenset(s.names)
             allowed = self._allowed_joints(present, joints)
             seg_json = {}
             for j, name in enumerate(names):
@@ -295,7 +295,7 @@ class FrameAssembler:
             # ~3x cheaper than model_construct per segment plus json.dumps, and proves the schema
             frame = _VALIDATE(doc)
             data = _SERIALIZE(frame)
-            out.append(AssembledFrame(frame, data, {name: q_all[k, self.col[name]] for name in present}))
+            out.append(AssembledFrame(frame, data, s.names))
         return out
 
     def _allowed_joints(self, present: frozenset, joints: dict) -> frozenset:

@@ -456,7 +456,7 @@ class Runtime:
             rate = self.config.orientation_rate_hz
             if rate is None or now_wall - suit.last_orientation_time >= 1.0 / rate - 1e-4:
                 suit.last_orientation_time = now_wall
-                self.publishers.orientations(suit.name, frame, assembled.q_segments)
+                self.publishers.orientations(suit.name, frame, assembled.names)
         if self.recorder is not None:
             self.recorder.frame(frame, data)
         for listener in list(self._listeners):
