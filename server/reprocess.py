@@ -380,20 +380,34 @@ def write_session(out: Path, data: sessions.SessionData, series: FrameSeries, ex
                 writer.write_event(ev["kind"], ev.get("data") or {}, ev["log_time_ns"])
         names = list(series.q_segment)
         joint_names = list(series.joints)
+        joint_heads = {j: '%s:{"convention":%s,"names":%s,"degrees":[' % (
+            json.dumps(j), json.dumps(series.joints[j].convention), json.dumps(list(series.joints[j].names)))
+            for j in joint_names}
+        seg_heads = {s_: json.dumps(s_) for s_ in names}
+        suit_json = json.dumps(data.suit)
+        num = fmt.num
         T = len(series.t)
+        q_seg = {s_: series.q_segment[s_].tolist() for s_ in names}
+        q_sen = {s_: series.q_sensor[s_] for s_ in names}
+        pos = {s_: series.positions[s_].tolist() for s_ in names if s_ in series.positions}
+        degs = {j: np.asarray(series.joints[j].degrees).tolist() for j in joint_names}
+        zero = [0.0, 0.0, 0.0]
         for k in range(T):
             t = float(series.t[k])
-            writer.write_orientations(t, {s: series.q_sensor[s][k] for s in names})
-            segs = {}
-            seg_json = {}
-            for s in names:
-                q = series.q_segment[s][k].tolist()
-                p = series.positions[s][k].tolist() if s in series.positions else [0.0, 0.0, 0.0]
-                segs[s] = _Seg(q, p)
-                seg_json[s] = {"orientation": q, "position": p, "status": series.status[s][k]}
+            writer.write_orientations(t, {s_: q_sen[s_][k] for s_ in names})
+            segs, seg_json = {}, []
+            for s_ in names:
+                q = q_seg[s_][k]
+                p = pos[s_][k] if s_ in pos else zero
+                segs[s_] = _Seg(q, p)
+                seg_json.append('%s:{"orientation":[%s,%s,%s,%s],"position":[%s,%s,%s],"status":"%s"}' % (
+                    seg_heads[s_], num(q[0]), num(q[1]), num(q[2]), num(q[3]), num(p[0]), num(p[1]), num(p[2]),
+                    series.status[s_][k]))
             joints = {j: {"convention": series.joints[j].convention, "names": list(series.joints[j].names),
-                          "degrees": series.joints[j].degrees[k].tolist()} for j in joint_names}
-            frame_json = fmt.dumps({"suit": data.suit, "seq": k, "time": t, "segments": seg_json, "joints": joints})
+                          "degrees": degs[j][k]} for j in joint_names}
+            joint_json = ",".join(joint_heads[j] + ",".join(num(d) for d in degs[j][k]) + "]}" for j in joint_names)
+            frame_json = ('{"suit":%s,"seq":%d,"time":%r,"segments":{%s},"joints":{%s}}' % (
+                suit_json, k, t, ",".join(seg_json), joint_json)).encode()
             writer.write_frame_parts(t, k, segs, joints, frame_json)
             if progress and (k % 500 == 0 or k == T - 1):
                 progress((k + 1) / T)

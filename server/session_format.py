@@ -258,6 +258,29 @@ def frame_transforms(segments: Mapping[str, Any], parents: Mapping[str, str | No
     return {"transforms": transforms}
 
 
+def num(x: float) -> str:
+    """A float as JSON: shortest exact repr, ``null`` when not finite."""
+    return repr(x) if math.isfinite(x) else "null"
+
+
+_TF_FMT = ('{"timestamp":{"sec":%d,"nsec":%d},"parent_frame_id":%s,"child_frame_id":%s,'
+           '"translation":{"x":%s,"y":%s,"z":%s},"rotation":{"x":%s,"y":%s,"z":%s,"w":%s}}')
+
+
+def frame_transforms_json(segments: Mapping[str, Any], parents: Mapping[str, str | None], t_ns: int,
+                          world: str = "world") -> bytes:
+    """:func:`frame_transforms` encoded as JSON (the same document, built without ``json``)."""
+    tf = frame_transforms(segments, parents, t_ns, world)["transforms"]
+    sec, nsec = divmod(max(int(t_ns), 0), 1_000_000_000)
+    parts = []
+    for t in tf:
+        tr, r = t["translation"], t["rotation"]
+        parts.append(_TF_FMT % (sec, nsec, json.dumps(t["parent_frame_id"]), json.dumps(t["child_frame_id"]),
+                                num(tr["x"]), num(tr["y"]), num(tr["z"]),
+                                num(r["x"]), num(r["y"]), num(r["z"]), num(r["w"])))
+    return ('{"transforms":[' + ",".join(parts) + "]}").encode()
+
+
 _PARENT_CACHE: dict[tuple[str, float], dict[str, str | None]] = {}
 
 
@@ -452,9 +475,8 @@ class SessionWriter:
         t_ns = int(round(float(time_s) * 1e9))
         self._add(self._channel("/pose", "bodycap.SkeletonFrame", {"suit": self.suit}), t_ns,
                   bytes(json_bytes), seq)
-        tf = frame_transforms(segments, self._parents, t_ns)
         self._add(self._channel("/skeleton", "foxglove.FrameTransforms", {"suit": self.suit}), t_ns,
-                  dumps(tf), seq)
+                  frame_transforms_json(segments, self._parents, t_ns), seq)
         if joints:
             self._add(self._channel("/joints", "bodycap.JointAngles", {"suit": self.suit}), t_ns,
                       dumps({"timestamp": stamp(t_ns), "seq": seq, "joints": joints}), seq)
