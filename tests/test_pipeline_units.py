@@ -137,3 +137,18 @@ def test_zenoh_config_defaults_server_listens_nodes_connect_no_multicast_and_fil
     with pytest.raises(ValueError, match="not found"):
         build_config("server", config_file=tmp_path / "missing.json5")
 
+
+
+def test_rotation_table_readings_are_those_of_a_rigid_sensor_on_the_turning_table():
+    from clients.node.rotation_table import MAG_EARTH, RotationTable
+
+    table = RotationTable(["a", "b"], 100.0, seed=1, still_s=1.0, noise=False)
+    chunk = table.read(2000)["b"]
+    assert np.allclose(qt.rotate(chunk.q_sensor, chunk.acc), [0.0, 0.0, 9.81], atol=1e-9)
+    assert np.allclose(qt.rotate(chunk.q_sensor, chunk.mag), MAG_EARTH, atol=1e-9)
+    q = chunk.q_sensor[0].copy()
+    for k in range(1, len(chunk.t)):
+        q = qt.normalize(qt.multiply(q, qt.exp_map(chunk.gyr[k] * 0.01)))
+    assert np.degrees(qt.angle_between(q, chunk.q_sensor[-1])) < 1.0  # one step at the reversal
+    yaw_rate = qt.rotate(chunk.q_sensor, chunk.gyr)[:, 2]
+    assert set(np.round(np.degrees(np.unique(np.abs(yaw_rate))), 6)) == {0.0, 90.0}

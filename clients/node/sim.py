@@ -1,7 +1,8 @@
 """``bodycap node sim``: a simulated suit, one zenoh publisher and liveliness token per segment.
 
 The motion comes from ``skeleton.simulate.SuitSimulator`` (N-pose first, then the motion, with
-sensor noise, bias and random mounting rotations); each segment gets its own node clock (random
+sensor noise, bias and random mounting rotations), or for ``rotation-table`` from
+:mod:`clients.node.rotation_table` (sensors on a turntable); each segment gets its own node clock (random
 offset and drift) and clock id, so the server has to align clocks exactly as with hardware.
 Samples are published in real time at ``rate_hz``, ``batch`` samples per message; after a stall
 the node catches up by publishing everything that fell due (it never skips samples).
@@ -38,8 +39,13 @@ class SimulatedSuit:
         if unknown:
             raise ValueError(f"segments {unknown} are not in body model {preset!r} (it has {known})")
         self.rate_hz = float(rate_hz)
-        self.simulator = SuitSimulator(self.model, motion=motion, rate_hz=rate_hz, seed=seed,
-                                       n_pose_s=n_pose_s, noise=noise)
+        if motion == "rotation-table":
+            from clients.node.rotation_table import RotationTable
+
+            self.simulator = RotationTable(chosen, rate_hz, seed, still_s=n_pose_s, noise=noise)
+        else:
+            self.simulator = SuitSimulator(self.model, motion=motion, rate_hz=rate_hz, seed=seed,
+                                           n_pose_s=n_pose_s, noise=noise)
         self.segments = chosen
         self.clocks = {s: NodeClock.random(random.Random(f"{seed}:{suit}:{s}")) for s in chosen}
         self.publishers: dict[str, NodePublisher] = {}
