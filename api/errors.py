@@ -60,6 +60,15 @@ def _clean_details(errors) -> list[dict]:
     return details
 
 
+def _only_closed_streams(exc: BaseException) -> bool:
+    """True for an (exception group of) anyio broken/closed stream errors only."""
+    import anyio
+
+    if isinstance(exc, BaseExceptionGroup):
+        return all(_only_closed_streams(e) for e in exc.exceptions)
+    return isinstance(exc, (anyio.BrokenResourceError, anyio.ClosedResourceError))
+
+
 def install(app: FastAPI) -> None:
     """Register the JSON error handlers on ``app``."""
 
@@ -97,6 +106,9 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception):
-        log.exception("unexpected error on %s %s", request.method, request.url.path)
+        if _only_closed_streams(exc):  # a stream cut under a client that stopped reading
+            log.info("stream to a stalled client closed on %s", request.url.path)
+        else:
+            log.exception("unexpected error on %s %s", request.method, request.url.path)
         return error_response(500, "internal_error",
                               "the server failed on this request; the log has the details")

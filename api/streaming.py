@@ -277,13 +277,19 @@ class Subscriber:
             stats.observe_latency(time.time() - item.time)
 
     async def next_item(self) -> Outgoing | None:
-        """For pull-style streams (SSE): the next frame, or ``None`` once closed."""
+        """For pull-style streams (SSE): the next frame, or ``None`` once closed.
+
+        Between handing out a frame and being asked for the next one the frame is being sent;
+        ``send_started`` marks that time so the watchdog can drop a client whose sends block.
+        """
+        self.send_started = None
         while not self.closed:
             if self.pending:
                 item = self.pending.popleft()
                 self.sent += 1
                 self.hub.stats.frames_sent[self.kind] += 1
                 self.hub.stats.observe_latency(time.time() - item.time)
+                self.send_started = asyncio.get_running_loop().time()
                 return item
             self.event.clear()
             await self.event.wait()
@@ -381,6 +387,7 @@ class FrameHub:
                         log.warning("disconnecting a %s client of suit %s: not reading for %.1f s",
                                     sub.kind, sub.suit, self.stall_timeout_s)
                         sub.close("stalled")
+                        self.unsubscribe(sub)
                         if sub.transport is not None:
                             sub.transport.abort()
                         waker = getattr(sub, "wake_handler", None)

@@ -15,7 +15,7 @@ import math
 from collections.abc import AsyncIterable
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, Query, WebSocket
+from fastapi import APIRouter, Depends, Query, Request, WebSocket
 from fastapi.responses import JSONResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
@@ -145,12 +145,15 @@ def sse_options(
             dependencies=[Depends(require_read)], responses=ERR_SUIT,
             summary="Server-Sent Events twin of the WebSocket stream (event 'frame', id = seq)")
 async def events(
+    request: Request,
     options: Annotated[dict, Depends(sse_options)],
     hub: Hub,
     limit: Annotated[int | None, Query(ge=1, le=10**9, description="end the stream after this many frames")] = None,
 ) -> AsyncIterable[ServerSentEvent]:
     options = dict(options)
-    sub = hub.subscribe(options.pop("suit"), "sse", queue_len=2, **options)
+    transport = find_transport(request._send)  # lets the watchdog cut a reader that stopped reading
+    shrink_send_buffer(transport)
+    sub = hub.subscribe(options.pop("suit"), "sse", queue_len=2, transport=transport, **options)
     try:
         count = 0
         while limit is None or count < limit:

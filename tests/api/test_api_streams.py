@@ -206,3 +206,18 @@ def test_frames_are_not_compressed_per_client(view, serve):
             return ws.response.headers.get("Sec-WebSocket-Extensions")
 
     assert asyncio.run(extensions()) is None
+
+
+def test_sse_reader_that_stops_reading_is_dropped(view, serve):
+    server = serve(view, demo=True, stall_timeout_s=1.5)
+    hub = server.app.state.hub
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    sock.connect(("127.0.0.1", server.port))
+    sock.sendall(f"GET /api/v1/suits/s1/events HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\n\r\n".encode())
+    try:
+        assert wait_until(lambda: hub.client_counts()["sse"] == 1, 2.0)
+        assert wait_until(lambda: hub.stats.disconnects.get("stalled", 0) == 1, 8.0)
+        assert wait_until(lambda: hub.client_counts()["sse"] == 0, 2.0)
+    finally:
+        sock.close()
