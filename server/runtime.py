@@ -69,8 +69,9 @@ class RuntimeConfig:
     stale_after_s: float = 0.5             # no sample for this long → stale
     calibration_window_s: float = 2.0      # live window used by calibrate()
     history_capacity: int = 1024           # filter outputs kept per segment
-    coalesce_s: float = 0.0005             # under load the filter worker gathers a burst this long
-    coalesce_above_hz: float = 2000.0      # "under load": more messages per second than this
+    coalesce_gap_s: float = 0.0002         # the worker gathers a burst until no message came for this long
+    coalesce_max_s: float = 0.001          # … or this long at most (0: fuse every wake-up at once)
+    coalesce_above_hz: float = 2000.0      # coalesce only above this many messages per second
     preset: str = "full_body"              # body model of a new suit
     height_m: float = 1.75
     suit_presets: dict[str, str] = field(default_factory=dict)  # body model of named suits
@@ -238,7 +239,7 @@ class Runtime:
     # filter worker
     # ==========================================================================================
     def _worker_loop(self) -> None:
-        coalesce = self.config.coalesce_s
+        gap, cap = self.config.coalesce_gap_s, self.config.coalesce_max_s
         window_start, window_batches, busy = time.monotonic(), self.ingest.counters.accepted_batches, False
         while not self._stop.is_set():
             now = time.monotonic()
@@ -246,11 +247,17 @@ class Runtime:
                 batches = self.ingest.counters.accepted_batches
                 busy = (batches - window_batches) / (now - window_start) > self.config.coalesce_above_hz
                 window_start, window_batches = now, batches
-            if busy and coalesce > 0 and self.queue.ready.wait(0.1):
-                # every bank.step call has a fixed cost (~1 ms): under load, let a burst of
-                # messages arrive (a node process publishes all its segments at once), then fuse
-                # it in one call; at low rates fuse at once (latency first)
-                time.sleep(coalesce)
+            if busy and cap > 0 and self.queue.ready.wait(0.1):
+                # every bank.step call has a fixed cost (~1 ms) and a node process publishes all
+                # its segments at once: under load, wait until the burst stops growing (a quiet
+                # gap, at most `cap`) and fuse it in one call; at low rates fuse at once
+                deadline = now + cap
+                seen = len(self.queue)
+                while time.monotonic() < deadline:
+                    time.sleep(gap)
+                    if len(self.queue) == seen:
+                        break
+                    seen = len(self.queue)
             items = self.queue.drain(timeout=0.1)
             if items:
                 try:
