@@ -237,3 +237,15 @@ def test_sigkilled_server_loses_at_most_about_a_second_and_the_file_recovers(tmp
         assert lost_s <= 1.5, f"{seg}: {lost_s:.2f} s lost"
     report = sessions.recover(path)
     assert report.messages > 0 and sessions.read_session_info(Path(report.output)).state == "finished"
+
+
+def test_analysis_of_a_live_recording_uses_its_frames(recorded):
+    from server import analyze
+
+    path, *_ = recorded
+    result = analyze.summary(path)
+    assert result["source"] == "recorded frames"
+    assert len(result["segments"]) == 15 and all(s["dropped"] == 0 for s in result["segments"])
+    assert all(s["frames_ok_pct"] > 10 for s in result["segments"])  # auto-calibrated during the N-pose
+    knee = next(j for j in result["joints"] if j["joint"] == "knee_l" and j["angle"] == "flexion")
+    assert knee["range_of_motion_deg"] > 10
