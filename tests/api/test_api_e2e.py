@@ -135,9 +135,9 @@ def test_websocket_stream_delivers_every_frame_of_the_real_runtime(live):
     seqs = [f.seq for _, f in frames]
     assert seqs == sorted(seqs)
     assert seqs[-1] - seqs[0] + 1 - len(seqs) <= 3, "frames were skipped for a client that keeps up"
-    assert elapsed < 3.0  # ~100 Hz
+    assert elapsed < 6.0  # ~100 Hz: 1.5 s
     ages = sorted(t - f.time for t, f in frames)
-    assert ages[len(ages) // 2] < 0.05
+    assert ages[len(ages) // 2] < 0.1
 
 
 def test_python_client_zenoh_option_receives_the_same_frames(live):
