@@ -69,9 +69,6 @@ class SegmentHistory:
     def latest(self) -> np.ndarray | None:
         return self._q[self._end - 1] if self._end > self._start else None
 
-    def clear(self) -> None:
-        self._start = self._end = 0
-
     def append(self, t: np.ndarray, q: np.ndarray, gyr: np.ndarray) -> None:
         """Add outputs (``t`` (n,), ``q`` (n,4), ``gyr`` (n,3)); older ones fall out past capacity."""
         n = len(t)
@@ -141,12 +138,6 @@ def slerp_many(q0: np.ndarray, q1: np.ndarray, u: np.ndarray) -> np.ndarray:
     if moving.any():
         out[moving] = qt.slerp(q0[moving], q1[moving], u[moving])
     return out
-
-
-def _left_matrix(q: np.ndarray) -> np.ndarray:
-    """4×4 ``L(q)`` with ``L(q) @ p == q ⊗ p``."""
-    w, x, y, z = q
-    return np.array([[w, -x, -y, -z], [x, w, -z, y], [y, z, w, -x], [z, -y, x, w]])
 
 
 class MountMap:
