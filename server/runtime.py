@@ -37,6 +37,7 @@ import numpy as np
 
 import estimators
 import skeleton
+from server.clock import ClockAligner
 from server.frames import FrameAssembler, MountMap, SegmentHistory, SuitInput, slerp_many
 from server.ingest import Ingest, LivelinessItem, SampleItem, WorkQueue
 from server.interface import CalibrationRefused, FrameListener, UnknownSuit
@@ -123,9 +124,6 @@ class Runtime:
     """The running server core (see the module docstring); start with :meth:`start`."""
 
     def __init__(self, session=None, config: RuntimeConfig | None = None, *, recorder=None):
-        from server.clock import ClockAligner  # the wire engineer's module
-
-        self._ClockAligner = ClockAligner
         self.config = config or RuntimeConfig()
         if self.config.frame_rate_hz <= 0:
             raise ValueError(f"frame rate must be positive, got {self.config.frame_rate_hz}")
@@ -286,7 +284,7 @@ class Runtime:
                     self._step(pending, ranks)
                     pending, ranks = [], {}
                 self.bank.reset([seg.index])
-                seg.aligner = self._ClockAligner()
+                seg.aligner = ClockAligner()
                 seg.last_t_us = None
             prev = seg.last_t_us
             n = len(t_us)
