@@ -24,7 +24,7 @@ from estimators.paper import PaperAKF
 from estimators.params import Params, PaperParams
 
 __all__ = [
-    "estimate", "make_filter", "METHODS", "TwoStageEKF", "FilterBank", "PaperAKF", "Params",
+    "estimate", "estimate_many", "make_filter", "METHODS", "TwoStageEKF", "FilterBank", "PaperAKF", "Params",
     "PaperParams", "quaternion",
 ]
 
@@ -78,11 +78,30 @@ def estimate(gyr, acc, mag, rate_hz: float, method: str = "two-stage-ekf", **par
     return out
 
 
+def estimate_many(recordings, rate_hz: float, method: str = "two-stage-ekf", **params) -> list[np.ndarray]:
+    """:func:`estimate` for several recordings ``[(gyr, acc, mag|None), ...]`` at one rate.
+
+    The two-stage methods run all recordings together in one :class:`FilterBank` (one instance
+    each), which is much faster than one after the other.
+    """
+    checked = [_check_inputs(*r) for r in recordings]
+    if method == "two-stage-ekf-offline":
+        from estimators.smoother import smooth_many
+
+        return smooth_many(checked, rate_hz, **params)
+    if method == "two-stage-ekf" and checked:
+        from estimators.smoother import _stack, run_bank
+
+        G, A, Mg, lengths = _stack(checked)
+        q, _ = run_bank(FilterBank(rate_hz, len(checked), **params), G, A, Mg)
+        return [q[:n, j].copy() for j, n in enumerate(lengths)]
+    return [estimate(g, a, m, rate_hz, method=method, **params) for g, a, m in checked]
+
+
 def _run_bank(gyr, acc, mag, rate_hz, **params) -> np.ndarray:
-    bank = FilterBank(rate_hz, 1, **params)
+    # one recording: the scalar reference is faster than a bank of one (same arithmetic, 1e-9)
+    f = TwoStageEKF(rate_hz, **params)
     out = np.empty((len(gyr), 4))
-    idx = np.zeros(1, dtype=np.intp)
-    nan_mag = np.full((1, 3), np.nan)
     for i in range(len(gyr)):
-        out[i] = bank.step(idx, gyr[i : i + 1], acc[i : i + 1], nan_mag if mag is None else mag[i : i + 1])[0]
+        out[i] = f.update(gyr[i], acc[i], None if mag is None else mag[i])
     return out

@@ -220,19 +220,21 @@ class FilterBank:
         self.lp_started[idx] = True
 
     @staticmethod
-    def _scalar_update(P, delta, i, sign, innovation, r, keep):
-        """One scalar EKF update with h = sign·e_i; ``keep`` (6,) zeroes gain rows (two-stage).
+    def _scalar_update(P, delta, i, sign, innovation, r, keep, use):
+        """One scalar EKF update with h = sign·e_i, in place on ``P`` (k,6,6) and ``delta`` (k,6).
 
-        Joseph form, valid for the row-masked gain: P ← (I − K hᵀ) P (I − K hᵀ)ᵀ + r K Kᵀ.
+        ``keep`` (6,) zeroes gain rows (the two-stage split), ``use`` (k,) selects the instances
+        that take the measurement (the others get a zero gain and stay bit-for-bit unchanged).
+        Joseph form, valid for the row-masked gain: P ← (I − K hᵀ) P (I − K hᵀ)ᵀ + r K Kᵀ,
+        i.e. ``P += (S·K − s·Pᵢ) Kᵀ − s·K Pᵢᵀ`` with S = Pᵢᵢ + r.
         """
         Pi = P[:, :, i].copy()  # P h / sign (a copy: P changes below)
-        S = P[:, i, i] + r
-        K = (sign / S)[:, None] * Pi * keep
-        nu = innovation - sign * delta[:, i]
+        S = P[:, i, i] + np.where(use, r, 1.0)  # unused rows may carry NaN noise figures
+        K = (sign / S)[:, None] * Pi * keep * use[:, None]
+        nu = np.where(use, innovation, 0.0) - sign * delta[:, i]
         delta += K * nu[:, None]
-        sK = sign * K
-        P -= sK[:, :, None] * Pi[:, None, :] + Pi[:, :, None] * sK[:, None, :]
-        P += (S[:, None, None]) * (K[:, :, None] * K[:, None, :])
+        P += (S[:, None] * K - sign * Pi)[:, :, None] * K[:, None, :]
+        P -= (sign * K)[:, :, None] * Pi[:, None, :]
 
     def _update(self, idx, gyr, acc, an, mag, mn, mag_ok, dt) -> None:
         p = lambda name: self._param(name, idx)  # noqa: E731
@@ -287,12 +289,8 @@ class FilterBank:
         use_acc = dev <= p("acc_reject")
         delta = np.zeros((k, 6))
         keep1 = np.array([1.0, 1.0, 0.0, bias_keep, bias_keep, bias_keep])
-        if np.any(use_acc):
-            Pa, da = P[use_acc], delta[use_acc]
-            ra = np.broadcast_to(r1, (k,))[use_acc]
-            self._scalar_update(Pa, da, 1, -1.0, up_e[use_acc, 0], ra, keep1)
-            self._scalar_update(Pa, da, 0, 1.0, up_e[use_acc, 1], ra, keep1)
-            P[use_acc], delta[use_acc] = Pa, da
+        self._scalar_update(P, delta, 1, -1.0, up_e[:, 0], r1, keep1, use_acc)
+        self._scalar_update(P, delta, 0, 1.0, up_e[:, 1], r1, keep1, use_acc)
         rot = quat.exp_map(delta[:, :3])
         q = quat.normalize(quat.multiply(rot, q))
         acc_e = quat.rotate(rot[:, None, :], acc_e)  # the low-pass state follows the corrected frame
@@ -336,12 +334,8 @@ class FilterBank:
         r2 = p("mag_noise") ** 2 * (1.0 + p("mag_adapt") * np.where(accept, 0.0, d2)) * scale_meas
         delta = np.zeros((k, 6))
         keep2 = np.array([0.0, 0.0, 1.0, bias_keep, bias_keep, bias_keep])
-        if np.any(use_mag):
-            Pm, dm = P[use_mag], delta[use_mag]
-            psi = np.arctan2(m_e[use_mag, 0], m_e[use_mag, 1])
-            rm = np.broadcast_to(r2, (k,))[use_mag]
-            self._scalar_update(Pm, dm, 2, 1.0, psi, rm, keep2)
-            P[use_mag], delta[use_mag] = Pm, dm
+        psi = np.arctan2(m_e[:, 0], m_e[:, 1])
+        self._scalar_update(P, delta, 2, 1.0, psi, r2, keep2, use_mag)
         rot = quat.exp_map(delta[:, :3])
         q = quat.normalize(quat.multiply(rot, q))
         acc_e = quat.rotate(rot[:, None, :], acc_e)
@@ -349,17 +343,16 @@ class FilterBank:
 
         # at rest the gyroscope measures its bias directly: z = ω − δ, H = [0 I]
         if self.params.estimate_bias and np.any(at_rest):
-            Pr, dr = P[at_rest], np.zeros((int(at_rest.sum()), 6))
-            rr = np.broadcast_to(p("rest_bias_noise") ** 2 * scale_meas, (k,))[at_rest]
-            innov = gyr[at_rest] - b[at_rest]
+            dr = np.zeros((k, 6))
+            rr = p("rest_bias_noise") ** 2 * scale_meas
+            innov = gyr - b
             keep_all = np.ones(6)
             for j in range(3):
-                self._scalar_update(Pr, dr, 3 + j, 1.0, innov[:, j], rr, keep_all)
-            P[at_rest] = Pr
+                self._scalar_update(P, dr, 3 + j, 1.0, innov[:, j], rr, keep_all, at_rest)
             rot = quat.exp_map(dr[:, :3])
-            q[at_rest] = quat.normalize(quat.multiply(rot, q[at_rest]))
-            acc_e[at_rest] = quat.rotate(rot[:, None, :], acc_e[at_rest])
-            b[at_rest] = b[at_rest] + dr[:, 3:]
+            q = np.where(at_rest[:, None], quat.normalize(quat.multiply(rot, q)), q)
+            acc_e = np.where(at_rest[:, None, None], quat.rotate(rot[:, None, :], acc_e), acc_e)
+            b = b + dr[:, 3:]
 
         P = 0.5 * (P + np.swapaxes(P, 1, 2))
         self.q[idx] = q

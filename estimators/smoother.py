@@ -12,7 +12,9 @@ A two-filter smoother over the project's two-stage EKF:
    estimates: ``δ = log(q_b ⊗ q_f*)`` (earth-frame rotation vector),
    ``q_s = exp(P_f (P_f + P_b)⁻¹ δ) ⊗ q_f``.
 
-Acausal by nature: it needs the whole recording.  Never imports the server or the API.
+Many recordings are smoothed together, one bank instance each (recordings of different lengths
+are padded with invalid samples, which the filter skips).  Acausal by nature: it needs the
+whole recording.  Never imports the server or the API.
 """
 
 from __future__ import annotations
@@ -22,52 +24,78 @@ import numpy as np
 from estimators import quaternion as quat
 from estimators.bank import FilterBank
 
-__all__ = ["smooth"]
+__all__ = ["smooth", "smooth_many", "run_bank"]
 
 
-def _run(bank: FilterBank, gyr, acc, mag) -> tuple[np.ndarray, np.ndarray]:
-    n = len(gyr)
-    q_out = np.empty((n, 4))
-    p_out = np.empty((n, 3, 3))
-    idx = np.zeros(1, dtype=np.intp)
-    nan_mag = np.full((1, 3), np.nan)
-    for i in range(n):
-        q_out[i] = bank.step(idx, gyr[i : i + 1], acc[i : i + 1], nan_mag if mag is None else mag[i : i + 1])[0]
-        p_out[i] = bank.P[0, :3, :3]
+def _stack(recordings, reverse: bool = False):
+    """Pad recordings [(gyr, acc, mag|None)] into (L, M, 3) arrays; NaN marks padding/absent mag."""
+    lengths = [len(g) for g, _, _ in recordings]
+    L, M = max(lengths), len(recordings)
+    G = np.full((L, M, 3), np.nan)
+    A = np.full((L, M, 3), np.nan)
+    Mg = np.full((L, M, 3), np.nan)
+    for j, (g, a, m) in enumerate(recordings):
+        n = lengths[j]
+        sl = slice(None, None, -1) if reverse else slice(None)
+        G[:n, j] = -np.asarray(g)[sl] if reverse else g
+        A[:n, j] = np.asarray(a)[sl]
+        if m is not None:
+            Mg[:n, j] = np.asarray(m)[sl]
+    return G, A, Mg, lengths
+
+
+def run_bank(bank: FilterBank, G, A, Mg, keep_cov: bool = False):
+    """Step every instance through (L, M, 3) arrays; returns q (L,M,4) and, if asked, P_θθ (L,M,3,3)."""
+    L, M = G.shape[:2]
+    idx = np.arange(M)
+    q_out = np.empty((L, M, 4))
+    p_out = np.empty((L, M, 3, 3)) if keep_cov else None
+    for i in range(L):
+        q_out[i] = bank.step(idx, G[i], A[i], Mg[i])
+        if keep_cov:
+            p_out[i] = bank.P[:, :3, :3]
     return q_out, p_out
 
 
-def smooth(gyr, acc, mag, rate_hz: float, **params) -> np.ndarray:
-    """Smoothed orientations ``(N,4)`` of a whole recording (see the module docstring)."""
-    gyr = np.asarray(gyr, dtype=float)
-    acc = np.asarray(acc, dtype=float)
-    mag = None if mag is None else np.asarray(mag, dtype=float)
-    n = len(gyr)
-    if n == 0:
-        return np.empty((0, 4))
-    forward = FilterBank(rate_hz, 1, **params)
-    q_f, p_f = _run(forward, gyr, acc, mag)
-    if not forward.initialized[0]:
-        return q_f  # no valid sample at all: nothing to smooth
+def smooth_many(recordings, rate_hz: float, **params) -> list[np.ndarray]:
+    """Smooth several recordings ``[(gyr, acc, mag|None), ...]`` together; one (N,4) array each."""
+    if not recordings:
+        return []
+    G, A, Mg, lengths = _stack(recordings)
+    M = len(recordings)
+    forward = FilterBank(rate_hz, M, **params)
+    q_f, p_f = run_bank(forward, G, A, Mg, keep_cov=True)
 
-    backward = FilterBank(rate_hz, 1, **params)
-    # start the backward pass from the forward filter's end state: same orientation, the bias
-    # seen through negated gyro readings is −δ, the covariance carries over (bias block kept)
+    backward = FilterBank(rate_hz, M, **params)
+    # start the backward pass from the forward filter's end state: same orientation; the bias
+    # seen through negated gyro readings is −δ, so its cross-covariance with attitude flips
     for name in FilterBank._STATE:
-        getattr(backward, name)[0] = getattr(forward, name)[0]
-    backward.bias[0] = -forward.bias[0]
-    backward.P[0, :3, 3:] *= -1.0
-    backward.P[0, 3:, :3] *= -1.0
-    backward.gyr_lp[0] = -forward.gyr_lp[0]
-    rev = slice(None, None, -1)
-    q_b, p_b = _run(backward, -gyr[rev], acc[rev], None if mag is None else mag[rev])
-    q_b, p_b = q_b[rev], p_b[rev]
+        getattr(backward, name)[:] = getattr(forward, name)
+    backward.bias *= -1.0
+    backward.P[:, :3, 3:] *= -1.0
+    backward.P[:, 3:, :3] *= -1.0
+    backward.gyr_lp *= -1.0
+    Gr, Ar, Mr, _ = _stack(recordings, reverse=True)
+    q_b, p_b = run_bank(backward, Gr, Ar, Mr, keep_cov=True)
 
-    delta = quat.log_map(quat.multiply(q_b, quat.conjugate(q_f)))
-    total = p_f + p_b
-    # W = P_f (P_f + P_b)^-1, applied to δ: solve (P_f + P_b)ᵀ y = δ, then W δ = P_f y
-    # (both are symmetric, so Wδ = P_f (P_f+P_b)^-1 δ)
-    y = np.linalg.solve(total + 1e-15 * np.eye(3), delta[..., None])[..., 0]
-    correction = np.einsum("nij,nj->ni", p_f, y)
-    q_s = quat.normalize(quat.multiply(quat.exp_map(correction), q_f))
-    return q_s
+    out = []
+    for j, n in enumerate(lengths):
+        qf, pf = q_f[:n, j], p_f[:n, j]
+        qb, pb = q_b[:n, j][::-1], p_b[:n, j][::-1]
+        if not forward.initialized[j]:
+            out.append(qf.copy())  # no valid sample at all: nothing to smooth
+            continue
+        delta = quat.log_map(quat.multiply(qb, quat.conjugate(qf)))
+        # W δ = P_f (P_f + P_b)⁻¹ δ
+        y = np.linalg.solve(pf + pb + 1e-15 * np.eye(3), delta[..., None])[..., 0]
+        correction = np.einsum("nij,nj->ni", pf, y)
+        out.append(quat.normalize(quat.multiply(quat.exp_map(correction), qf)))
+    return out
+
+
+def smooth(gyr, acc, mag, rate_hz: float, **params) -> np.ndarray:
+    """Smoothed orientations ``(N,4)`` of one whole recording (see the module docstring)."""
+    gyr = np.asarray(gyr, dtype=float)
+    if len(gyr) == 0:
+        return np.empty((0, 4))
+    return smooth_many([(gyr, acc, mag)], rate_hz, **params)[0]
