@@ -281,7 +281,7 @@ class SuitCard {
     const segs = status.segments;
     const lat = segs.map((s) => s.latency_ms).filter((v) => v !== null && v !== undefined).sort((a, b) => a - b);
     const drops = segs.reduce((n, s) => n + Object.values(s.drops || {}).reduce((a, b) => a + b, 0), 0);
-    const rates = segs.map((s) => s.sample_rate_hz);
+    const rates = segs.filter((s) => s.status !== 'missing').map((s) => s.sample_rate_hz);  // live ones
     this.$('.fig-rate').textContent = status.frame_rate_hz.toFixed(0);
     this.$('.fig-latency').textContent = lat.length ? lat[Math.floor(lat.length / 2)].toFixed(1) : '–';
     this.$('.fig-drops').textContent = String(drops);
