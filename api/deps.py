@@ -11,6 +11,7 @@ from typing import Annotated
 from fastapi import Depends, Path, Request
 
 from api.errors import ApiError
+from api.models import ErrorBody
 from api.streaming import FrameHub
 from server.interface import RuntimeView
 from server.schemas import NAME_PATTERN
@@ -39,8 +40,6 @@ SuitName = Annotated[str, Path(pattern=NAME_PATTERN, max_length=64, description=
 SegmentName = Annotated[str, Path(pattern=NAME_PATTERN, max_length=64, description="segment name, [a-z0-9_-]+")]
 
 #: OpenAPI documentation of the error answers, per kind of route
-from api.models import ErrorBody  # noqa: E402
-
 ERR_READ = {401: {"model": ErrorBody, "description": "read token required"},
             403: {"model": ErrorBody, "description": "token not valid"},
             422: {"model": ErrorBody, "description": "invalid request"}}
