@@ -38,7 +38,9 @@ def make_filter(method: str, rate_hz: float, **params):
     if method == "paper":
         return PaperAKF(rate_hz, **params)
     if method == "dkf":
-        return PaperAKF(rate_hz, **{"acc_adapt": 0.0, **params})
+        if params.get("acc_adapt", 0.0) != 0.0:
+            raise ValueError("dkf is the fixed-covariance filter: acc_adapt must be 0 (use method='paper')")
+        return PaperAKF(rate_hz, **{**params, "acc_adapt": 0.0})
     if method == "two-stage-ekf-offline":
         raise ValueError("two-stage-ekf-offline is acausal: use estimators.estimate on a whole recording")
     raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")

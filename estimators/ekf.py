@@ -196,7 +196,7 @@ class TwoStageEKF:
             given = not (math.isnan(mx) and math.isnan(my) and math.isnan(mz))
             finite = all(map(math.isfinite, (mx, my, mz)))
             mn = math.sqrt(mx * mx + my * my + mz * mz) if finite else math.nan
-            if finite and mn > 1e-6:
+            if finite and 1e-6 < mn < math.inf:
                 m = (mx, my, mz)
             elif given:
                 s.mag_skipped += 1

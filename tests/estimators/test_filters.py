@@ -24,7 +24,7 @@ def _wobble(n=3000, rate=100.0, seed=1, rest_s=5.0):
     q[0] = quat.identity()
     for i in range(1, n):
         q[i] = quat.normalize(quat.multiply(q[i - 1], quat.exp_map(w[i - 1] / rate)))
-    lin = np.stack([np.sin(3 * t), np.cos(2 * t) - 1.0, 0.5 * np.sin(5 * t)], axis=1)
+    lin = np.stack([np.sin(3 * t), np.sin(2 * t), 0.5 * np.sin(5 * t)], axis=1)
     lin *= np.clip(t - rest_s, 0.0, 1.0)[:, None]
     acc = quat.rotate(quat.conjugate(q), lin + [0.0, 0.0, 9.81])
     mag = quat.rotate(quat.conjugate(q), np.broadcast_to(EARTH_FIELD_UT, (n, 3)))

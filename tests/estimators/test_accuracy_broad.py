@@ -1,0 +1,57 @@
+"""Accuracy regression on two shared BROAD trials (the full table is `bodycap bench accuracy`).
+
+Reads ../shared/data/broad (or $BODYCAP_BROAD); skips with a message only where it is absent.
+Bounds: the figures measured when the defaults were tuned (docs/accuracy.md) plus a 10 % margin,
+and never worse than VQF 9D run here on the same trial.
+"""
+
+import numpy as np
+import pytest
+
+import estimators
+from estimators import broad
+
+TRIALS = {
+    # trial: tuned total RMSE of two-stage-ekf (docs/accuracy.md)
+    "02_undisturbed_slow_rotation_B": 1.45,
+    "33_disturbed_attached_magnet_2cm": 1.90,
+}
+
+DIR = broad.default_broad_dir()
+pytestmark = pytest.mark.skipif(
+    DIR is None or not (DIR / f"{next(iter(TRIALS))}.hdf5").is_file(),
+    reason="BROAD trials not found: put them in ../shared/data/broad or set BODYCAP_BROAD",
+)
+
+
+@pytest.fixture(scope="module")
+def trials():
+    return {name: broad.load_trial(DIR / f"{name}.hdf5") for name in TRIALS}
+
+
+@pytest.fixture(scope="module")
+def ours(trials):
+    names = list(trials)
+    qs = estimators.estimate_many([(trials[n].gyr, trials[n].acc, trials[n].mag) for n in names], trials[names[0]].rate_hz)
+    return dict(zip(names, qs))
+
+
+@pytest.mark.parametrize("name", list(TRIALS))
+def test_two_stage_ekf_total_rmse_stays_at_its_tuned_figure(name, trials, ours):
+    err = broad.rmse(ours[name], trials[name])
+    assert err["total"] <= TRIALS[name] * 1.10, err
+    assert err["inclination"] <= 0.8, err
+
+
+@pytest.mark.parametrize("name", list(TRIALS))
+def test_two_stage_ekf_is_not_worse_than_vqf_on_the_same_trial(name, trials, ours):
+    vqf = pytest.importorskip("vqf")
+    t = trials[name]
+    q = vqf.VQF(1.0 / t.rate_hz).updateBatch(np.ascontiguousarray(t.gyr), np.ascontiguousarray(t.acc), np.ascontiguousarray(t.mag))["quat9D"]
+    assert broad.rmse(ours[name], t)["total"] <= broad.rmse(q, t)["total"] * 1.10
+
+
+def test_metric_is_zero_for_the_reference_itself(trials):
+    t = trials["02_undisturbed_slow_rotation_B"]
+    q = np.where(np.isfinite(t.quat_ref), t.quat_ref, [1.0, 0, 0, 0])
+    assert broad.rmse(q, t)["total"] < 1e-6
