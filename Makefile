@@ -21,7 +21,8 @@ demo: $(STAMP) web
 	$(VENV)/bin/bodycap demo --broad $(BROAD)
 
 web:  # the web viewer (three.js from npm) into clients/web/dist, served by the API at /
-	@if command -v npm >/dev/null 2>&1; then cd clients/web && npm install --no-audit --no-fund --silent && node build.mjs; \
+	@if command -v npm >/dev/null 2>&1; then cd clients/web && { npm install --no-audit --no-fund --silent && node build.mjs \
+	  || echo "make web: the viewer build failed (see above); the API still runs"; }; \
 	else echo "make web: npm not found, web viewer not built (the API still runs)"; fi
 
 test: $(STAMP)
