@@ -168,3 +168,30 @@ def test_web_viewer_draws_the_moving_skeleton_and_calibrates(live, tmp_path):
     assert result["calibrationStatus"] in (200, 409), result
     assert not result["errors"], result
     assert result["ok"], result
+
+
+def test_bodycap_serve_without_tokens_reads_but_refuses_changes(tmp_path):
+    saved = {k: os.environ.pop(k) for k in ("BODYCAP_ADMIN_TOKEN", "BODYCAP_READ_TOKEN") if k in os.environ}
+    try:
+        port = free_port()
+        server = spawn("serve", "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}", "--http", f"127.0.0.1:{port}",
+                       "--no-record", log=tmp_path / "serve.log")
+    finally:
+        os.environ.update(saved)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        def up():
+            try:
+                return httpx.get(url + "/api/v1/health", timeout=1).status_code == 200
+            except httpx.HTTPError:
+                return False
+
+        assert wait_until(up, 30.0, 0.2), (tmp_path / "serve.log").read_text(errors="replace")
+        assert httpx.get(url + "/api/v1/suits").status_code == 200
+        r = httpx.post(url + "/api/v1/suits/any/calibrate", json={"pose": "n-pose"})
+        assert r.status_code == 401 and "no admin token is configured" in r.json()["message"]
+        r = httpx.put(url + "/api/v1/suits/any/body", json={"preset": "arm", "height_m": 1.7},
+                      headers={"Authorization": "Bearer guess"})
+        assert r.status_code == 401
+    finally:
+        stop(server)
