@@ -15,6 +15,7 @@ session and recorder — every session is closed.  Part of the composition root 
 from __future__ import annotations
 
 import argparse
+import json
 import subprocess
 import sys
 import time
@@ -44,10 +45,11 @@ def node_command(*args: str) -> list[str]:
 
 
 def _connect_args(args: argparse.Namespace) -> list[str]:
-    listen = args.zenoh_listen or [zenoh_config.DEFAULT_ENDPOINT]
+    """``--zenoh-connect`` options reaching the server's listen endpoints (from options or file)."""
+    listen = json.loads(zenoh_config.from_args(args, "server").get_json("listen/endpoints") or "[]")
     out: list[str] = []
-    for endpoint in listen:
-        out += ["--zenoh-connect", endpoint.replace("0.0.0.0", "127.0.0.1")]
+    for endpoint in listen or [zenoh_config.DEFAULT_ENDPOINT]:
+        out += ["--zenoh-connect", endpoint.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]")]
     return out
 
 
@@ -64,9 +66,6 @@ def _broad_trial(directory: str | None, quiet: bool = False) -> Path | None:
 
 
 def main(args: argparse.Namespace) -> int:
-    if args.zenoh_config:
-        print("bodycap demo: --zenoh-config is not supported by the demo (use bodycap serve)", file=sys.stderr)
-        return 2
     if _broad_trial(args.broad, quiet=True) is not None:
         args.suit_preset = [*args.suit_preset, "broad=arm"]  # one forearm sensor: show an arm
     stop = install_stop_signals()
