@@ -9,17 +9,32 @@ to 1e-9 on identical input.
 Parameters may be scalars (one tuning for all instances) or, for tuning runs, arrays with one
 value per instance.
 
+Two backends run the same step: a compiled C99 kernel (``estimators/_kernel.c``, built at install
+time, loaded with ctypes; one scalar loop per instance, in place on this bank's state arrays) and
+the numpy code below, which documents the arithmetic and is the fallback when the kernel is not
+built.  ``backend="auto"`` (default) takes C when it loads, else numpy with one logged warning;
+a test holds the two (and the scalar reference) to 1e-9.
+
 This module never imports the server or the API.
 """
 
 from __future__ import annotations
+
+import ctypes
+import hashlib
+import importlib.machinery
+import logging
+import operator
+from pathlib import Path
 
 import numpy as np
 
 from estimators import quaternion as quat
 from estimators.params import ACC_RANGE, GRAVITY, GYR_RANGE, MAX_DT, NOMINAL_DT, Params
 
-__all__ = ["FilterBank"]
+__all__ = ["FilterBank", "kernel_status"]
+
+log = logging.getLogger(__name__)
 
 _FLOAT_PARAMS = [
     "gyr_noise", "bias_walk", "bias_sigma0", "acc_noise", "acc_adapt", "acc_reject",
@@ -76,12 +91,95 @@ def initial_orientation(acc: np.ndarray, mag: np.ndarray | None) -> tuple[np.nda
     return quat.normalize(quat.multiply(q_yaw, q_tilt)), ok
 
 
+# ---------------------------------------------------------------- compiled kernel (ctypes)
+_KERNEL_ABI = 1  # must equal BODYCAP_KERNEL_ABI in _kernel.c
+_kernel_lib = None
+_kernel_error: str | None = None
+_kernel_loaded = False
+_kernel_warned = False
+
+
+def _load_kernel():
+    """The ctypes library of ``_kernel.c`` next to this file, or None (reason in ``_kernel_error``)."""
+    global _kernel_lib, _kernel_error, _kernel_loaded
+    if _kernel_loaded:
+        return _kernel_lib
+    _kernel_loaded = True
+    here = Path(__file__).resolve().parent
+    candidates = [here / f"_kernel{suffix}" for suffix in importlib.machinery.EXTENSION_SUFFIXES]
+    path = next((c for c in candidates if c.is_file()), None)
+    if path is None:
+        _kernel_error = f"compiled kernel not built (no {candidates[0].name} in {here}; run pip install -e .)"
+        return None
+    try:
+        # PyDLL keeps the GIL: a call is short, and giving the GIL away costs a thread switch under load
+        lib = ctypes.PyDLL(str(path))
+        lib.bodycap_kernel_abi.restype = ctypes.c_int
+        lib.bodycap_kernel_source_sha.restype = ctypes.c_char_p
+        lib.bodycap_kernel_layout.restype = ctypes.c_char_p
+        abi = lib.bodycap_kernel_abi()
+        built_sha = lib.bodycap_kernel_source_sha().decode()
+        state_names, param_names = lib.bodycap_kernel_layout().decode().split(";")
+    except (OSError, AttributeError, ValueError) as exc:
+        _kernel_error = f"compiled kernel {path.name} does not load: {exc}"
+        return None
+    source = here / "_kernel.c"
+    if abi != _KERNEL_ABI:
+        _kernel_error = f"compiled kernel {path.name} has ABI {abi}, this bank.py needs {_KERNEL_ABI} (rebuild: pip install -e .)"
+        return None
+    if source.is_file() and built_sha != hashlib.sha256(source.read_bytes()).hexdigest():
+        _kernel_error = f"compiled kernel {path.name} was built from another _kernel.c (stale; rebuild: pip install -e .)"
+        return None
+    lib.c_state = tuple(state_names.split(","))
+    lib.c_params = tuple(param_names.split(","))
+    if set(lib.c_state) != set(FilterBank._STATE) or set(lib.c_params) != set(_FLOAT_PARAMS):
+        _kernel_error = f"compiled kernel {path.name} does not know this bank's state/parameters (update _kernel.c)"
+        return None
+    lib.bodycap_bank_step_args.restype = ctypes.c_int
+    lib.bodycap_bank_step_args.argtypes = [ctypes.POINTER(_StepArgs)]
+    _kernel_lib = lib
+    return lib
+
+
+def kernel_status() -> tuple[bool, str]:
+    """``(available, reason)`` of the compiled kernel (reason is empty when it is available)."""
+    lib = _load_kernel()
+    return lib is not None, "" if lib is not None else str(_kernel_error)
+
+
+def _ptr(a: np.ndarray) -> int:
+    return a.__array_interface__["data"][0]
+
+
+class _StepArgs(ctypes.Structure):
+    """Mirror of ``bodycap_step_args`` in _kernel.c (every field 8 bytes)."""
+
+    _fields_ = [
+        ("n", ctypes.c_int64), ("k", ctypes.c_int64), ("idx", ctypes.c_void_p), ("gyr", ctypes.c_void_p),
+        ("acc", ctypes.c_void_p), ("mag", ctypes.c_void_p), ("dt", ctypes.c_void_p), ("dt_default", ctypes.c_double),
+        ("dt_init", ctypes.c_double), ("estimate_bias", ctypes.c_int64), ("state", ctypes.c_void_p),
+        ("prm", ctypes.c_void_p), ("mark", ctypes.c_void_p), ("q_out", ctypes.c_void_p),
+    ]
+
+
 class FilterBank:
     """N independent two-stage EKFs with per-instance masks (see the module docstring)."""
 
-    def __init__(self, rate_hz: float, n: int = 0, params: Params | None = None, **overrides):
+    def __init__(self, rate_hz: float, n: int = 0, params: Params | None = None, backend: str = "auto", **overrides):
+        global _kernel_warned
         if not (rate_hz > 0 and np.isfinite(rate_hz)):
             raise ValueError(f"rate_hz must be a positive number, got {rate_hz!r}")
+        if backend not in ("auto", "c", "numpy"):
+            raise ValueError(f"backend must be 'auto', 'c' or 'numpy', got {backend!r}")
+        lib = None if backend == "numpy" else _load_kernel()
+        if backend == "c" and lib is None:
+            raise RuntimeError(f"backend='c' asked for, but {_kernel_error}")
+        if backend == "auto" and lib is None and not _kernel_warned:
+            _kernel_warned = True
+            log.warning("FilterBank runs its numpy path (slower): %s", _kernel_error)
+        self.backend = "numpy" if lib is None else "c"
+        self._lib = lib
+        self._c_cache = None
         base = params if params is not None else Params()
         scalar_overrides = {k: v for k, v in overrides.items() if np.ndim(v) == 0}
         self.params = base.replace(**scalar_overrides)
@@ -165,6 +263,125 @@ class FilterBank:
         ``gyr``/``acc``: (k,3); ``mag``: (k,3) with NaN rows where absent, or None;
         ``dt``: (k,) seconds (None: 1/rate_hz).  Invalid samples are skipped and counted.
         """
+        if self._lib is not None:
+            out = self._step_c(indices, gyr, acc, mag, dt)
+            if out is not None:
+                return out
+        return self._step_numpy(indices, gyr, acc, mag, dt)
+
+    def __setattr__(self, name, value):
+        # replacing a state array, the size or the tuning invalidates the kernel's pointers
+        if name in _C_INVALIDATES:
+            object.__setattr__(self, "_c_cache", None)
+        object.__setattr__(self, name, value)
+
+    def _c_prepare(self, k: int):
+        """The kernel's argument struct for ``k`` samples, with buffers kept between calls.
+
+        State arrays are handed over in place (coerced to C-contiguous arrays of their dtype
+        first); scalar parameters are broadcast to length n once.  Rebuilt after ``add()``, a
+        replaced state array or new ``params``; None when the state cannot go to C (numpy runs).
+        """
+        cache = self._c_cache
+        if cache is None:
+            cache = self._c_build()
+            if cache is None:
+                return None
+        if k > cache["cap"]:
+            self._c_grow(cache, max(k, 2 * cache["cap"]))
+        views = cache["views"].get(k)
+        if views is None:
+            views = tuple(buf[:k] for buf in cache["bufs"])
+            cache["views"][k] = views
+        return cache, views
+
+    def _c_build(self):
+        lib = self._lib
+        n = self.n
+        template = FilterBank.__new__(FilterBank)
+        FilterBank._alloc(template, 1)
+        for name in lib.c_state:
+            arr = getattr(self, name)
+            want = getattr(template, name)
+            if not isinstance(arr, np.ndarray) or arr.shape != (n,) + want.shape[1:]:
+                return None
+            if arr.dtype != want.dtype or not arr.flags.c_contiguous:
+                object.__setattr__(self, name, np.ascontiguousarray(arr, dtype=want.dtype))
+            if not getattr(self, name).flags.writeable:
+                return None
+        params = []
+        for name in lib.c_params:
+            arr = self._array_params.get(name)
+            if arr is None:
+                params.append(np.full(n, float(getattr(self.params, name))))
+            elif arr.ndim != 1 or len(arr) < n:
+                return None
+            else:
+                params.append(np.ascontiguousarray(arr[:n], dtype=np.float64))  # a live view when it can be
+        arrays = [getattr(self, name) for name in lib.c_state]
+        state_ptrs = (ctypes.c_void_p * len(arrays))(*[_ptr(a) for a in arrays])
+        param_ptrs = (ctypes.c_void_p * len(params))(*[_ptr(a) for a in params])
+        mark = np.zeros(max(n, 1), dtype=np.uint8)
+        args = _StepArgs()
+        args.n = n
+        args.estimate_bias = int(bool(self.params.estimate_bias))
+        args.state = ctypes.addressof(state_ptrs)
+        args.prm = ctypes.addressof(param_ptrs)
+        args.mark = _ptr(mark)
+        cache = {
+            "args": args, "ref": ctypes.byref(args), "keep": (arrays, params, mark, state_ptrs, param_ptrs),
+            "cap": 0, "bufs": (), "views": {}, "mag": 0, "dt": 0,
+        }
+        self._c_grow(cache, max(n, 1))
+        object.__setattr__(self, "_c_cache", cache)
+        return cache
+
+    @staticmethod
+    def _c_grow(cache, cap: int) -> None:
+        bufs = (np.zeros(cap, np.int64), np.zeros((cap, 3)), np.zeros((cap, 3)), np.zeros((cap, 3)), np.zeros(cap),
+                np.zeros((cap, 4)))
+        args = cache["args"]
+        args.idx, args.gyr, args.acc, args.q_out = _ptr(bufs[0]), _ptr(bufs[1]), _ptr(bufs[2]), _ptr(bufs[5])
+        cache.update(cap=cap, bufs=bufs, views={}, mag=_ptr(bufs[3]), dt=_ptr(bufs[4]))
+
+    def _step_c(self, indices, gyr, acc, mag, dt):
+        """The compiled step; None when this call must take the numpy path (its semantics then apply)."""
+        if type(indices) is not np.ndarray or indices.ndim != 1:
+            indices = np.asarray(indices, dtype=np.intp)
+            if indices.ndim > 1:
+                return None
+            indices = indices.reshape(-1)
+        k = indices.shape[0]
+        prepared = self._c_prepare(k)
+        if prepared is None:
+            return None
+        cache, (iv, gv, av, mv, dv, ov) = prepared
+        args = cache["args"]
+        np.copyto(iv, indices, casting="unsafe")
+        np.copyto(gv, gyr if type(gyr) is np.ndarray and gyr.shape == (k, 3) else
+                  np.asarray(gyr, dtype=float).reshape(k, 3), casting="unsafe")
+        np.copyto(av, acc if type(acc) is np.ndarray and acc.shape == (k, 3) else
+                  np.asarray(acc, dtype=float).reshape(k, 3), casting="unsafe")
+        if mag is None:
+            args.mag = None
+        else:
+            np.copyto(mv, mag if type(mag) is np.ndarray and mag.shape == (k, 3) else
+                      np.asarray(mag, dtype=float).reshape(k, 3), casting="unsafe")
+            args.mag = cache["mag"]
+        if dt is None:
+            args.dt = None
+        else:
+            np.copyto(dv, dt if type(dt) is np.ndarray and dt.shape == (k,) else
+                      np.broadcast_to(np.asarray(dt, dtype=float), (k,)), casting="unsafe")
+            args.dt = cache["dt"]
+        args.k = k
+        args.dt_default = args.dt_init = 1.0 / self.rate_hz
+        if self._lib.bodycap_bank_step_args(cache["ref"]) != 0:
+            return None  # an index out of range or listed twice: nothing changed, numpy's semantics apply
+        return ov.copy()
+
+    def _step_numpy(self, indices, gyr, acc, mag=None, dt=None) -> np.ndarray:
+        """The numpy step (documents the arithmetic; the fallback of the compiled kernel)."""
         idx = np.atleast_1d(np.asarray(indices, dtype=np.intp))
         k = len(idx)
         gyr = np.asarray(gyr, dtype=float).reshape(k, 3)
@@ -371,3 +588,7 @@ class FilterBank:
         self.mag_cand_t[idx] = cand_t
         self.mag_cand_ok[idx] = cand_ok & ~accept
         self.mag_calm_t[idx] = np.where(accept, p("mag_settle_s"), calm_t)
+
+
+# attributes whose change invalidates the pointers handed to the kernel
+_C_INVALIDATES = frozenset(FilterBank._STATE) | {"n", "params", "_array_params", "_lib"}

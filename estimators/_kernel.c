@@ -1,0 +1,618 @@
+/*
+ * Compiled step of estimators.bank.FilterBank: advances k selected instances by one sample each,
+ * in place on the bank's own numpy state arrays (loaded with ctypes, not imported).
+ *
+ * It implements exactly the arithmetic of FilterBank.step / FilterBank._update (the numpy path
+ * documents it and is the fallback; estimators/ekf.py is the scalar reference), one instance at a
+ * time, in the same operation order as the numpy code so both agree to rounding.  Per-instance
+ * parameters come as arrays of length n (the Python side broadcasts scalars once).
+ *
+ * It must never: allocate, keep state between calls, use anything beyond <math.h>, <stdint.h>
+ * and <stddef.h>, or touch an instance outside the given index list.  A call with an index out of
+ * range or listed twice changes nothing and returns an error code (the Python side then takes the
+ * numpy path, which has numpy's semantics for those).
+ *
+ * When the state layout or the signature changes, bump BODYCAP_KERNEL_ABI (and the Python side).
+ */
+#include <math.h>
+#include <stddef.h>
+#include <stdint.h>
+
+#define BODYCAP_KERNEL_ABI 1
+
+/* estimators/params.py and estimators/bank.py constants */
+#define GRAVITY 9.81
+#define ACC_RANGE (16.0 * 9.81)
+#define GYR_RANGE 35.0
+#define MAX_DT 1.0
+#define NOMINAL_DT 0.01
+#define INIT_TILT_SIGMA 0.05
+#define INIT_HEADING_SIGMA_MAG 0.1
+#define INIT_HEADING_SIGMA_NOMAG 3.141592653589793
+#define CALM_AT_START 1e9
+#define PI_ 3.141592653589793
+#define SQRT2_ 1.4142135623730951
+
+/* order of the state pointers (estimators/bank.py _C_STATE) */
+enum {
+    S_Q, S_BIAS, S_P, S_INITIALIZED, S_GYR_LP, S_ACC_LP, S_ACC_EARTH_LP, S_REST_T, S_LP_STARTED,
+    S_MAG_REF, S_MAG_REF_OK, S_MAG_CAND, S_MAG_CAND_T, S_MAG_CAND_OK, S_MAG_CALM_T, S_SKIPPED,
+    S_MAG_SKIPPED, S_FUSED, S_AT_REST, S_ACC_REJECTED, S_MAG_DISTURBED, S_COUNT
+};
+
+/* order of the parameter pointers (estimators/bank.py _FLOAT_PARAMS) */
+enum {
+    P_GYR_NOISE, P_BIAS_WALK, P_BIAS_SIGMA0, P_ACC_NOISE, P_ACC_ADAPT, P_ACC_REJECT, P_MAG_NOISE,
+    P_MAG_NORM_TOL, P_ACC_TAU, P_MAG_DIP_TOL, P_MAG_ADAPT, P_MAG_REJECT, P_MAG_REF_TAU,
+    P_MAG_NEW_FIELD_S, P_MAG_NEW_MIN_GYR, P_MAG_SETTLE_S, P_REST_GYR, P_REST_ACC, P_REST_TIME,
+    P_REST_LP_TAU, P_REST_BIAS_NOISE, P_COUNT
+};
+
+#ifndef BODYCAP_KERNEL_SRC_SHA
+#define BODYCAP_KERNEL_SRC_SHA "unknown"
+#endif
+
+int bodycap_kernel_abi(void) { return BODYCAP_KERNEL_ABI; }
+
+/* sha256 of this file at build time (setup.py), so a stale build is noticed and not used */
+const char *bodycap_kernel_source_sha(void) { return BODYCAP_KERNEL_SRC_SHA; }
+
+/* names of the state and parameter pointers, in the order of the enums above */
+const char *bodycap_kernel_layout(void)
+{
+    return "q,bias,P,initialized,gyr_lp,acc_lp,acc_earth_lp,rest_t,lp_started,mag_ref,mag_ref_ok,mag_cand,"
+           "mag_cand_t,mag_cand_ok,mag_calm_t,skipped,mag_skipped,fused,at_rest,acc_rejected,mag_disturbed;"
+           "gyr_noise,bias_walk,bias_sigma0,acc_noise,acc_adapt,acc_reject,mag_noise,mag_norm_tol,acc_tau,"
+           "mag_dip_tol,mag_adapt,mag_reject,mag_ref_tau,mag_new_field_s,mag_new_min_gyr,mag_settle_s,rest_gyr,"
+           "rest_acc,rest_time,rest_lp_tau,rest_bias_noise";
+}
+
+/* ------------------------------------------------------------------ helpers (numpy semantics) */
+
+static double norm3(const double *v) { return sqrt(((0.0 + v[0] * v[0]) + v[1] * v[1]) + v[2] * v[2]); }
+
+static double np_minimum(double a, double b) { return (isnan(a) || isnan(b)) ? NAN : (a < b ? a : b); }
+static double np_maximum(double a, double b) { return (isnan(a) || isnan(b)) ? NAN : (a > b ? a : b); }
+
+static void cross(const double *a, const double *b, double *out)
+{
+    double c0 = a[1] * b[2] - a[2] * b[1];
+    double c1 = a[2] * b[0] - a[0] * b[2];
+    double c2 = a[0] * b[1] - a[1] * b[0];
+    out[0] = c0;
+    out[1] = c1;
+    out[2] = c2;
+}
+
+/* quaternion.multiply: out = p ⊗ q (out may alias) */
+static void qmul(const double *p, const double *q, double *out)
+{
+    double pw = p[0], px = p[1], py = p[2], pz = p[3];
+    double qw = q[0], qx = q[1], qy = q[2], qz = q[3];
+    out[0] = pw * qw - px * qx - py * qy - pz * qz;
+    out[1] = pw * qx + px * qw + py * qz - pz * qy;
+    out[2] = pw * qy - px * qz + py * qw + pz * qx;
+    out[3] = pw * qz + px * qy - py * qx + pz * qw;
+}
+
+/* quaternion.normalize, in place */
+static void qnormalize(double *q)
+{
+    double n = sqrt((((0.0 + q[0] * q[0]) + q[1] * q[1]) + q[2] * q[2]) + q[3] * q[3]);
+    if (!isfinite(n) || n < 1e-12) {
+        q[0] = 1.0;
+        q[1] = q[2] = q[3] = 0.0;
+    } else {
+        q[0] /= n;
+        q[1] /= n;
+        q[2] /= n;
+        q[3] /= n;
+    }
+}
+
+/* quaternion.rotate: out = q ⊗ v ⊗ q* (out may alias v) */
+static void qrotate(const double *q, const double *v, double *out)
+{
+    double w = q[0];
+    const double *u = q + 1;
+    double t[3], ut[3];
+    cross(u, v, t);
+    t[0] *= 2.0;
+    t[1] *= 2.0;
+    t[2] *= 2.0;
+    cross(u, t, ut);
+    out[0] = v[0] + w * t[0] + ut[0];
+    out[1] = v[1] + w * t[1] + ut[1];
+    out[2] = v[2] + w * t[2] + ut[2];
+}
+
+/* quaternion.exp_map of a rotation vector */
+static void qexp(const double *v, double *out)
+{
+    double theta = norm3(v);
+    double half = 0.5 * theta;
+    double k = theta < 1e-6 ? 0.5 - theta * theta / 48.0 : sin(half) / theta;
+    out[0] = cos(half);
+    out[1] = k * v[0];
+    out[2] = k * v[1];
+    out[3] = k * v[2];
+}
+
+/* quaternion.to_matrix */
+static void qmatrix(const double *q, double r[3][3])
+{
+    double w = q[0], x = q[1], y = q[2], z = q[3];
+    r[0][0] = w * w + x * x - y * y - z * z;
+    r[0][1] = 2.0 * (x * y - w * z);
+    r[0][2] = 2.0 * (x * z + w * y);
+    r[1][0] = 2.0 * (x * y + w * z);
+    r[1][1] = w * w - x * x + y * y - z * z;
+    r[1][2] = 2.0 * (y * z - w * x);
+    r[2][0] = 2.0 * (x * z - w * y);
+    r[2][1] = 2.0 * (y * z + w * x);
+    r[2][2] = w * w - x * x - y * y + z * z;
+}
+
+/* bank.butter2: (b0, b1, b2, a1, a2) */
+static void butter2(double tau, double dt, double c[5])
+{
+    if (tau <= 0.0) {
+        c[0] = 1.0;
+        c[1] = c[2] = c[3] = c[4] = 0.0;
+        return;
+    }
+    double fc = SQRT2_ / (2.0 * PI_ * tau);
+    double k = tan(PI_ * np_minimum(fc * dt, 0.45));
+    double norm = 1.0 / (1.0 + SQRT2_ * k + k * k);
+    double b0 = k * k * norm;
+    c[0] = b0;
+    c[1] = 2.0 * b0;
+    c[2] = b0;
+    c[3] = 2.0 * (k * k - 1.0) * norm;
+    c[4] = (1.0 - SQRT2_ * k + k * k) * norm;
+}
+
+/* quaternion.from_two_vectors(a, b) */
+static void from_two_vectors(const double *a_in, const double *b_in, double *q)
+{
+    double na = norm3(a_in), nb = norm3(b_in);
+    double a[3] = {a_in[0] / na, a_in[1] / na, a_in[2] / na};
+    double b[3] = {b_in[0] / nb, b_in[1] / nb, b_in[2] / nb};
+    double c[3];
+    cross(a, b, c);
+    double d = ((0.0 + a[0] * b[0]) + a[1] * b[1]) + a[2] * b[2];
+    if (1.0 + d < 1e-9) { /* antiparallel: π about an axis orthogonal to a */
+        static const double ex[3] = {1.0, 0.0, 0.0}, ey[3] = {0.0, 1.0, 0.0};
+        double o[3];
+        cross(a, ex, o);
+        if (norm3(o) < 1e-6)
+            cross(a, ey, o);
+        q[0] = 0.0;
+        q[1] = o[0];
+        q[2] = o[1];
+        q[3] = o[2];
+    } else {
+        q[0] = 1.0 + d;
+        q[1] = c[0];
+        q[2] = c[1];
+        q[3] = c[2];
+    }
+    qnormalize(q);
+}
+
+/* bank.initial_orientation for one row; mag NULL = no valid magnetometer sample */
+static int initial_orientation(const double *acc, const double *mag, double *q)
+{
+    static const double ez[3] = {0.0, 0.0, 1.0};
+    double an = norm3(acc);
+    double up[3] = {acc[0] / an, acc[1] / an, acc[2] / an};
+    double q_tilt[4];
+    from_two_vectors(up, ez, q_tilt);
+    double m_e[3] = {0.0, 0.0, 0.0};
+    int ok = 0;
+    if (mag != NULL) {
+        qrotate(q_tilt, mag, m_e);
+        ok = isfinite(mag[0]) && isfinite(mag[1]) && isfinite(mag[2]) && hypot(m_e[0], m_e[1]) > 1e-9;
+    }
+    double psi = ok ? atan2(m_e[0], m_e[1]) : 0.0;
+    double half = 0.5 * psi;
+    double s = sin(half);
+    double q_yaw[4] = {cos(half), s * 0.0, s * 0.0, s * 1.0};
+    qmul(q_yaw, q_tilt, q);
+    qnormalize(q);
+    return ok;
+}
+
+/*
+ * FilterBank._scalar_update for one instance that takes the measurement (use = true; an
+ * instance that does not take it is left untouched, as the zero gain of the numpy path does).
+ */
+static void scalar_update(double P[6][6], double *delta, int i, double sign, double innovation, double r,
+                          const double *keep)
+{
+    double Pi[6], K[6], sK[6];
+    int a, c;
+    for (a = 0; a < 6; a++)
+        Pi[a] = P[a][i];
+    double S = P[i][i] + r;
+    double g = sign / S;
+    for (a = 0; a < 6; a++)
+        K[a] = g * Pi[a] * keep[a];
+    double nu = innovation - sign * delta[i];
+    for (a = 0; a < 6; a++)
+        delta[a] += K[a] * nu;
+    for (a = 0; a < 6; a++) {
+        double u = S * K[a] - sign * Pi[a];
+        sK[a] = sign * K[a];
+        for (c = 0; c < 6; c++)
+            P[a][c] += u * K[c];
+    }
+    for (a = 0; a < 6; a++)
+        for (c = 0; c < 6; c++)
+            P[a][c] -= sK[a] * Pi[c];
+}
+
+/* apply an error-state correction: q ← normalize(exp(δθ) ⊗ q), low-pass states follow, b += δb */
+static void apply_correction(const double *delta, double *q, double *z, double *b)
+{
+    double rot[4];
+    qexp(delta, rot);
+    qmul(rot, q, q);
+    qnormalize(q);
+    qrotate(rot, z, z);
+    qrotate(rot, z + 3, z + 3);
+    b[0] = b[0] + delta[3];
+    b[1] = b[1] + delta[4];
+    b[2] = b[2] + delta[5];
+}
+
+#define PRM(name) (prm[name][i])
+
+/* ---------------------------------------------------------------------------- the step */
+/*
+ * n: bank size; k: number of samples; idx: (k,) instance indices; gyr, acc: (k,3);
+ * mag: (k,3) or NULL (absent); dt: (k,) or NULL (dt_default for all); dt_init: 1/rate_hz
+ * (the initial low-pass); estimate_bias: Params.estimate_bias; state: S_COUNT pointers;
+ * prm: P_COUNT pointers to arrays of length n; mark: n zero bytes (scratch, left zero);
+ * q_out: (k,4) receives the instances' quaternions after the step.
+ * Returns 0, -1 (index out of range) or -2 (index listed twice); on error nothing changed.
+ */
+int bodycap_bank_step(int64_t n, int64_t k, const int64_t *idx, const double *gyr, const double *acc,
+                      const double *mag, const double *dt_arr, double dt_default, double dt_init,
+                      int estimate_bias, void *const *state, const double *const *prm, uint8_t *mark,
+                      double *q_out)
+{
+    double *s_q = (double *)state[S_Q];
+    double *s_bias = (double *)state[S_BIAS];
+    double *s_P = (double *)state[S_P];
+    uint8_t *s_init = (uint8_t *)state[S_INITIALIZED];
+    double *s_gyr_lp = (double *)state[S_GYR_LP];
+    double *s_acc_lp = (double *)state[S_ACC_LP];
+    double *s_z = (double *)state[S_ACC_EARTH_LP];
+    double *s_rest_t = (double *)state[S_REST_T];
+    uint8_t *s_lp_started = (uint8_t *)state[S_LP_STARTED];
+    double *s_ref = (double *)state[S_MAG_REF];
+    uint8_t *s_ref_ok = (uint8_t *)state[S_MAG_REF_OK];
+    double *s_cand = (double *)state[S_MAG_CAND];
+    double *s_cand_t = (double *)state[S_MAG_CAND_T];
+    uint8_t *s_cand_ok = (uint8_t *)state[S_MAG_CAND_OK];
+    double *s_calm_t = (double *)state[S_MAG_CALM_T];
+    int64_t *s_skipped = (int64_t *)state[S_SKIPPED];
+    int64_t *s_mag_skipped = (int64_t *)state[S_MAG_SKIPPED];
+    int64_t *s_fused = (int64_t *)state[S_FUSED];
+    uint8_t *s_at_rest = (uint8_t *)state[S_AT_REST];
+    uint8_t *s_acc_rej = (uint8_t *)state[S_ACC_REJECTED];
+    uint8_t *s_mag_dist = (uint8_t *)state[S_MAG_DISTURBED];
+    const double bias_keep = estimate_bias ? 1.0 : 0.0;
+    const double keep1[6] = {1.0, 1.0, 0.0, bias_keep, bias_keep, bias_keep};
+    const double keep2[6] = {0.0, 0.0, 1.0, bias_keep, bias_keep, bias_keep};
+    const double keep_all[6] = {1.0, 1.0, 1.0, 1.0, 1.0, 1.0};
+    double cf_memo[5], memo_tau = NAN, memo_dt = NAN; /* butter2 of the last (acc_tau, dt) seen */
+    int64_t j;
+    int rc = 0;
+
+    /* every index in range and listed once, before anything changes */
+    for (j = 0; j < k; j++) {
+        int64_t i = idx[j];
+        if (i < 0 || i >= n) {
+            rc = -1;
+            break;
+        }
+        if (mark[i]) {
+            rc = -2;
+            break;
+        }
+        mark[i] = 1;
+    }
+    for (int64_t u = 0; u < j && u < k; u++)
+        mark[idx[u]] = 0;
+    if (rc)
+        return rc;
+
+    for (j = 0; j < k; j++) {
+        const int64_t i = idx[j];
+        const double *g = gyr + 3 * j;
+        const double *a = acc + 3 * j;
+        const double *m = mag ? mag + 3 * j : NULL;
+        const double dt = dt_arr ? dt_arr[j] : dt_default;
+        double *q = s_q + 4 * i;
+        double *b = s_bias + 3 * i;
+        double *z = s_z + 6 * i; /* z1 (3), z2 (3) */
+
+        /* validity and skip counting (FilterBank.step) */
+        double gn = norm3(g), an = norm3(a);
+        int valid = isfinite(gn) && isfinite(an) && isfinite(dt) && gn <= GYR_RANGE && an <= ACC_RANGE &&
+                    an > 1e-6 && dt > 0.0 && dt <= MAX_DT;
+        double mn = m ? norm3(m) : NAN;
+        int mag_ok = valid && isfinite(mn) && mn > 1e-6;
+        if (!valid) {
+            s_skipped[i] += 1;
+        } else {
+            int given = m && !(isnan(m[0]) && isnan(m[1]) && isnan(m[2]));
+            if (given && !mag_ok)
+                s_mag_skipped[i] += 1;
+        }
+        if (!valid)
+            goto out;
+
+        if (!s_init[i]) {
+            /* FilterBank._initialize */
+            int has_heading = initial_orientation(a, mag_ok ? m : NULL, q);
+            double *Pm = s_P + 36 * i;
+            int r;
+            b[0] = b[1] = b[2] = 0.0;
+            for (r = 0; r < 36; r++)
+                Pm[r] = 0.0;
+            Pm[0] = Pm[7] = INIT_TILT_SIGMA * INIT_TILT_SIGMA;
+            Pm[14] = has_heading ? INIT_HEADING_SIGMA_MAG * INIT_HEADING_SIGMA_MAG
+                                 : INIT_HEADING_SIGMA_NOMAG * INIT_HEADING_SIGMA_NOMAG;
+            {
+                double b0s = PRM(P_BIAS_SIGMA0);
+                Pm[21] = Pm[28] = Pm[35] = b0s * b0s;
+            }
+            s_init[i] = 1;
+            for (r = 0; r < 3; r++) {
+                s_gyr_lp[3 * i + r] = 0.0;
+                s_acc_lp[3 * i + r] = a[r];
+            }
+            {
+                double c[5], x0[3];
+                butter2(PRM(P_ACC_TAU), dt_init, c);
+                qrotate(q, a, x0);
+                for (r = 0; r < 3; r++) {
+                    z[r] = (1.0 - c[0]) * x0[r];
+                    z[3 + r] = (c[2] - c[4]) * x0[r];
+                }
+            }
+            s_calm_t[i] = CALM_AT_START;
+            s_lp_started[i] = 1;
+            s_fused[i] += 1;
+            goto out;
+        }
+
+        {
+            /* FilterBank._update */
+            const double scale_proc = dt / NOMINAL_DT;
+            const double scale_meas = NOMINAL_DT / dt;
+            double P[6][6];
+            int r, c;
+
+            /* rest detector */
+            double alpha = dt / (PRM(P_REST_LP_TAU) + dt);
+            double gyr_lp[3], acc_lp[3], dg[3], da[3];
+            for (r = 0; r < 3; r++) {
+                gyr_lp[r] = s_gyr_lp[3 * i + r] + alpha * (g[r] - s_gyr_lp[3 * i + r]);
+                acc_lp[r] = s_acc_lp[3 * i + r] + alpha * (a[r] - s_acc_lp[3 * i + r]);
+                dg[r] = g[r] - gyr_lp[r];
+                da[r] = a[r] - acc_lp[r];
+            }
+            int still = norm3(dg) < PRM(P_REST_GYR) && norm3(da) < PRM(P_REST_ACC);
+            double rest_t = still ? s_rest_t[i] + dt : 0.0;
+            int at_rest = rest_t >= PRM(P_REST_TIME);
+
+            /* time update: q ← q ⊗ exp((ω − δ)Δt), P ← F P Fᵀ + Q */
+            double R[3][3], G[3][3], GC[3][3], A[3][3], B[3][3], C[3][3];
+            qmatrix(q, R);
+            {
+                double v[3] = {(g[0] - b[0]) * dt, (g[1] - b[1]) * dt, (g[2] - b[2]) * dt};
+                double e[4];
+                qexp(v, e);
+                qmul(q, e, q);
+            }
+            {
+                const double *Ps = s_P + 36 * i;
+                for (r = 0; r < 3; r++)
+                    for (c = 0; c < 3; c++) {
+                        G[r][c] = -R[r][c] * dt;
+                        A[r][c] = Ps[6 * r + c];
+                        B[r][c] = Ps[6 * r + 3 + c];
+                        C[r][c] = Ps[6 * (3 + r) + 3 + c];
+                    }
+            }
+            for (r = 0; r < 3; r++)
+                for (c = 0; c < 3; c++)
+                    GC[r][c] = G[r][0] * C[0][c] + G[r][1] * C[1][c] + G[r][2] * C[2][c];
+            {
+                double qa = PRM(P_GYR_NOISE) * PRM(P_GYR_NOISE) * scale_proc;
+                double qb = estimate_bias ? PRM(P_BIAS_WALK) * PRM(P_BIAS_WALK) * scale_proc : 0.0 * scale_proc;
+                for (r = 0; r < 3; r++)
+                    for (c = 0; c < 3; c++) {
+                        double gbt = G[r][0] * B[c][0] + G[r][1] * B[c][1] + G[r][2] * B[c][2];
+                        double bgt = B[r][0] * G[c][0] + B[r][1] * G[c][1] + B[r][2] * G[c][2];
+                        double gcgt = GC[r][0] * G[c][0] + GC[r][1] * G[c][1] + GC[r][2] * G[c][2];
+                        double eye = r == c ? 1.0 : 0.0;
+                        double bn = B[r][c] + GC[r][c];
+                        P[r][c] = (((A[r][c] + gbt) + bgt) + gcgt) + qa * eye;
+                        P[r][3 + c] = bn;
+                        P[3 + c][r] = bn;
+                        P[3 + r][3 + c] = C[r][c] + qb * eye;
+                    }
+            }
+
+            /* stage 1: accelerometer on the earth-frame 2nd-order Butterworth low-pass, tilt only */
+            double x[3], y[3], ze[6], delta[6];
+            const double *cf = cf_memo;
+            if (!(PRM(P_ACC_TAU) == memo_tau && dt == memo_dt)) { /* same tuning and dt as before: same coefficients */
+                memo_tau = PRM(P_ACC_TAU);
+                memo_dt = dt;
+                butter2(memo_tau, memo_dt, cf_memo);
+            }
+            qrotate(q, a, x);
+            for (r = 0; r < 3; r++) {
+                y[r] = cf[0] * x[r] + z[r];
+                ze[r] = cf[1] * x[r] - cf[3] * y[r] + z[3 + r];
+                ze[3 + r] = cf[2] * x[r] - cf[4] * y[r];
+            }
+            double ny = norm3(y);
+            double up0 = y[0] / ny, up1 = y[1] / ny;
+            double dev = fabs(ny - GRAVITY);
+            double r1 = (PRM(P_ACC_NOISE) * PRM(P_ACC_NOISE) + PRM(P_ACC_ADAPT) * dev) * scale_meas;
+            int use_acc = dev <= PRM(P_ACC_REJECT);
+            for (r = 0; r < 6; r++)
+                delta[r] = 0.0;
+            if (use_acc) {
+                scalar_update(P, delta, 1, -1.0, up0, r1, keep1);
+                scalar_update(P, delta, 0, 1.0, up1, r1, keep1);
+            }
+            apply_correction(delta, q, ze, b);
+
+            /* stage 2: magnetometer, heading only, reference / candidate / calm logic */
+            double m_e[3] = {0.0, 0.0, 0.0}, dip = 0.0, d2 = 0.0;
+            double ref[2] = {s_ref[2 * i], s_ref[2 * i + 1]};
+            int ref_ok = s_ref_ok[i];
+            double cand[2] = {s_cand[2 * i], s_cand[2 * i + 1]};
+            double cand_t = s_cand_t[i];
+            double calm_t = s_calm_t[i];
+            int calm = 0, disturbed = 0, use_mag = 0, accept = 0, same = 0;
+            if (mag_ok) {
+                qrotate(q, m, m_e);
+                double horiz = hypot(m_e[0], m_e[1]);
+                mag_ok = horiz > 1e-6 * np_maximum(mn, 1e-12);
+            }
+            if (mag_ok) {
+                double sn = m_e[2] / mn;
+                dip = asin(sn < -1.0 ? -1.0 : (sn > 1.0 ? 1.0 : sn));
+                if (!ref_ok) {
+                    ref[0] = mn;
+                    ref[1] = dip;
+                    ref_ok = 1;
+                }
+                double ref_norm = np_maximum(ref[0], 1e-9);
+                double e1 = (mn - ref[0]) / (ref_norm * PRM(P_MAG_NORM_TOL));
+                double e2 = (dip - ref[1]) / PRM(P_MAG_DIP_TOL);
+                d2 = e1 * e1 + e2 * e2;
+                double rej2 = PRM(P_MAG_REJECT) * PRM(P_MAG_REJECT);
+                calm = d2 <= rej2;
+                disturbed = !calm;
+                calm_t = calm ? calm_t + dt : 0.0;
+                use_mag = calm && calm_t >= PRM(P_MAG_SETTLE_S);
+                double beta = dt / (PRM(P_MAG_REF_TAU) + dt);
+                if (use_mag) {
+                    ref[0] = ref[0] + beta * (mn - ref[0]);
+                    ref[1] = ref[1] + beta * (dip - ref[1]);
+                }
+                if (disturbed) {
+                    double cand_norm = np_maximum(cand[0], 1e-9);
+                    double f1 = (mn - cand[0]) / (cand_norm * PRM(P_MAG_NORM_TOL));
+                    double f2 = (dip - cand[1]) / PRM(P_MAG_DIP_TOL);
+                    same = s_cand_ok[i] && (f1 * f1 + f2 * f2) <= rej2;
+                    if (same) {
+                        cand[0] = cand[0] + beta * (mn - cand[0]);
+                        cand[1] = cand[1] + beta * (dip - cand[1]);
+                    } else {
+                        cand[0] = mn;
+                        cand[1] = dip;
+                    }
+                }
+            }
+            if (same) {
+                double w[3] = {g[0] - b[0], g[1] - b[1], g[2] - b[2]};
+                int turning = norm3(w) >= PRM(P_MAG_NEW_MIN_GYR);
+                cand_t = cand_t + (turning ? dt : 0.0);
+            } else {
+                cand_t = 0.0;
+            }
+            int cand_ok = disturbed;
+            accept = disturbed && cand_t >= PRM(P_MAG_NEW_FIELD_S);
+            if (accept) {
+                ref[0] = cand[0];
+                ref[1] = cand[1];
+                use_mag = 1;
+                cand_t = 0.0;
+            }
+            for (r = 0; r < 6; r++)
+                delta[r] = 0.0;
+            if (use_mag) {
+                double r2 = PRM(P_MAG_NOISE) * PRM(P_MAG_NOISE) * (1.0 + PRM(P_MAG_ADAPT) * (accept ? 0.0 : d2)) *
+                            scale_meas;
+                scalar_update(P, delta, 2, 1.0, atan2(m_e[0], m_e[1]), r2, keep2);
+            }
+            apply_correction(delta, q, ze, b);
+
+            /* at rest the gyroscope measures its bias: z = ω − δ, H = [0 I] */
+            if (estimate_bias && at_rest) {
+                double rr = PRM(P_REST_BIAS_NOISE) * PRM(P_REST_BIAS_NOISE) * scale_meas;
+                double innov[3] = {g[0] - b[0], g[1] - b[1], g[2] - b[2]};
+                for (r = 0; r < 6; r++)
+                    delta[r] = 0.0;
+                for (r = 0; r < 3; r++)
+                    scalar_update(P, delta, 3 + r, 1.0, innov[r], rr, keep_all);
+                apply_correction(delta, q, ze, b);
+            }
+
+            {
+                double *Pd = s_P + 36 * i;
+                for (r = 0; r < 6; r++)
+                    for (c = 0; c < 6; c++)
+                        Pd[6 * r + c] = 0.5 * (P[r][c] + P[c][r]);
+            }
+            for (r = 0; r < 3; r++) {
+                s_gyr_lp[3 * i + r] = gyr_lp[r];
+                s_acc_lp[3 * i + r] = acc_lp[r];
+            }
+            for (r = 0; r < 6; r++)
+                z[r] = ze[r];
+            s_rest_t[i] = rest_t;
+            s_at_rest[i] = (uint8_t)at_rest;
+            s_acc_rej[i] = (uint8_t)!use_acc;
+            s_mag_dist[i] = (uint8_t)(disturbed && !accept);
+            s_ref[2 * i] = ref[0];
+            s_ref[2 * i + 1] = ref[1];
+            s_ref_ok[i] = (uint8_t)ref_ok;
+            s_cand[2 * i] = cand[0];
+            s_cand[2 * i + 1] = cand[1];
+            s_cand_t[i] = cand_t;
+            s_cand_ok[i] = (uint8_t)(cand_ok && !accept);
+            s_calm_t[i] = accept ? PRM(P_MAG_SETTLE_S) : calm_t;
+            s_fused[i] += 1;
+        }
+    out:
+        q_out[4 * j] = s_q[4 * i];
+        q_out[4 * j + 1] = s_q[4 * i + 1];
+        q_out[4 * j + 2] = s_q[4 * i + 2];
+        q_out[4 * j + 3] = s_q[4 * i + 3];
+    }
+    return 0;
+}
+
+/*
+ * The same step with its arguments in one struct (one ctypes argument: the Python side keeps
+ * the struct and its buffers between calls and only sets what changes).  Every field is 8 bytes.
+ */
+typedef struct {
+    int64_t n, k;
+    const int64_t *idx;
+    const double *gyr, *acc, *mag, *dt;
+    double dt_default, dt_init;
+    int64_t estimate_bias;
+    void *const *state;
+    const double *const *prm;
+    uint8_t *mark;
+    double *q_out;
+} bodycap_step_args;
+
+int bodycap_bank_step_args(const bodycap_step_args *a)
+{
+    return bodycap_bank_step(a->n, a->k, a->idx, a->gyr, a->acc, a->mag, a->dt, a->dt_default, a->dt_init,
+                             (int)a->estimate_bias, a->state, a->prm, a->mark, a->q_out);
+}
