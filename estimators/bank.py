@@ -39,7 +39,7 @@ log = logging.getLogger(__name__)
 _FLOAT_PARAMS = [
     "gyr_noise", "bias_walk", "bias_sigma0", "acc_noise", "acc_adapt", "acc_reject",
     "mag_noise", "mag_norm_tol", "acc_tau", "mag_dip_tol", "mag_adapt", "mag_reject", "mag_ref_tau",
-    "mag_new_field_s", "mag_new_min_gyr", "mag_settle_s", "rest_gyr", "rest_acc", "rest_time", "rest_lp_tau", "rest_bias_noise",
+    "mag_new_field_s", "mag_new_min_gyr", "mag_settle_s", "rest_gyr", "rest_gyr_max", "rest_acc", "rest_time", "rest_lp_tau", "rest_bias_noise",
 ]
 
 INIT_TILT_SIGMA = 0.05  # rad: σ of the tilt taken from the first accelerometer sample
@@ -466,8 +466,10 @@ class FilterBank:
         alpha = (dt / (p("rest_lp_tau") + dt))[:, None]
         gyr_lp = self.gyr_lp[idx] + alpha * (gyr - self.gyr_lp[idx])
         acc_lp = self.acc_lp[idx] + alpha * (acc - self.acc_lp[idx])
-        still = (np.linalg.norm(gyr - gyr_lp, axis=1) < p("rest_gyr")) & (
-            np.linalg.norm(acc - acc_lp, axis=1) < p("rest_acc")
+        still = (
+            (np.linalg.norm(gyr - gyr_lp, axis=1) < p("rest_gyr"))
+            & (np.linalg.norm(gyr_lp, axis=1) < p("rest_gyr_max"))
+            & (np.linalg.norm(acc - acc_lp, axis=1) < p("rest_acc"))
         )
         rest_t = np.where(still, self.rest_t[idx] + dt, 0.0)
         at_rest = rest_t >= p("rest_time")

@@ -239,7 +239,8 @@ class TwoStageEKF:
         acc_lp = [s.acc_lp[j] + alpha * (acc[j] - s.acc_lp[j]) for j in range(3)]
         dg = math.sqrt(sum((gyr[j] - gyr_lp[j]) ** 2 for j in range(3)))
         da = math.sqrt(sum((acc[j] - acc_lp[j]) ** 2 for j in range(3)))
-        still = dg < p.rest_gyr and da < p.rest_acc
+        glp = math.sqrt(gyr_lp[0] * gyr_lp[0] + gyr_lp[1] * gyr_lp[1] + gyr_lp[2] * gyr_lp[2])
+        still = dg < p.rest_gyr and glp < p.rest_gyr_max and da < p.rest_acc
         rest_t = s.rest_t + dt if still else 0.0
         at_rest = rest_t >= p.rest_time
 

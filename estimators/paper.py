@@ -110,7 +110,11 @@ class PaperAKF:
         a = dt / (p.rest_lp_tau + dt)
         self._gyr_lp += a * (gyr - self._gyr_lp)
         self._acc_lp += a * (acc - self._acc_lp)
-        still = np.linalg.norm(gyr - self._gyr_lp) < p.rest_gyr and np.linalg.norm(acc - self._acc_lp) < p.rest_acc
+        still = (
+            np.linalg.norm(gyr - self._gyr_lp) < p.rest_gyr
+            and np.linalg.norm(self._gyr_lp) < p.rest_gyr_max
+            and np.linalg.norm(acc - self._acc_lp) < p.rest_acc
+        )
         self._rest_t = self._rest_t + dt if still else 0.0
         if self._rest_t >= p.rest_time:
             self._bias_sum += gyr

@@ -33,7 +33,7 @@ class Params:
     # --- time update (gyroscope, eqs. 5-13 of the seed paper) ---
     gyr_noise: float = 0.0011
     """σ of the attitude process noise per 100 Hz sample, rad (gyro noise × dt plus model error)."""
-    bias_walk: float = 4e-7
+    bias_walk: float = 1.5e-5
     """σ of the gyro-bias random walk per 100 Hz sample, rad/s."""
     bias_sigma0: float = 0.01
     """initial σ of the gyro bias, rad/s (≈ 0.6 °/s)."""
@@ -58,9 +58,9 @@ class Params:
     """relative deviation of ‖m‖ from the learned reference that counts as one unit of disturbance."""
     mag_dip_tol: float = 0.17
     """deviation of the dip angle from the learned reference (rad) that counts as one unit of disturbance."""
-    mag_adapt: float = 4.0
+    mag_adapt: float = 16.0
     """heading variance grows by this factor per squared unit of disturbance (adaptive R2)."""
-    mag_reject: float = 1.0
+    mag_reject: float = 3.0
     """a disturbance above this many units skips the magnetometer stage."""
     mag_settle_s: float = 1.0
     """after a disturbance the field must look undisturbed this long (s) before it is fused again:
@@ -77,6 +77,9 @@ class Params:
     # --- rest detection and gyro-bias update at rest ---
     rest_gyr: float = 0.035
     """max deviation of the gyro from its low-pass (rad/s) for rest (≈ 2 °/s)."""
+    rest_gyr_max: float = 0.1
+    """max norm (rad/s, ≈ 5.7 °/s) of the low-passed gyro for rest: larger than any plausible
+    gyro bias, so a steady turn (a turntable) is never taken for rest and absorbed as bias."""
     rest_acc: float = 0.5
     """max deviation of the accelerometer from its low-pass (m/s²) for rest."""
     rest_time: float = 1.5
@@ -115,6 +118,7 @@ class PaperParams:
     static_bias: bool = True
     """static compensation: subtract the gyro mean of the first rest window (abstract of the paper)."""
     rest_gyr: float = 0.035
+    rest_gyr_max: float = 0.1
     rest_acc: float = 0.5
     rest_time: float = 1.5
     rest_lp_tau: float = 0.5

@@ -183,7 +183,7 @@ def test_a_magnetic_disturbance_is_rejected_and_heading_holds():
     gyr = np.zeros((n, 3)) + np.random.default_rng(3).normal(0, 0.002, (n, 3))
     acc = np.tile([0.0, 0.0, 9.81], (n, 1))
     mag = np.tile(EARTH_FIELD_UT, (n, 1)).astype(float)
-    mag[1000:2000] += [25.0, 10.0, 5.0]  # a magnet nearby for 10 s
+    mag[1000:2000] += [40.0, 20.0, 10.0]  # a magnet nearby for 10 s
     q = estimators.estimate(gyr, acc, mag, 100.0)
     heading = np.degrees(np.abs(quat.to_euler(q)[:, 2]))
     assert heading[1000:2000].max() < 2.0
@@ -217,3 +217,19 @@ def test_per_instance_parameters_tune_each_instance():
     single = estimators.estimate(gyr, acc, mag, 100.0, acc_noise=0.5)
     np.testing.assert_allclose(bank.q[1], single[-1], atol=1e-9)
     assert not math.isclose(bank.q[0][0], bank.q[1][0], abs_tol=1e-12)
+
+
+def test_a_steady_turn_is_not_taken_for_rest_and_absorbed_as_bias():
+    # a turntable at a constant 300 °/s: gyro steady, accelerometer steady — but not at rest
+    n = 800
+    w = np.radians(300.0)
+    yaw = w * np.arange(n) / 100.0
+    q_true = quat.from_axis_angle(np.broadcast_to([0.0, 0.0, 1.0], (n, 3)), yaw)
+    gyr = np.tile([0.0, 0.0, w], (n, 1))
+    acc = np.tile([0.0, 0.0, 9.81], (n, 1))
+    mag = quat.rotate(quat.conjugate(q_true), np.broadcast_to(EARTH_FIELD_UT, (n, 3)))
+    f = TwoStageEKF(100.0)
+    q = np.array([f.update(g, a, m) for g, a, m in zip(gyr, acc, mag)])
+    assert not f.state.at_rest
+    assert abs(f.bias[2]) < 0.01
+    assert np.degrees(quat.angle_between(q[-1], q_true[-1])) < 2.0
