@@ -11,7 +11,7 @@ BROAD  ?= ../shared/data/broad
 $(PY):
 	$(PYTHON) -m venv $(VENV)
 
-$(STAMP): pyproject.toml clients/python/pyproject.toml | $(PY)
+$(STAMP): pyproject.toml setup.py estimators/_kernel.c clients/python/pyproject.toml | $(PY)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[dev]'
 	$(PY) -m pip install -q -e clients/python

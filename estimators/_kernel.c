@@ -33,18 +33,18 @@
 #define PI_ 3.141592653589793
 #define SQRT2_ 1.4142135623730951
 
-/* order of the state pointers (estimators/bank.py _C_STATE) */
+/* order of the state pointers (matched by name to estimators/bank.py FilterBank._STATE) */
 enum {
     S_Q, S_BIAS, S_P, S_INITIALIZED, S_GYR_LP, S_ACC_LP, S_ACC_EARTH_LP, S_REST_T, S_LP_STARTED,
     S_MAG_REF, S_MAG_REF_OK, S_MAG_CAND, S_MAG_CAND_T, S_MAG_CAND_OK, S_MAG_CALM_T, S_SKIPPED,
     S_MAG_SKIPPED, S_FUSED, S_AT_REST, S_ACC_REJECTED, S_MAG_DISTURBED, S_COUNT
 };
 
-/* order of the parameter pointers (estimators/bank.py _FLOAT_PARAMS) */
+/* order of the parameter pointers (matched by name to estimators/bank.py _FLOAT_PARAMS) */
 enum {
     P_GYR_NOISE, P_BIAS_WALK, P_BIAS_SIGMA0, P_ACC_NOISE, P_ACC_ADAPT, P_ACC_REJECT, P_MAG_NOISE,
     P_MAG_NORM_TOL, P_ACC_TAU, P_MAG_DIP_TOL, P_MAG_ADAPT, P_MAG_REJECT, P_MAG_REF_TAU,
-    P_MAG_NEW_FIELD_S, P_MAG_NEW_MIN_GYR, P_MAG_SETTLE_S, P_REST_GYR, P_REST_ACC, P_REST_TIME,
+    P_MAG_NEW_FIELD_S, P_MAG_NEW_MIN_GYR, P_MAG_SETTLE_S, P_REST_GYR, P_REST_GYR_MAX, P_REST_ACC, P_REST_TIME,
     P_REST_LP_TAU, P_REST_BIAS_NOISE, P_COUNT
 };
 
@@ -64,7 +64,7 @@ const char *bodycap_kernel_layout(void)
            "mag_cand_t,mag_cand_ok,mag_calm_t,skipped,mag_skipped,fused,at_rest,acc_rejected,mag_disturbed;"
            "gyr_noise,bias_walk,bias_sigma0,acc_noise,acc_adapt,acc_reject,mag_noise,mag_norm_tol,acc_tau,"
            "mag_dip_tol,mag_adapt,mag_reject,mag_ref_tau,mag_new_field_s,mag_new_min_gyr,mag_settle_s,rest_gyr,"
-           "rest_acc,rest_time,rest_lp_tau,rest_bias_noise";
+           "rest_gyr_max,rest_acc,rest_time,rest_lp_tau,rest_bias_noise";
 }
 
 /* ------------------------------------------------------------------ helpers (numpy semantics) */
@@ -406,7 +406,7 @@ int bodycap_bank_step(int64_t n, int64_t k, const int64_t *idx, const double *gy
                 dg[r] = g[r] - gyr_lp[r];
                 da[r] = a[r] - acc_lp[r];
             }
-            int still = norm3(dg) < PRM(P_REST_GYR) && norm3(da) < PRM(P_REST_ACC);
+            int still = norm3(dg) < PRM(P_REST_GYR) && norm3(gyr_lp) < PRM(P_REST_GYR_MAX) && norm3(da) < PRM(P_REST_ACC);
             double rest_t = still ? s_rest_t[i] + dt : 0.0;
             int at_rest = rest_t >= PRM(P_REST_TIME);
 
