@@ -1,5 +1,8 @@
 """Speed of the filters: µs per segment-update, beside vqf's and imufusion's per-sample cost.
 
+The FilterBank is measured on both backends (numpy, and the compiled C kernel when it is built)
+for each bank size.
+
 Run: ``.venv/bin/python tests/bench/bench_filters.py [--seconds S]``.  Prints one table; every
 figure comes from this run, on the same synthetic 100 Hz recording, so the ratios compare like
 with like on a noisy machine.  Not a test: nothing here asserts a time.
@@ -17,6 +20,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from estimators import FilterBank, TwoStageEKF  # noqa: E402
+from estimators.bank import kernel_status  # noqa: E402
 from estimators.simulation import rotation_table  # noqa: E402
 
 
@@ -54,6 +58,10 @@ def main() -> None:
 
     rows.append(("TwoStageEKF scalar (python)", timed(scalar_run, args.seconds) / n_samples * 1e6))
 
+    available, reason = kernel_status()
+    backends = ["numpy", "c"] if available else ["numpy"]
+    if not available:
+        print(f"C backend not measured: {reason}")
     for n in [int(s) for s in args.sizes.split(",")]:
         steps = max(50, min(n_samples, 20000 // n))
         g = np.repeat(gyr[:steps, None, :], n, axis=1)
@@ -62,13 +70,15 @@ def main() -> None:
         idx = np.arange(n)
         dt = np.full(n, 0.01)
 
-        def bank_run(g=g, a=a, m=m, idx=idx, dt=dt, n=n, steps=steps):
-            bank = FilterBank(100.0, n)
-            for i in range(steps):
-                bank.step(idx, g[i], a[i], m[i], dt)
+        for backend in backends:
 
-        per = timed(bank_run, args.seconds) / (steps * n) * 1e6
-        rows.append((f"FilterBank N={n}", per))
+            def bank_run(g=g, a=a, m=m, idx=idx, dt=dt, n=n, steps=steps, backend=backend):
+                bank = FilterBank(100.0, n, backend=backend)
+                for i in range(steps):
+                    bank.step(idx, g[i], a[i], m[i], dt)
+
+            per = timed(bank_run, args.seconds) / (steps * n) * 1e6
+            rows.append((f"FilterBank N={n} ({backend})", per))
 
     peers: list[tuple[str, float]] = []
     try:
