@@ -25,6 +25,7 @@ import hashlib
 import importlib.machinery
 import logging
 import operator
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -180,6 +181,7 @@ class FilterBank:
         self.backend = "numpy" if lib is None else "c"
         self._lib = lib
         self._c_cache = None
+        self._c_lock = threading.Lock()  # the kernel's argument buffers are shared by the calls
         base = params if params is not None else Params()
         scalar_overrides = {k: v for k, v in overrides.items() if np.ndim(v) == 0}
         self.params = base.replace(**scalar_overrides)
@@ -269,6 +271,21 @@ class FilterBank:
                 return out
         return self._step_numpy(indices, gyr, acc, mag, dt)
 
+    def __getstate__(self):
+        # the kernel's pointers belong to this object's arrays: a copy builds its own
+        state = dict(self.__dict__)
+        for name in ("_lib", "_c_cache", "_c_lock"):
+            state.pop(name, None)
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        lib = _load_kernel() if state.get("backend") == "c" else None
+        object.__setattr__(self, "backend", "c" if lib is not None else "numpy")
+        object.__setattr__(self, "_lib", lib)
+        object.__setattr__(self, "_c_cache", None)
+        object.__setattr__(self, "_c_lock", threading.Lock())
+
     def __setattr__(self, name, value):
         # replacing a state array, the size or the tuning invalidates the kernel's pointers
         if name in _C_INVALIDATES:
@@ -346,6 +363,10 @@ class FilterBank:
 
     def _step_c(self, indices, gyr, acc, mag, dt):
         """The compiled step; None when this call must take the numpy path (its semantics then apply)."""
+        with self._c_lock:
+            return self._step_c_locked(indices, gyr, acc, mag, dt)
+
+    def _step_c_locked(self, indices, gyr, acc, mag, dt):
         if type(indices) is not np.ndarray or indices.ndim != 1:
             indices = np.asarray(indices, dtype=np.intp)
             if indices.ndim > 1:

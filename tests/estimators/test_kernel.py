@@ -227,3 +227,23 @@ def test_backend_argument_is_checked_and_numpy_is_always_there():
     if not AVAILABLE:
         with pytest.raises(RuntimeError, match="backend='c'"):
             FilterBank(100.0, 1, backend="c")
+
+
+@needs_kernel
+def test_a_copied_bank_steps_its_own_arrays_and_not_the_original():
+    import copy
+    import pickle
+
+    gyr, acc, mag = _moving(200)
+    bank = FilterBank(100.0, 1, backend="c")
+    for i in range(100):
+        bank.step([0], gyr[i][None], acc[i][None], mag[i][None])
+    twin, thawed = copy.deepcopy(bank), pickle.loads(pickle.dumps(bank))
+    assert twin.backend == thawed.backend == "c"
+    frozen = bank.q.copy(), bank.P.copy()
+    for i in range(100, 200):
+        a, b = twin.step([0], gyr[i][None], acc[i][None], mag[i][None]), thawed.step([0], gyr[i][None], acc[i][None], mag[i][None])
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(bank.q, frozen[0])  # the original was not stepped through the copies
+    np.testing.assert_array_equal(bank.P, frozen[1])
+    assert not np.array_equal(twin.q, bank.q)
