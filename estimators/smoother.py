@@ -4,8 +4,8 @@ A two-filter smoother over the project's two-stage EKF:
 
 1. the forward filter runs over the recording and keeps, per sample, its estimate ``q_f`` and
    the attitude block ``P_f`` of its covariance (earth-frame error, 3×3);
-2. a backward filter runs over the time-reversed recording (gyro negated, so the same
-   kinematics integrate backwards in time), started from the forward filter's final state
+2. a backward filter runs over the time-reversed recording (gyro negated and shifted by one
+   sample, so the same kinematics integrate backwards in time), started from the forward filter's final state
    (orientation, negated bias, covariance) so both share one heading even without a
    magnetometer; it keeps ``q_b`` and ``P_b``;
 3. per sample the two are fused with the usual information weighting of two independent
@@ -37,7 +37,13 @@ def _stack(recordings, reverse: bool = False):
     for j, (g, a, m) in enumerate(recordings):
         n = lengths[j]
         sl = slice(None, None, -1) if reverse else slice(None)
-        G[:n, j] = -np.asarray(g)[sl] if reverse else g
+        if reverse:
+            # the forward filter turns sample i−1 into i with ω_i, so stepping backwards from
+            # i+1 to i must use −ω_{i+1}: the reversed gyro is shifted by one sample
+            back = -np.asarray(g, dtype=float)[::-1]
+            G[:n, j] = np.concatenate([back[:1], back[:-1]])
+        else:
+            G[:n, j] = g
         A[:n, j] = np.asarray(a)[sl]
         if m is not None:
             Mg[:n, j] = np.asarray(m)[sl]

@@ -13,8 +13,8 @@ from estimators import broad
 
 TRIALS = {
     # trial: tuned total RMSE of two-stage-ekf (docs/accuracy.md)
-    "02_undisturbed_slow_rotation_B": 1.45,
-    "33_disturbed_attached_magnet_2cm": 1.90,
+    "02_undisturbed_slow_rotation_B": 1.38,
+    "33_disturbed_attached_magnet_2cm": 1.68,
 }
 
 DIR = broad.default_broad_dir()
