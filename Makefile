@@ -25,7 +25,7 @@ web:  # the web viewer (three.js from npm) into clients/web/dist, served by the 
 	  || echo "make web: the viewer build failed (see above); the API still runs"; }; \
 	else echo "make web: npm not found, web viewer not built (the API still runs)"; fi
 
-test: $(STAMP)
+test: $(STAMP) web  # web: the viewer's npm packages for the browser test (skipped, with the reason, without npm or chromium)
 	$(PY) -m pytest -q tests
 
 bench: $(STAMP)
