@@ -126,6 +126,42 @@ def test_server_peer_gets_node_samples_through_the_router():
         assert delivered(node, server, "bodycap/lab/imu/pelvis") == b"deploy-check"
 
 
+def test_bodycap_serve_and_node_sim_meet_through_the_router_with_the_shipped_configs(tmp_path):
+    # set-up 2 of deploy/README.md on loopback: real `bodycap serve` (server-peer.json5, owning
+    # 'lab-a-$*') and `bodycap node sim` (node-client.json5), both connected to a router opened
+    # from router.json5; an observer on the router gets the server's frames of the node's suit
+    from pipeline_helpers import FrameCollector, spawn, stop
+
+    router_endpoint, server_endpoint = free_endpoint(), free_endpoint()
+    router_conf = zenoh.Config.from_file(str(DEPLOY / "zenoh" / "router.json5"))
+    router_conf.insert_json5("listen/endpoints", json.dumps([router_endpoint]))
+    node_file = DEPLOY / "zenoh" / "node-client.json5"
+    with ExitStack() as stack:
+        stack.enter_context(zenoh.open(router_conf))
+        observer = stack.enter_context(zenoh.open(build_config("client", config_file=node_file,
+                                                               connect=[router_endpoint])))
+        frames = FrameCollector(observer, "lab-a-1")
+        stack.callback(frames.close)
+        server = spawn("serve", "--zenoh-config", str(DEPLOY / "zenoh" / "server-peer.json5"),
+                       "--zenoh-listen", server_endpoint, "--zenoh-connect", router_endpoint,
+                       "--suits", "lab-a-$*", "--http", "off", "--no-record",
+                       log=tmp_path / "serve.log")
+        stack.callback(stop, server)
+        node = spawn("node", "sim", "--suit", "lab-a-1", "--segments", "pelvis,torso", "--duration", "20",
+                     "--zenoh-config", str(node_file), "--zenoh-connect", router_endpoint,
+                     log=tmp_path / "node.log")
+        stack.callback(stop, node)
+
+        def live(frame: dict) -> bool:
+            return frame["segments"]["pelvis"]["status"] in ("ok", "uncalibrated")
+
+        got = frames.wait_for(live, timeout=15.0)
+        assert got is not None, (f"no live frame of lab-a-1 via the router; serve log:\n"
+                                 f"{(tmp_path / 'serve.log').read_text()}\nnode log:\n"
+                                 f"{(tmp_path / 'node.log').read_text()}")
+        assert server.poll() is None and node.poll() is None
+
+
 # --- systemd units ---------------------------------------------------------------------------------
 
 def parse_unit(path: Path) -> dict[str, list[tuple[str, str]]]:
