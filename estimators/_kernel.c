@@ -25,6 +25,7 @@
 #define ACC_RANGE (16.0 * 9.81)
 #define GYR_RANGE 35.0
 #define MAX_DT 1.0
+#define MIN_DT 1e-6
 #define NOMINAL_DT 0.01
 #define INIT_TILT_SIGMA 0.05
 #define INIT_HEADING_SIGMA_MAG 0.1
@@ -342,7 +343,7 @@ int bodycap_bank_step(int64_t n, int64_t k, const int64_t *idx, const double *gy
         /* validity and skip counting (FilterBank.step) */
         double gn = norm3(g), an = norm3(a);
         int valid = isfinite(gn) && isfinite(an) && isfinite(dt) && gn <= GYR_RANGE && an <= ACC_RANGE &&
-                    an > 1e-6 && dt > 0.0 && dt <= MAX_DT;
+                    an > 1e-6 && dt >= MIN_DT && dt <= MAX_DT;
         double mn = m ? norm3(m) : NAN;
         int mag_ok = valid && isfinite(mn) && mn > 1e-6;
         if (!valid) {

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from estimators import quaternion as quat
-from estimators.params import ACC_RANGE, GRAVITY, GYR_RANGE, MAX_DT, NOMINAL_DT, Params
+from estimators.params import ACC_RANGE, GRAVITY, GYR_RANGE, MAX_DT, MIN_DT, NOMINAL_DT, Params
 
 __all__ = ["FilterBank", "kernel_status"]
 
@@ -416,7 +416,7 @@ class FilterBank:
             valid = (
                 np.isfinite(gn) & np.isfinite(an) & np.isfinite(dt)
                 & (gn <= GYR_RANGE) & (an <= ACC_RANGE) & (an > 1e-6)
-                & (dt > 0.0) & (dt <= MAX_DT)
+                & (dt >= MIN_DT) & (dt <= MAX_DT)
             )
             mn = np.linalg.norm(mag, axis=1)
             mag_ok = valid & np.isfinite(mn) & (mn > 1e-6)

@@ -43,7 +43,7 @@ from estimators.bank import (
     INIT_TILT_SIGMA,
     initial_orientation,
 )
-from estimators.params import ACC_RANGE, GRAVITY, GYR_RANGE, MAX_DT, NOMINAL_DT, Params
+from estimators.params import ACC_RANGE, GRAVITY, GYR_RANGE, MAX_DT, MIN_DT, NOMINAL_DT, Params
 
 __all__ = ["TwoStageEKF", "State"]
 
@@ -187,7 +187,7 @@ class TwoStageEKF:
         dt = 1.0 / self.rate_hz if dt is None else float(dt)
         gn = math.sqrt(gx * gx + gy * gy + gz * gz) if all(map(math.isfinite, (gx, gy, gz))) else math.inf
         an = math.sqrt(ax * ax + ay * ay + az * az) if all(map(math.isfinite, (ax, ay, az))) else math.inf
-        if not (gn <= GYR_RANGE and 1e-6 < an <= ACC_RANGE and math.isfinite(dt) and 0.0 < dt <= MAX_DT):
+        if not (gn <= GYR_RANGE and 1e-6 < an <= ACC_RANGE and math.isfinite(dt) and MIN_DT <= dt <= MAX_DT):
             s.skipped += 1
             return np.array(s.q)
         m = None

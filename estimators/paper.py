@@ -33,7 +33,7 @@ import numpy as np
 
 from estimators import quaternion as quat
 from estimators.bank import initial_orientation
-from estimators.params import ACC_RANGE, GRAVITY, GYR_RANGE, MAX_DT, NOMINAL_DT, PaperParams
+from estimators.params import ACC_RANGE, GRAVITY, GYR_RANGE, MAX_DT, MIN_DT, NOMINAL_DT, PaperParams
 
 __all__ = ["PaperAKF", "h1", "H1", "h2", "H2", "omega_matrix"]
 
@@ -130,7 +130,7 @@ class PaperAKF:
         an = float(np.linalg.norm(acc))
         gn = float(np.linalg.norm(gyr))
         if not (math.isfinite(an) and math.isfinite(gn) and 1e-6 < an <= ACC_RANGE and gn <= GYR_RANGE
-                and math.isfinite(dt) and 0.0 < dt <= MAX_DT):
+                and math.isfinite(dt) and MIN_DT <= dt <= MAX_DT):
             self.skipped += 1
             return self.q.copy()
         m = None

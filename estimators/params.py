@@ -20,11 +20,29 @@ GRAVITY = 9.81  # m/s², DESIGN.md "Frames and units"
 ACC_RANGE = 16.0 * GRAVITY  # m/s²; samples beyond are invalid (sensor range)
 GYR_RANGE = 35.0  # rad/s; samples beyond are invalid (sensor range)
 MAX_DT = 1.0  # s; a gap longer than this cannot be integrated and the sample is skipped
+MIN_DT = 1e-6  # s; a shorter step (a repeated or denormal time stamp) is skipped: no sensor samples at 1 MHz
 NOMINAL_DT = 0.01  # s; noise parameters are given per sample at this sample time
 
 
+class _Record:
+    """What both parameter records share: checked replacement, names, a plain dict."""
+
+    def replace(self, **changes: Any):
+        unknown = set(changes) - set(self.names())
+        if unknown:
+            raise TypeError(f"unknown filter parameter(s): {sorted(unknown)}; known: {sorted(self.names())}")
+        return replace(self, **changes)
+
+    @classmethod
+    def names(cls) -> list[str]:
+        return [f.name for f in fields(cls)]
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
 @dataclass(frozen=True)
-class Params:
+class Params(_Record):
     """Tuning of the project's two-stage error-state EKF (method ``"two-stage-ekf"``).
 
     Defaults are the ones tuned on the ten shared BROAD trials (docs/accuracy.md).
@@ -89,22 +107,10 @@ class Params:
     rest_bias_noise: float = 0.003
     """σ of the bias measurement at rest per 100 Hz sample, rad/s."""
 
-    def replace(self, **changes: Any) -> "Params":
-        unknown = set(changes) - {f.name for f in fields(self)}
-        if unknown:
-            raise TypeError(f"unknown filter parameter(s): {sorted(unknown)}; known: {sorted(self.names())}")
-        return replace(self, **changes)
-
-    @classmethod
-    def names(cls) -> list[str]:
-        return [f.name for f in fields(cls)]
-
-    def as_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 @dataclass(frozen=True)
-class PaperParams:
+class PaperParams(_Record):
     """Tuning of the seed paper's quaternion-state AKF (method ``"paper"``) and DKF (``"dkf"``)."""
 
     gyr_noise: float = 0.01
@@ -123,11 +129,3 @@ class PaperParams:
     rest_time: float = 1.5
     rest_lp_tau: float = 0.5
 
-    def replace(self, **changes: Any) -> "PaperParams":
-        unknown = set(changes) - {f.name for f in fields(self)}
-        if unknown:
-            raise TypeError(f"unknown paper-filter parameter(s): {sorted(unknown)}")
-        return replace(self, **changes)
-
-    def as_dict(self) -> dict[str, Any]:
-        return asdict(self)

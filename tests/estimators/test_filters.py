@@ -97,7 +97,8 @@ def test_invalid_samples_are_skipped_counted_and_never_fused():
     f.update(gyr[0], acc[0], mag[0], dt=-1.0)
     f.update(gyr[0], acc[0], mag[0], dt=5.0)
     f.update(gyr[0], [0.0, 0.0, 0.0], mag[0])
-    assert f.state.skipped == 5
+    f.update(gyr[0], acc[0], mag[0], dt=1e-320)  # denormal step: its noise scaling would overflow
+    assert f.state.skipped == 6
     assert f.state.fused == 999
 
 
