@@ -6,6 +6,11 @@ register_channel, add_message, add_metadata, flush, finish), written for speed: 
 generic writer, which matters at tens of thousands of samples per second.  Files are read by the
 ``mcap`` package (every test reads them with it).  It writes no attachments and no CRCs (a CRC of
 0 means "not computed" in the MCAP spec).  It must never be used from two threads at once.
+
+Many messages of one channel whose data have one length (fixed-width JSON rows, see
+``server.session_format``) are added at once with :func:`message_block` + :meth:`LeanWriter.add_block`:
+the records are one numpy buffer (header fields through a structured view), appended to the chunk
+with one copy, and their index entries are built with numpy, so no Python object per message.
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ from __future__ import annotations
 import struct
 from typing import IO, Mapping
 
+import numpy as np
 import zstandard
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -34,6 +40,24 @@ def _str(s: str) -> bytes:
 def _map_str(m: Mapping[str, str]) -> bytes:
     body = b"".join(_str(k) + _str(v) for k, v in m.items())
     return struct.pack("<I", len(body)) + body
+
+
+MESSAGE_HEADER = _MSG.size  # 31 bytes before a message's data
+
+
+def message_block(n: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """A buffer for ``n`` message records of ``width`` data bytes each: ``(buffer, data view)``.
+
+    Fill the data view (``(n, width)`` uint8), then hand the buffer to :meth:`LeanWriter.add_block`.
+    """
+    buf = np.empty((n, MESSAGE_HEADER + width), np.uint8)
+    return buf, buf[:, MESSAGE_HEADER:]
+
+
+def _block_dtype(width: int) -> np.dtype:
+    return np.dtype({"names": ["op", "len", "ch", "seq", "log", "pub"],
+                     "formats": ["u1", "<u8", "<u2", "<u4", "<u8", "<u8"],
+                     "offsets": [0, 1, 9, 11, 15, 23], "itemsize": MESSAGE_HEADER + width})
 
 
 def _record(op: int, body: bytes) -> bytes:
@@ -109,6 +133,51 @@ class LeanWriter:
         if len(chunk) > self._chunk_size:
             self._finish_chunk()
 
+    def add_block(self, channel_id: int, buf: np.ndarray, log_times, publish_times=None,
+                  sequences=None) -> None:
+        """Add ``len(buf)`` messages of one channel from a :func:`message_block` buffer.
+
+        ``log_times`` (ns, ≥ 0) one per message, in time order within the channel; ``publish_times``
+        default to them; ``sequences`` (mod 2**32) default to 0.  The block is split across chunks
+        so a chunk stays near ``chunk_size``.
+        """
+        n, rec_size = buf.shape
+        if n == 0:
+            return
+        if rec_size <= MESSAGE_HEADER:
+            raise ValueError("a message block needs at least one data byte per message")
+        log = np.asarray(log_times, dtype=np.uint64).reshape(n)
+        head = buf.view(_block_dtype(rec_size - MESSAGE_HEADER)).reshape(n)
+        head["op"] = OP_MESSAGE
+        head["len"] = rec_size - 9
+        head["ch"] = channel_id
+        head["seq"] = 0 if sequences is None else (np.asarray(sequences, dtype=np.int64) & 0xFFFFFFFF)
+        head["log"] = log
+        head["pub"] = log if publish_times is None else np.asarray(publish_times, dtype=np.uint64)
+        i = 0
+        while i < n:
+            room = max(1, (self._chunk_size - len(self._chunk)) // rec_size)
+            j = min(n, i + room)
+            chunk = self._chunk
+            entries = self._chunk_index_entries.get(channel_id)
+            if entries is None:
+                entries = self._chunk_index_entries[channel_id] = bytearray()
+            idx = np.empty((j - i, 2), "<u8")
+            idx[:, 0] = log[i:j]
+            idx[:, 1] = np.arange(len(chunk), len(chunk) + (j - i) * rec_size, rec_size, dtype=np.uint64)
+            entries += idx.tobytes()
+            chunk += buf[i:j].data
+            lo, hi = int(log[i:j].min()), int(log[i:j].max())
+            if self._chunk_msgs == 0:
+                self._chunk_start, self._chunk_end = lo, hi
+            else:
+                self._chunk_start, self._chunk_end = min(self._chunk_start, lo), max(self._chunk_end, hi)
+            self._chunk_msgs += j - i
+            self._channel_counts[channel_id] = self._channel_counts.get(channel_id, 0) + (j - i)
+            if len(chunk) >= self._chunk_size:
+                self._finish_chunk()
+            i = j
+
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
         rec = _record(OP_METADATA, _str(name) + _map_str(data))
         offset = self._pos
@@ -155,7 +224,7 @@ class LeanWriter:
     def _finish_chunk(self) -> None:
         if self._chunk_msgs == 0:
             return  # schema/channel records wait for the chunk of their first message
-        raw = bytes(self._chunk)
+        raw = self._chunk
         compressed = self._zstd.compress(raw)
         start, end = self._chunk_start, self._chunk_end
         body = (struct.pack("<QQQI", start, end, len(raw), 0) + _str("zstd")

@@ -353,25 +353,22 @@ def frames(est: Estimates, model, steps: list[CalibrationStep], rate_hz: float =
 # Output
 # ------------------------------------------------------------------------------------------
 
-class _Seg:
-    __slots__ = ("orientation", "position")
-
-    def __init__(self, orientation, position):
-        self.orientation = orientation
-        self.position = position
+FRAMES_PER_BLOCK = 200   # frames encoded per call of the batch writer (about 1 MB of text)
+OUTPUT_ZSTD_LEVEL = 1    # the output's chunks: level 1 is ~2.5x faster than 3 for ~10 % more bytes
 
 
 def write_session(out: Path, data: sessions.SessionData, series: FrameSeries, extra_config: dict, *,
                   copy_raw: bool = True, copy_imu: bool = False,
                   progress: Callable[[float], None] | None = None) -> None:
     """A new session file: ``/raw`` copied verbatim (and ``/imu`` with ``copy_imu``), new
-    orientations, frames and joints."""
+    orientations, frames and joints, encoded a block of frames at a time
+    (``SessionWriter.write_orientation_series`` / ``write_frame_series``)."""
     meta = data.metadata.get(fmt.META_SESSION, {})
     start_ns = int(meta.get("start_time_ns", int(series.t[0] * 1e9)))
     labels = data.metadata.get(fmt.META_LABELS, {})
     config = {**sessions.decode_meta(data.metadata.get(fmt.META_CONFIG, {})), **extra_config}
     writer = fmt.SessionWriter(out, suit=data.suit, session_id=out.stem, start_ns=start_ns, labels=labels,
-                               config=config, chunk_size=1024 * 1024)
+                               config=config, chunk_size=1024 * 1024, zstd_level=OUTPUT_ZSTD_LEVEL)
     try:
         if copy_raw:
             writer.copy_messages(sessions.iter_messages(data.path, prefixes=("/raw/", "/imu/") if copy_imu else ("/raw/",)))
@@ -379,38 +376,20 @@ def write_session(out: Path, data: sessions.SessionData, series: FrameSeries, ex
             if ev.get("kind") not in ("session_start", "session_stop"):
                 writer.write_event(ev["kind"], ev.get("data") or {}, ev["log_time_ns"])
         names = list(series.q_segment)
-        joint_names = list(series.joints)
-        joint_heads = {j: '%s:{"convention":%s,"names":%s,"degrees":[' % (
-            json.dumps(j), json.dumps(series.joints[j].convention), json.dumps(list(series.joints[j].names)))
-            for j in joint_names}
-        seg_heads = {s_: json.dumps(s_) for s_ in names}
-        suit_json = json.dumps(data.suit)
-        num = fmt.num
         T = len(series.t)
-        q_seg = {s_: series.q_segment[s_].tolist() for s_ in names}
-        q_sen = {s_: series.q_sensor[s_] for s_ in names}
-        pos = {s_: series.positions[s_].tolist() for s_ in names if s_ in series.positions}
-        degs = {j: np.asarray(series.joints[j].degrees).tolist() for j in joint_names}
-        zero = [0.0, 0.0, 0.0]
-        for k in range(T):
-            t = float(series.t[k])
-            writer.write_orientations(t, {s_: q_sen[s_][k] for s_ in names})
-            segs, seg_json = {}, []
-            for s_ in names:
-                q = q_seg[s_][k]
-                p = pos[s_][k] if s_ in pos else zero
-                segs[s_] = _Seg(q, p)
-                seg_json.append('%s:{"orientation":[%s,%s,%s,%s],"position":[%s,%s,%s],"status":"%s"}' % (
-                    seg_heads[s_], num(q[0]), num(q[1]), num(q[2]), num(q[3]), num(p[0]), num(p[1]), num(p[2]),
-                    series.status[s_][k]))
-            joints = {j: {"convention": series.joints[j].convention, "names": list(series.joints[j].names),
-                          "degrees": degs[j][k]} for j in joint_names}
-            joint_json = ",".join(joint_heads[j] + ",".join(num(d) for d in degs[j][k]) + "]}" for j in joint_names)
-            frame_json = ('{"suit":%s,"seq":%d,"time":%r,"segments":{%s},"joints":{%s}}' % (
-                suit_json, k, t, ",".join(seg_json), joint_json)).encode()
-            writer.write_frame_parts(t, k, segs, joints, frame_json)
-            if progress and (k % 500 == 0 or k == T - 1):
-                progress((k + 1) / T)
+        t_ns = np.rint(np.asarray(series.t, dtype=np.float64) * 1e9).astype(np.int64)
+        zero = np.zeros((T, 3))
+        joints = [(j, series.joints[j].convention, list(series.joints[j].names),
+                   np.asarray(series.joints[j].degrees, dtype=np.float64).reshape(T, -1)) for j in series.joints]
+        seq = np.arange(T, dtype=np.int64)
+        for a in range(0, T, FRAMES_PER_BLOCK):
+            b = min(T, a + FRAMES_PER_BLOCK)
+            writer.write_orientation_series(t_ns[a:b], {s: series.q_sensor[s][a:b] for s in names})
+            segs = {s: (series.q_segment[s][a:b], series.positions[s][a:b] if s in series.positions else zero[a:b],
+                        series.status[s][a:b]) for s in names}
+            writer.write_frame_series(series.t[a:b], seq[a:b], segs, [(j, c, n, d[a:b]) for j, c, n, d in joints])
+            if progress:
+                progress(b / T)
         writer.close()
     except BaseException:
         writer.abort()

@@ -33,7 +33,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from server.mcap_writer import LeanWriter
+from server.mcap_writer import LeanWriter, message_block
 
 FORMAT_VERSION = "1"
 PROFILE = "bodycap"
@@ -281,6 +281,152 @@ def frame_transforms_json(segments: Mapping[str, Any], parents: Mapping[str, str
     return ('{"transforms":[' + ",".join(parts) + "]}").encode()
 
 
+# ------------------------------------------------------------------------------------------
+# Batch encoding: the JSON text of many messages at once (numpy, no Python object per value)
+# ------------------------------------------------------------------------------------------
+#
+# Offline writers (reprocess) encode thousands of messages of one channel in one go: every row
+# has the same width, so a block of rows is one (n, width) uint8 array filled column by column
+# from a template.  Numbers have fixed widths: a float is 24 bytes, ``±d.dddddddddddddddde±ddd``
+# (17 significant digits, correctly rounded through 80-bit long double: parsing gives back the
+# very same float64, like ``repr``) with a space for ``+`` and ``null`` (space-padded) when not
+# finite; an integer is right-aligned, padded with spaces.  JSON allows that whitespace, so a
+# reader sees the same values as in the live recorder's shortest-``repr`` text.
+
+def _u32_table(strings) -> np.ndarray:
+    return np.frombuffer(b"".join(strings), dtype="<u4").copy()
+
+
+_DIG4 = _u32_table(b"%04d" % i for i in range(10000))
+_DIG3E = _u32_table(b"%03de" % i for i in range(1000))
+_HEAD = _u32_table(b"%s%d.%d" % (s, i // 10, i % 10) for s in (b" ", b"-") for i in range(100))
+_EXP = _u32_table(b"%+04d" % e for e in range(-400, 400))
+_P10 = np.longdouble(10) ** np.arange(-300, 350).astype(np.longdouble)  # _P10[k + 300] = 10**k
+FLOAT_WIDTH = 24
+_NULL = np.frombuffer(b"null".rjust(FLOAT_WIDTH), "<u4")
+
+
+def float_fields(x: Any) -> np.ndarray:
+    """``(n, 24)`` uint8: each value of ``x`` (flattened) as JSON text that parses back exactly."""
+    x = np.asarray(x, dtype=np.float64).ravel()
+    n = len(x)
+    out = np.empty((n, 6), "<u4")
+    finite = np.isfinite(x)
+    all_finite = bool(finite.all())
+    a = np.abs(x)
+    if not all_finite:
+        a[~finite] = 0.0
+    nz = a > 0
+    if nz.all():
+        e = np.floor(np.log10(a)).astype(np.int64)
+    else:
+        e = np.zeros(n, np.int64)
+        e[nz] = np.floor(np.log10(a[nz])).astype(np.int64)
+    al = a.astype(np.longdouble)
+    m = np.rint(al * _P10[316 - e]).astype(np.int64)       # 17 digits: 10**16 <= m < 10**17
+    for fix, step in ((m >= 10 ** 17, 1), (nz & (m < 10 ** 16), -1)):  # log10 rounded across a power
+        if fix.any():
+            e[fix] += step
+            m[fix] = np.rint(al[fix] * _P10[316 - e[fix]]).astype(np.int64)
+    q, g = np.divmod(m, 1000)
+    out[:, 4] = _DIG3E[g]
+    for col in (3, 2, 1):
+        q, g = np.divmod(q, 10000)
+        out[:, col] = _DIG4[g]
+    q += np.signbit(x) * 100
+    out[:, 0] = _HEAD[q]
+    e += 400
+    out[:, 5] = _EXP[e]
+    if not all_finite:
+        out[~finite] = _NULL
+    return out.view(np.uint8)
+
+
+def int_fields(v: Any, width: int | None = None) -> np.ndarray:
+    """``(n, width)`` uint8: non-negative integers right-aligned, space-padded (width: the widest)."""
+    v = np.asarray(v, dtype=np.int64).ravel()
+    if len(v) and int(v.min()) < 0:
+        raise ValueError("int_fields encodes non-negative integers only")
+    top = int(v.max()) if len(v) else 0
+    need = len(str(top))
+    width = need if width is None else width
+    if need > width:
+        raise ValueError(f"{top} does not fit in {width} digits")
+    out = np.empty((len(v), width), np.uint8)
+    r = v.copy()
+    for j in range(width - 1, -1, -1):
+        r, d = np.divmod(r, 10)
+        out[:, j] = d
+        out[:, j] += 48
+    for j in range(width - 1):  # leading zeros → spaces
+        lead = v < 10 ** (width - 1 - j)
+        if not lead.any():
+            break
+        out[lead, j] = 32
+    return out
+
+
+def string_fields(values: Any) -> np.ndarray:
+    """``(n, width)`` uint8: each string as a JSON string, space-padded to the longest."""
+    values = np.asarray(values, dtype=object).ravel()
+    uniq, inverse = np.unique(values.astype(str), return_inverse=True)
+    texts = [json.dumps(str(u)).encode() for u in uniq]
+    width = max((len(t) for t in texts), default=2)
+    table = np.frombuffer(b"".join(t.ljust(width) for t in texts), np.uint8).reshape(len(texts), width)
+    return table[inverse.ravel()]
+
+
+class RowTemplate:
+    """Fixed-width rows from literal text and placeholders: ``parts`` are bytes or widths (int)."""
+
+    def __init__(self, parts: list[bytes | int]):
+        row = bytearray()
+        self.slots: list[tuple[int, int]] = []
+        for p in parts:
+            if isinstance(p, int):
+                self.slots.append((len(row), p))
+                row += b" " * p
+            else:
+                row += p
+        self.row = np.frombuffer(bytes(row), np.uint8)
+        self.width = len(row)
+
+    def fill(self, out: np.ndarray, values: list[np.ndarray]) -> np.ndarray:
+        """Write the rows into ``out`` (``(n, width)`` uint8, e.g. a message block's data view)."""
+        if len(values) != len(self.slots):
+            raise ValueError(f"{len(values)} values for {len(self.slots)} placeholders")
+        out[:] = self.row
+        for (off, w), v in zip(self.slots, values):
+            out[:, off:off + w] = v
+        return out
+
+
+def _stamp_fields(t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    t = np.maximum(np.asarray(t_ns, dtype=np.int64), 0)
+    sec, nsec = np.divmod(t, 1_000_000_000)
+    return int_fields(sec), int_fields(nsec, 9)
+
+
+def transforms_series(names: list[str], q: Mapping[str, np.ndarray], p: Mapping[str, np.ndarray],
+                      parents: Mapping[str, str | None], world: str = "world"):
+    """:func:`frame_transforms` of many frames: ``[(parent, child, (T,3) translation, (T,4) wxyz)]``.
+
+    The same arithmetic as the per-frame function (elementwise, same order), so the same numbers.
+    """
+    out = []
+    for name in names:
+        qs, ps = np.asarray(q[name], float), np.asarray(p[name], float)
+        parent = parents.get(name)
+        if parent is not None and parent in q:
+            pq, pp = np.asarray(q[parent], float).T, np.asarray(p[parent], float).T
+            d = np.stack(_qrot_inv(pq, (ps[:, 0] - pp[0], ps[:, 1] - pp[1], ps[:, 2] - pp[2])), axis=1)
+            r = np.stack(_qmul((pq[0], -pq[1], -pq[2], -pq[3]), qs.T), axis=1)
+            out.append((parent, name, d, r))
+        else:
+            out.append((world, name, ps, qs))
+    return out
+
+
 _PARENT_CACHE: dict[tuple[str, float], dict[str, str | None]] = {}
 
 
@@ -344,7 +490,8 @@ class SessionWriter:
 
     def __init__(self, path: Path, *, suit: str, session_id: str, start_ns: int,
                  labels: Mapping[str, Any] | None = None, config: Mapping[str, Any] | None = None,
-                 chunk_size: int = CHUNK_SIZE, versions: Mapping[str, str] | None = None):
+                 chunk_size: int = CHUNK_SIZE, versions: Mapping[str, str] | None = None,
+                 zstd_level: int = 3):
         self.path = Path(path)
         self.suit = suit
         self.session_id = session_id
@@ -358,7 +505,7 @@ class SessionWriter:
         self._parents: dict[str, str | None] = body_parents(self.config)
         self._file = open(self.path, "xb", buffering=256 * 1024)
         try:
-            self._writer = LeanWriter(self._file, chunk_size=chunk_size)
+            self._writer = LeanWriter(self._file, chunk_size=chunk_size, zstd_level=zstd_level)
             self._writer.start(profile=PROFILE, library=f"bodycap {_version()}")
             self._schemas: dict[str, int] = {}
             self._channels: dict[str, int] = {}
@@ -480,6 +627,126 @@ class SessionWriter:
         if joints:
             self._add(self._channel("/joints", "bodycap.JointAngles", {"suit": self.suit}), t_ns,
                       dumps({"timestamp": stamp(t_ns), "seq": seq, "joints": joints}), seq)
+
+    # -- many records at once (offline writers) ----------------------------------------------
+    def _block(self, cid: int, template: RowTemplate, values: list[np.ndarray], t_ns: np.ndarray,
+               seq: np.ndarray | None = None) -> None:
+        buf, data = message_block(len(t_ns), template.width)
+        template.fill(data, values)
+        self._writer.add_block(cid, buf, t_ns, None, seq)
+        self.messages += len(t_ns)
+        if len(t_ns):
+            self.last_ns = max(self.last_ns, int(t_ns.max()))
+
+    def write_orientation_series(self, t_ns: Any, orientations: Mapping[str, Any]) -> None:
+        """:meth:`write_orientations` of many instants: ``t_ns`` (T,), segment → (T,4) w,x,y,z.
+
+        Each segment's block goes to its channel in one call (see "Batch encoding").  A segment
+        with a non-finite value is not written and raises ValueError after the others.
+        """
+        t_ns = np.maximum(np.asarray(t_ns, dtype=np.int64).ravel(), 0)
+        T = len(t_ns)
+        names = list(orientations)
+        if T == 0 or not names:
+            return
+        Q = np.empty((T, len(names), 4))
+        for i, s in enumerate(names):
+            Q[:, i] = orientations[s]
+        ok = np.isfinite(Q).all(axis=(0, 2))
+        F = float_fields(Q).reshape(T, len(names), 4, FLOAT_WIDTH)
+        sec, nsec = _stamp_fields(t_ns)
+        tpl = RowTemplate([b'{"timestamp":{"sec":', sec.shape[1], b',"nsec":', 9,
+                           b'},"frame_id":"world","pose":{"position":{"x":0.0,"y":0.0,"z":0.0},'
+                           b'"orientation":{"x":', FLOAT_WIDTH, b',"y":', FLOAT_WIDTH, b',"z":', FLOAT_WIDTH,
+                           b',"w":', FLOAT_WIDTH, b'}}}'])
+        for i, segment in enumerate(names):
+            if not ok[i]:
+                continue
+            topic = "/orientation/" + segment
+            cid = self._channels.get(topic) or self._channel(
+                topic, "foxglove.PoseInFrame", {"suit": self.suit, "segment": segment})
+            self._block(cid, tpl, [sec, nsec, F[:, i, 1], F[:, i, 2], F[:, i, 3], F[:, i, 0]], t_ns)
+        if not ok.all():
+            bad = [s for i, s in enumerate(names) if not ok[i]]
+            raise ValueError(f"non-finite orientation of {', '.join(bad)} not recorded")
+
+    def write_frame_series(self, time_s: Any, seq: Any, segments: Mapping[str, tuple[Any, Any, Any]],
+                           joints: list[tuple[str, str, list[str], Any]]) -> None:
+        """Skeleton frames of many instants: ``/pose``, ``/skeleton`` and ``/joints`` blocks.
+
+        ``time_s`` (T,) server time; ``seq`` (T,) frame numbers; ``segments``: name →
+        ``(orientation (T,4) w,x,y,z, position (T,3), status (T,) str)``; ``joints``:
+        ``[(name, convention, angle names, degrees (T,k))]``.  The documents are those of
+        :meth:`write_frame` (``/pose`` with suit, seq, time, segments, joints; ``/skeleton`` as
+        :func:`frame_transforms`; ``/joints`` as ``bodycap.JointAngles``); non-finite numbers are
+        ``null``.
+        """
+        time_s = np.asarray(time_s, dtype=np.float64).ravel()
+        T = len(time_s)
+        if T == 0:
+            return
+        t_ns = np.maximum(np.rint(time_s * 1e9).astype(np.int64), 0)
+        seq = np.asarray(seq, dtype=np.int64).ravel()
+        names = list(segments)
+        q = {s: np.asarray(segments[s][0], dtype=np.float64).reshape(T, 4) for s in names}
+        p = {s: np.asarray(segments[s][1], dtype=np.float64).reshape(T, 3) for s in names}
+        tfs = transforms_series(names, q, p, self._parents)
+        degs = [np.asarray(d, dtype=np.float64).reshape(T, -1) for _, _, _, d in joints]
+        cols = [time_s[:, None]] + [q[s] for s in names] + [p[s] for s in names]
+        cols += [np.concatenate([d, r[:, 1:], r[:, :1]], axis=1) for _, _, d, r in tfs] + degs
+        X = np.concatenate(cols, axis=1)
+        F = float_fields(X).reshape(T, X.shape[1], FLOAT_WIDTH)
+        fields = iter(range(X.shape[1]))
+        W = FLOAT_WIDTH
+        sec, nsec = _stamp_fields(t_ns)
+        seq_f = int_fields(seq)
+
+        # /pose
+        time_col = next(fields)
+        seg_cols = {s: [next(fields) for _ in range(4)] for s in names}
+        pos_cols = {s: [next(fields) for _ in range(3)] for s in names}
+        parts: list[bytes | int] = [b'{"suit":' + json.dumps(self.suit).encode() + b',"seq":', seq_f.shape[1],
+                                    b',"time":', W, b',"segments":{']
+        values = [seq_f, F[:, time_col]]
+        for k, s in enumerate(names):
+            status = string_fields(segments[s][2])
+            parts += [(b"," if k else b"") + json.dumps(s).encode() + b':{"orientation":[', W, b",", W, b",", W,
+                      b",", W, b'],"position":[', W, b",", W, b",", W, b'],"status":', status.shape[1], b"}"]
+            values += [F[:, c] for c in seg_cols[s]] + [F[:, c] for c in pos_cols[s]] + [status]
+        tf_cols = [[next(fields) for _ in range(7)] for _ in tfs]
+        deg_cols = [[next(fields) for _ in range(d.shape[1])] for d in degs]
+        joint_parts: list[bytes | int] = []
+        joint_values = []
+        for k, ((name, convention, angle_names, _), dc) in enumerate(zip(joints, deg_cols)):
+            head = (b"," if k else b"") + json.dumps(name).encode() + b':{"convention":' + json.dumps(convention).encode() \
+                + b',"names":' + json.dumps(list(angle_names), separators=(",", ":")).encode() + b',"degrees":['
+            for i, c in enumerate(dc):
+                joint_parts += [head if i == 0 else b",", W]
+                joint_values.append(F[:, c])
+            joint_parts += [head + b"]}" if not dc else b"]}"]
+        parts += [b'},"joints":{'] + joint_parts + [b"}}"]
+        cid = self._channel("/pose", "bodycap.SkeletonFrame", {"suit": self.suit})
+        self._block(cid, RowTemplate(parts), values + joint_values, t_ns, seq)
+
+        # /skeleton
+        parts = [b'{"transforms":[']
+        values = []
+        for k, ((parent, child, _, _), tc) in enumerate(zip(tfs, tf_cols)):
+            parts += [(b"," if k else b"") + b'{"timestamp":{"sec":', sec.shape[1], b',"nsec":', 9,
+                      b'},"parent_frame_id":' + json.dumps(parent).encode() + b',"child_frame_id":'
+                      + json.dumps(child).encode() + b',"translation":{"x":', W, b',"y":', W, b',"z":', W,
+                      b'},"rotation":{"x":', W, b',"y":', W, b',"z":', W, b',"w":', W, b"}}"]
+            values += [sec, nsec] + [F[:, c] for c in tc]
+        parts.append(b"]}")
+        cid = self._channel("/skeleton", "foxglove.FrameTransforms", {"suit": self.suit})
+        self._block(cid, RowTemplate(parts), values, t_ns, seq)
+
+        # /joints
+        if joints:
+            parts = [b'{"timestamp":{"sec":', sec.shape[1], b',"nsec":', 9, b'},"seq":', seq_f.shape[1],
+                     b',"joints":{'] + joint_parts + [b"}}"]
+            cid = self._channel("/joints", "bodycap.JointAngles", {"suit": self.suit})
+            self._block(cid, RowTemplate(parts), [sec, nsec, seq_f] + joint_values, t_ns, seq)
 
     def copy_messages(self, messages) -> None:
         """Copy ``(topic, mcap Message)`` of ``/raw/*`` and ``/imu/*`` channels verbatim."""
