@@ -353,25 +353,69 @@ def frames(est: Estimates, model, steps: list[CalibrationStep], rate_hz: float =
 # Output
 # ------------------------------------------------------------------------------------------
 
-FRAMES_PER_BLOCK = 200   # frames encoded per call of the batch writer (about 1 MB of text)
-OUTPUT_ZSTD_LEVEL = 1    # the output's chunks: level 1 is ~2.5x faster than 3 for ~10 % more bytes
+FRAMES_PER_BLOCK = 500   # frames encoded per call of the batch writer (about 11 MB of text)
+OUTPUT_ZSTD_LEVEL = 1    # level 3 (the recorder's) costs ~2x the time for ~5 % fewer bytes here
+
+
+def read_session(src: Path, copy_imu: bool = False) -> tuple[sessions.SessionData, list]:
+    """``sessions.load_session(src, frames=False, orientations=False)`` and, from the same single
+    pass over the file, the ``/raw`` messages themselves (and ``/imu`` with ``copy_imu``), in file
+    order: the output copies them without reading the input again (a second pass cost as much
+    as a third of the write phase).  tests/sessions hold it equal to ``load_session``."""
+    from server import wire
+
+    src = Path(src)
+    result = sessions.ScanResult()
+    metadata: dict[str, dict[str, str]] = {}
+    raw: dict[str, list] = {}
+    bad: dict[str, int] = {}
+    events: list[dict] = []
+    kept: list = []
+    prefixes = ("/raw/", "/imu/") if copy_imu else ("/raw/",)
+    for topic, msg in sessions.iter_messages(src, {"/events"}, prefixes, metadata=metadata, result=result):
+        if topic == "/events":
+            ev = json.loads(msg.data)
+            ev["log_time_ns"] = msg.log_time
+            events.append(ev)
+            continue
+        kept.append((topic, msg))
+        if not topic.startswith("/raw/"):
+            continue
+        seg = topic[5:]
+        try:
+            batch = wire.decode_batch(msg.data)
+        except Exception:  # noqa: BLE001 — counted, as load_session counts it
+            bad[seg] = bad.get(seg, 0) + 1
+            continue
+        raw.setdefault(seg, []).append((msg.log_time, batch, msg.data))
+    segments = {seg: sessions._concat(batches, bad.get(seg, 0)) for seg, batches in raw.items()}
+    data = sessions.SessionData(path=src, metadata=metadata, segments=segments, frames=[], events=events,
+                                orientations={}, complete=result.complete, read_error=result.error)
+    return data, kept
 
 
 def write_session(out: Path, data: sessions.SessionData, series: FrameSeries, extra_config: dict, *,
-                  copy_raw: bool = True, copy_imu: bool = False,
+                  copy_raw: bool = True, copy_imu: bool = False, raw_messages: list | None = None,
                   progress: Callable[[float], None] | None = None) -> None:
     """A new session file: ``/raw`` copied verbatim (and ``/imu`` with ``copy_imu``), new
     orientations, frames and joints, encoded a block of frames at a time
-    (``SessionWriter.write_orientation_series`` / ``write_frame_series``)."""
+    (``SessionWriter.write_orientation_series`` / ``write_frame_series``).
+
+    ``raw_messages``: the ``(topic, message)`` to copy, as :func:`read_session` returns them;
+    without it they are read from ``data.path`` again."""
     meta = data.metadata.get(fmt.META_SESSION, {})
     start_ns = int(meta.get("start_time_ns", int(series.t[0] * 1e9)))
     labels = data.metadata.get(fmt.META_LABELS, {})
     config = {**sessions.decode_meta(data.metadata.get(fmt.META_CONFIG, {})), **extra_config}
     writer = fmt.SessionWriter(out, suit=data.suit, session_id=out.stem, start_ns=start_ns, labels=labels,
-                               config=config, chunk_size=1024 * 1024, zstd_level=OUTPUT_ZSTD_LEVEL)
+                               config=config, chunk_size=1024 * 1024,
+                               zstd_level=OUTPUT_ZSTD_LEVEL)
     try:
         if copy_raw:
-            writer.copy_messages(sessions.iter_messages(data.path, prefixes=("/raw/", "/imu/") if copy_imu else ("/raw/",)))
+            wanted = ("/raw/", "/imu/") if copy_imu else ("/raw/",)
+            source = sessions.iter_messages(data.path, prefixes=wanted) if raw_messages is None else \
+                ((t, m) for t, m in raw_messages if t.startswith(wanted))
+            writer.copy_messages(source)
         for ev in data.events:
             if ev.get("kind") not in ("session_start", "session_stop"):
                 writer.write_event(ev["kind"], ev.get("data") or {}, ev["log_time_ns"])
@@ -435,7 +479,8 @@ def run(src: Path, out: Path, *, method: str = "two-stage-ekf", params: dict | N
     bar = progress_factory or (lambda label: None)
     seconds = {}
     t = time.perf_counter()
-    data = sessions.load_session(src, frames=False, orientations=False)
+    data, raw_messages = read_session(src, copy_imu) if copy_raw else (
+        sessions.load_session(src, frames=False, orientations=False), None)
     seconds["read"] = time.perf_counter() - t
     if not data.segments:
         raise ValueError(f"{src} holds no raw samples to reprocess")
@@ -455,7 +500,8 @@ def run(src: Path, out: Path, *, method: str = "two-stage-ekf", params: dict | N
              "calibration_mode": calibration}
     if steps:
         extra["calibration"] = steps[-1].calibration.to_dict()
-    write_session(out, data, series, extra, copy_raw=copy_raw, copy_imu=copy_imu, progress=bar("write"))
+    write_session(out, data, series, extra, copy_raw=copy_raw, copy_imu=copy_imu, raw_messages=raw_messages,
+                  progress=bar("write"))
     seconds["write"] = time.perf_counter() - t
     samples = sum(len(v.t_us) for v in data.segments.values())
     duration = float(series.t[-1] - series.t[0]) if len(series.t) > 1 else 0.0

@@ -303,6 +303,7 @@ _HEAD = _u32_table(b"%s%d.%d" % (s, i // 10, i % 10) for s in (b" ", b"-") for i
 _EXP = _u32_table(b"%+04d" % e for e in range(-400, 400))
 _P10 = np.longdouble(10) ** np.arange(-300, 350).astype(np.longdouble)  # _P10[k + 300] = 10**k
 FLOAT_WIDTH = 24
+_TWO63 = np.longdouble(2) ** 63
 _NULL = np.frombuffer(b"null".rjust(FLOAT_WIDTH), "<u4")
 
 
@@ -317,17 +318,19 @@ def float_fields(x: Any) -> np.ndarray:
     if not all_finite:
         a[~finite] = 0.0
     nz = a > 0
-    if nz.all():
-        e = np.floor(np.log10(a)).astype(np.int64)
-    else:
-        e = np.zeros(n, np.int64)
-        e[nz] = np.floor(np.log10(a[nz])).astype(np.int64)
+    # decimal exponent from the binary one (may be one too low; fixed below), 17-digit mantissa
+    # in 80-bit long double, rounded to an integer by adding and removing 2**63 (round to even)
+    e = np.frexp(a)[1].astype(np.int64)
+    e -= 1
+    e *= 78913
+    e >>= 18                                                  # floor(e2 * log10(2)), exact here
+    e[~nz] = 0
     al = a.astype(np.longdouble)
-    m = np.rint(al * _P10[316 - e]).astype(np.int64)       # 17 digits: 10**16 <= m < 10**17
-    for fix, step in ((m >= 10 ** 17, 1), (nz & (m < 10 ** 16), -1)):  # log10 rounded across a power
+    m = ((al * _P10[316 - e] + _TWO63) - _TWO63).astype(np.int64)   # 10**15 < m < 10**17 + 1
+    for fix, step in ((m >= 10 ** 17, 1), (nz & (m < 10 ** 16), -1)):
         if fix.any():
             e[fix] += step
-            m[fix] = np.rint(al[fix] * _P10[316 - e[fix]]).astype(np.int64)
+            m[fix] = ((al[fix] * _P10[316 - e[fix]] + _TWO63) - _TWO63).astype(np.int64)
     q, g = np.divmod(m, 1000)
     out[:, 4] = _DIG3E[g]
     for col in (3, 2, 1):
@@ -368,12 +371,12 @@ def int_fields(v: Any, width: int | None = None) -> np.ndarray:
 
 def string_fields(values: Any) -> np.ndarray:
     """``(n, width)`` uint8: each string as a JSON string, space-padded to the longest."""
-    values = np.asarray(values, dtype=object).ravel()
-    uniq, inverse = np.unique(values.astype(str), return_inverse=True)
-    texts = [json.dumps(str(u)).encode() for u in uniq]
+    values = np.asarray(values, dtype=object).ravel().tolist()
+    lut = {v: k for k, v in enumerate(dict.fromkeys(values))}
+    texts = [json.dumps(str(v)).encode() for v in lut]
     width = max((len(t) for t in texts), default=2)
     table = np.frombuffer(b"".join(t.ljust(width) for t in texts), np.uint8).reshape(len(texts), width)
-    return table[inverse.ravel()]
+    return table[np.fromiter(map(lut.__getitem__, values), dtype=np.intp, count=len(values))]
 
 
 class RowTemplate:
@@ -750,18 +753,37 @@ class SessionWriter:
 
     def copy_messages(self, messages) -> None:
         """Copy ``(topic, mcap Message)`` of ``/raw/*`` and ``/imu/*`` channels verbatim."""
-        for topic, msg in messages:
-            segment = topic.split("/", 2)[2]
-            meta = {"suit": self.suit, "segment": segment}
-            if topic.startswith("/raw/"):
-                cid = self._channel(topic, None, {**meta, "format": "docs/wire-format.md"})
-                self.segments.add(segment)
-            elif topic.startswith("/imu/"):
-                cid = self._channel(topic, "bodycap.ImuSample", meta)
-                self.raw_samples += 1
-            else:
-                raise ValueError(f"copy_messages copies raw channels only, not {topic}")
-            self._add(cid, msg.log_time, msg.data, msg.sequence, msg.publish_time)
+        cids: dict[str, int] = {}
+        add = self._writer.add_message
+        count = imu = 0
+        last = self.last_ns
+        try:
+            for topic, msg in messages:
+                cid = cids.get(topic)
+                if cid is None:
+                    cid = cids[topic] = self._copy_channel(topic)
+                t_ns = msg.log_time if msg.log_time > 0 else 0
+                add(cid, t_ns, msg.data, msg.publish_time, msg.sequence & 0xFFFFFFFF)
+                count += 1
+                if t_ns > last:
+                    last = t_ns
+                if topic[1] == "i":
+                    imu += 1
+        finally:
+            self.messages += count
+            self.raw_samples += imu
+            self.last_ns = last
+
+    def _copy_channel(self, topic: str) -> int:
+        parts = topic.split("/", 2)
+        if len(parts) < 3 or parts[1] not in ("raw", "imu") or not parts[2]:
+            raise ValueError(f"copy_messages copies raw channels only, not {topic}")
+        segment = parts[2]
+        meta = {"suit": self.suit, "segment": segment}
+        if parts[1] == "raw":
+            self.segments.add(segment)
+            return self._channel(topic, None, {**meta, "format": "docs/wire-format.md"})
+        return self._channel(topic, "bodycap.ImuSample", meta)
 
     def write_event(self, kind: str, data: Mapping[str, Any], t_ns: int | None = None) -> None:
         t_ns = time.time_ns() if t_ns is None else int(t_ns)

@@ -1,0 +1,166 @@
+"""Batch encoding (offline writers): exact numbers, the per-frame documents, indexed blocks, one read.
+
+The block writers (``SessionWriter.write_orientation_series`` / ``write_frame_series``, used by
+``bodycap reprocess``) must produce the same documents — the same float64 values, bit for bit —
+as the per-frame path the live recorder uses, in files the ``mcap`` package reads fully.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from server import reprocess, sessions
+from server import session_format as fmt
+from server.mcap_writer import LeanWriter, message_block
+from tests.sessions.helpers import messages, simulated_session
+
+
+def _rows(fields: np.ndarray) -> list[str]:
+    return [bytes(r).decode() for r in fields]
+
+
+def test_float_fields_parse_back_to_the_very_same_float64():
+    rng = np.random.default_rng(7)
+    bits = rng.integers(0, 2**63, 200_000, dtype=np.uint64) | (rng.integers(0, 2, 200_000, dtype=np.uint64) << np.uint64(63))
+    x = bits.view(np.float64)
+    x = np.concatenate([x[np.isfinite(x)], rng.normal(0, 1, 50_000), rng.uniform(-1, 1, 50_000),
+                        [0.0, -0.0, 1.0, -1.0, 0.1, 1e16, 1e17, 9.999999999999999e16, 5e-324,
+                         2.2250738585072014e-308, 1.7976931348623157e308, 0.30000000000000004]])
+    text = _rows(fmt.float_fields(x))
+    assert all(len(t) == fmt.FLOAT_WIDTH for t in text)
+    back = np.array(json.loads("[" + ",".join(text) + "]"), dtype=np.float64)
+    assert np.array_equal(back.view(np.uint64), x.view(np.uint64))  # -0.0 stays -0.0 too
+    assert _rows(fmt.float_fields([np.nan, np.inf, -np.inf])) == ["null".rjust(fmt.FLOAT_WIDTH)] * 3
+
+
+def test_int_and_string_fields_are_padded_json_values():
+    assert _rows(fmt.int_fields([0, 7, 123456789], 9)) == ["        0", "        7", "123456789"]
+    assert [json.loads(t) for t in _rows(fmt.int_fields([5, 1234]))] == [5, 1234]
+    with pytest.raises(ValueError):
+        fmt.int_fields([-1])
+    with pytest.raises(ValueError):
+        fmt.int_fields([1000], 3)
+    s = _rows(fmt.string_fields(np.array(["ok", "uncalibrated", 'a"b'], dtype=object)))
+    assert len({len(t) for t in s}) == 1 and [json.loads(t) for t in s] == ["ok", "uncalibrated", 'a"b']
+
+
+def _unit(rng, n):
+    q = rng.normal(size=(n, 4))
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+class _Seg:
+    def __init__(self, orientation, position):
+        self.orientation, self.position = orientation, position
+
+
+def test_block_writer_gives_the_documents_of_the_per_frame_writer(tmp_path):
+    rng = np.random.default_rng(3)
+    T, names = 37, ["pelvis", "thigh_l", "shank_l", "loose"]
+    parents = {"pelvis": None, "thigh_l": "pelvis", "shank_l": "thigh_l", "loose": "absent"}
+    config = {"segment_parents": parents}
+    t_s = 1_800_000_000.0 + np.arange(T) * 0.01 + 0.0012345
+    q_sensor = {s: _unit(rng, T) for s in names}
+    q_seg = {s: _unit(rng, T) for s in names}
+    pos = {s: rng.normal(size=(T, 3)) for s in names}
+    pos["loose"][5] = np.nan  # non-finite numbers are null in both
+    status = {s: np.array(rng.choice(["ok", "stale", "uncalibrated"], T), dtype=object) for s in names}
+    joints = [("knee_l", 'knee "convention"', ["flexion", "adduction", "rotation"], rng.normal(0, 40, (T, 3))),
+              ("hip_l", "hip", ["flexion"], rng.normal(0, 40, (T, 1)))]
+
+    a = fmt.SessionWriter(tmp_path / "a.mcap", suit="s", session_id="a", start_ns=1, config=config)
+    for k in range(T):
+        a.write_orientations(t_s[k], {s: q_sensor[s][k] for s in names})
+        segs = {s: _Seg(q_seg[s][k].tolist(), pos[s][k].tolist()) for s in names}
+        jd = {j: {"convention": c, "names": n, "degrees": d[k].tolist()} for j, c, n, d in joints}
+        doc = {"suit": "s", "seq": k, "time": float(t_s[k]),
+               "segments": {s: {"orientation": q_seg[s][k].tolist(), "position": [fmt._finite(v) for v in pos[s][k]],
+                                "status": status[s][k]} for s in names},
+               "joints": jd}
+        a.write_frame_parts(t_s[k], k, segs, jd, json.dumps(doc).encode())
+    a.close()
+
+    b = fmt.SessionWriter(tmp_path / "b.mcap", suit="s", session_id="b", start_ns=1, config=config,
+                          chunk_size=8192)  # the blocks span several chunks
+    t_ns = np.rint(t_s * 1e9).astype(np.int64)
+    b.write_orientation_series(t_ns, q_sensor)
+    b.write_frame_series(t_s, np.arange(T), {s: (q_seg[s], pos[s], status[s]) for s in names}, joints)
+    b.close()
+    assert b.messages == a.messages
+
+    ma, mb = messages(tmp_path / "a.mcap"), messages(tmp_path / "b.mcap")
+    assert set(ma) == set(mb) and "/skeleton" in ma and "/orientation/loose" in ma
+    for topic in ma:
+        assert [s for s, _ in ma[topic]] == [s for s, _ in mb[topic]], topic  # same schemas
+        ra, rb = ma[topic], mb[topic]
+        assert [(m.log_time, m.publish_time, m.sequence) for _, m in ra] == \
+               [(m.log_time, m.publish_time, m.sequence) for _, m in rb], topic
+        da = [json.loads(m.data) for _, m in ra]
+        db = [json.loads(m.data) for _, m in rb]
+        assert da == db, topic  # equal floats, not close ones
+    tf = json.loads(mb["/skeleton"][0][1].data)["transforms"]
+    assert {t["child_frame_id"]: t["parent_frame_id"] for t in tf} == \
+           {"pelvis": "world", "thigh_l": "pelvis", "shank_l": "thigh_l", "loose": "world"}
+    with open(tmp_path / "b.mcap", "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary.statistics.message_count == b.messages and summary.statistics.chunk_count > 3
+
+
+def test_a_non_finite_orientation_is_refused_and_the_other_segments_written(tmp_path):
+    w = fmt.SessionWriter(tmp_path / "n.mcap", suit="s", session_id="n", start_ns=1)
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (4, 1))
+    bad = q.copy()
+    bad[2, 1] = np.nan
+    with pytest.raises(ValueError, match="non-finite orientation of bad"):
+        w.write_orientation_series(np.arange(4) * 10_000_000, {"good": q, "bad": bad})
+    w.close()
+    got = messages(tmp_path / "n.mcap")
+    assert len(got["/orientation/good"]) == 4 and "/orientation/bad" not in got
+
+
+def test_message_blocks_mixed_with_single_messages_are_indexed_and_read_back():
+    buf = io.BytesIO()
+    w = LeanWriter(buf, chunk_size=2048)
+    w.start(profile="bodycap", library="test")
+    sid = w.register_schema("s.A", "jsonschema", b'{"type":"object"}')
+    a, b = w.register_channel("/a", "json", sid), w.register_channel("/b", "json", sid)
+    sent = []
+    for rep in range(3):
+        n = 150
+        block, data = message_block(n, 12)
+        data[:] = np.frombuffer(b'{"v":      }', np.uint8)
+        data[:, 6:11] = fmt.int_fields(np.arange(n) + rep * 1000, 5)
+        times = 1_000_000 + rep * 10_000_000 + np.arange(n) * 1000
+        w.add_block(a, block, times, times + 5, np.arange(n) + rep * n)
+        sent += [(a, int(times[i]), int(times[i]) + 5, i + rep * n, bytes(data[i])) for i in range(n)]
+        w.add_message(b, 1_000_000 + rep * 10_000_000 + 500, b'{"single":1}', 7, rep)
+        sent.append((b, 1_000_000 + rep * 10_000_000 + 500, 7, rep, b'{"single":1}'))
+    w.finish()
+    reader = make_reader(io.BytesIO(buf.getvalue()))
+    got = sorted((c.id, m.log_time, m.publish_time, m.sequence, m.data) for _, c, m in reader.iter_messages())
+    assert got == sorted(sent)
+    st = make_reader(io.BytesIO(buf.getvalue())).get_summary().statistics
+    assert st.message_count == len(sent) and st.channel_message_counts == {a: 450, b: 3} and st.chunk_count > 5
+    assert [json.loads(d)["v"] for c, *_, d in sent if c == a][-1] == 2149
+
+
+def test_read_session_reads_what_load_session_reads_and_the_raw_messages_in_one_pass(tmp_path):
+    path = simulated_session(tmp_path, suit="arm", preset="arm", duration_s=2.0)
+    data, raw = reprocess.read_session(path)
+    ref = sessions.load_session(path, frames=False, orientations=False)
+    assert data.metadata == ref.metadata and data.events == ref.events and data.complete == ref.complete
+    assert set(data.segments) == set(ref.segments)
+    for seg, s in ref.segments.items():
+        d = data.segments[seg]
+        for field in ("t_us", "seq", "time_s", "gyr", "acc", "mag"):
+            assert np.array_equal(getattr(d, field), getattr(s, field), equal_nan=True), (seg, field)
+        assert (d.batches, d.bad_batches) == (s.batches, s.bad_batches)
+    assert [(t, m.data) for t, m in raw] == [(t, m.data) for t, m in sessions.iter_messages(path, prefixes=("/raw/",))]
+    _, with_imu = reprocess.read_session(path, copy_imu=True)
+    assert sum(t.startswith("/imu/") for t, _ in with_imu) == sum(len(s.t_us) for s in ref.segments.values())
+    assert len(raw) == sum(s.batches for s in ref.segments.values())
