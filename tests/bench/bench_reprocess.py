@@ -1,11 +1,13 @@
 """Benchmark of ``bodycap reprocess`` on a simulated 15-segment session (target: ≥ 200× real time).
 
-Run: ``.venv/bin/python tests/bench/bench_reprocess.py [--seconds 60]``.
+Run: ``.venv/bin/python tests/bench/bench_reprocess.py [--seconds 60] [--zstd-level N]``.
 
 Records a simulated full-body suit (15 segments × 100 Hz, walking) through the real Recorder,
 then times each phase of ``server.reprocess.run`` in this one process (one core): reading the
-raw payloads, estimation (one ``estimators.FilterBank`` of 15 instances, stepped sample after
-sample), calibration + kinematics, writing the output session.  Beside it, the peers: the bare
+raw payloads (one pass that also keeps the ``/raw`` messages for the copy), estimation (one
+``estimators.FilterBank`` of 15 instances, stepped sample after sample), calibration +
+kinematics, writing the output session (frames encoded a block at a time, zstd level
+``reprocess.OUTPUT_ZSTD_LEVEL``).  Beside it, the peers: the bare
 FilterBank stepping the same arrays (the estimation floor of this design) and ``vqf.offlineVQF``
 (C++) over the same samples, one segment after another.  Prints figures only; asserts nothing.
 """
@@ -25,6 +27,8 @@ sys.path.insert(0, str(REPO))
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=60.0, help="session length (default 60 s)")
+    ap.add_argument("--zstd-level", type=int, default=None,
+                    help="zstd level of the output's chunks (default reprocess.OUTPUT_ZSTD_LEVEL)")
     args = ap.parse_args()
 
     import numpy as np
@@ -32,13 +36,19 @@ def main() -> None:
     from server import reprocess, sessions
     from tests.sessions.helpers import simulated_session
 
+    if args.zstd_level is not None:
+        reprocess.OUTPUT_ZSTD_LEVEL = args.zstd_level
+
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
         path = simulated_session(Path(tmp), duration_s=args.seconds, calibrate_at_s=2.5)
         print(f"session: 15 segments x 100 Hz x {args.seconds:g} s, {path.stat().st_size / 1e6:.1f} MB "
               f"(recorded in {time.perf_counter() - t:.1f} s)")
-        report = reprocess.run(path, Path(tmp) / "out.mcap")
+        out = Path(tmp) / "out.mcap"
+        report = reprocess.run(path, out)
         dur = report.duration_s
+        print(f"output: {report.frames} frames, {out.stat().st_size / 1e6:.1f} MB "
+              f"(zstd level {reprocess.OUTPUT_ZSTD_LEVEL})")
         compute = report.seconds["read"] + report.seconds["estimate"] + report.seconds["calibrate+kinematics"]
         print(f"\n{'phase':24s} {'seconds':>8s} {'x real time':>12s}")
         for phase, sec in report.seconds.items():
