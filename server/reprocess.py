@@ -10,7 +10,9 @@ analyze and export work on it.
 Speed: the causal ``two-stage-ekf`` runs in one ``estimators.FilterBank`` holding every segment,
 stepped sample after sample with the node-clock ``dt`` as the live server steps it (the same
 parameters give the live orientations again, see tests/sessions); other methods run per segment through
-``estimators.estimate``.
+``estimators.estimate``.  The input is read once (:func:`read_session`: decoded samples and
+the ``/raw`` messages to copy), and the output is written a block of frames at a time through
+the session writer's batch encoder.
 
 This module reads files and writes a new one; it never modifies its input, never talks to zenoh
 and never imports the API.

@@ -17,8 +17,10 @@ Channels (all JSON unless said otherwise; see docs/sessions.md):
   name is the valid one.
 
 :class:`SessionWriter` is single-threaded and raises ``OSError`` on I/O failure; the recorder's
-thread (``server.recorder``) and offline reprocessing use it.  This module must never touch
-zenoh, the API or the filters.
+thread (``server.recorder``) writes message by message, offline reprocessing writes blocks of
+frames at once (``write_orientation_series`` / ``write_frame_series``: fixed-width JSON rows built
+with numpy, floats exact to the bit, see "Batch encoding").  Both give the same documents.  This
+module must never touch zenoh, the API or the filters.
 """
 
 from __future__ import annotations
