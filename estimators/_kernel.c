@@ -18,7 +18,7 @@
 #include <stddef.h>
 #include <stdint.h>
 
-#define BODYCAP_KERNEL_ABI 1
+#define BODYCAP_KERNEL_ABI 2
 
 /* estimators/params.py and estimators/bank.py constants */
 #define GRAVITY 9.81
@@ -36,7 +36,7 @@
 
 /* order of the state pointers (matched by name to estimators/bank.py FilterBank._STATE) */
 enum {
-    S_Q, S_BIAS, S_P, S_INITIALIZED, S_GYR_LP, S_ACC_LP, S_ACC_EARTH_LP, S_REST_T, S_LP_STARTED,
+    S_Q, S_BIAS, S_P, S_INITIALIZED, S_GYR_LP, S_ACC_LP, S_ACC_EARTH_LP, S_REST_T,
     S_MAG_REF, S_MAG_REF_OK, S_MAG_CAND, S_MAG_CAND_T, S_MAG_CAND_OK, S_MAG_CALM_T, S_SKIPPED,
     S_MAG_SKIPPED, S_FUSED, S_AT_REST, S_ACC_REJECTED, S_MAG_DISTURBED, S_COUNT
 };
@@ -61,7 +61,7 @@ const char *bodycap_kernel_source_sha(void) { return BODYCAP_KERNEL_SRC_SHA; }
 /* names of the state and parameter pointers, in the order of the enums above */
 const char *bodycap_kernel_layout(void)
 {
-    return "q,bias,P,initialized,gyr_lp,acc_lp,acc_earth_lp,rest_t,lp_started,mag_ref,mag_ref_ok,mag_cand,"
+    return "q,bias,P,initialized,gyr_lp,acc_lp,acc_earth_lp,rest_t,mag_ref,mag_ref_ok,mag_cand,"
            "mag_cand_t,mag_cand_ok,mag_calm_t,skipped,mag_skipped,fused,at_rest,acc_rejected,mag_disturbed;"
            "gyr_noise,bias_walk,bias_sigma0,acc_noise,acc_adapt,acc_reject,mag_noise,mag_norm_tol,acc_tau,"
            "mag_dip_tol,mag_adapt,mag_reject,mag_ref_tau,mag_new_field_s,mag_new_min_gyr,mag_settle_s,rest_gyr,"
@@ -291,7 +291,6 @@ int bodycap_bank_step(int64_t n, int64_t k, const int64_t *idx, const double *gy
     double *s_acc_lp = (double *)state[S_ACC_LP];
     double *s_z = (double *)state[S_ACC_EARTH_LP];
     double *s_rest_t = (double *)state[S_REST_T];
-    uint8_t *s_lp_started = (uint8_t *)state[S_LP_STARTED];
     double *s_ref = (double *)state[S_MAG_REF];
     uint8_t *s_ref_ok = (uint8_t *)state[S_MAG_REF_OK];
     double *s_cand = (double *)state[S_MAG_CAND];
@@ -386,7 +385,6 @@ int bodycap_bank_step(int64_t n, int64_t k, const int64_t *idx, const double *gy
                 }
             }
             s_calm_t[i] = CALM_AT_START;
-            s_lp_started[i] = 1;
             s_fused[i] += 1;
             goto out;
         }

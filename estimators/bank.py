@@ -93,7 +93,7 @@ def initial_orientation(acc: np.ndarray, mag: np.ndarray | None) -> tuple[np.nda
 
 
 # ---------------------------------------------------------------- compiled kernel (ctypes)
-_KERNEL_ABI = 1  # must equal BODYCAP_KERNEL_ABI in _kernel.c
+_KERNEL_ABI = 2  # must equal BODYCAP_KERNEL_ABI in _kernel.c
 _kernel_lib = None
 _kernel_error: str | None = None
 _kernel_loaded = False
@@ -205,7 +205,6 @@ class FilterBank:
         self.acc_lp = np.zeros((n, 3))
         self.acc_earth_lp = np.zeros((n, 2, 3))  # Butterworth states z1, z2 (earth frame)
         self.rest_t = np.zeros(n)
-        self.lp_started = np.zeros(n, dtype=bool)
         self.mag_ref = np.zeros((n, 2))  # (norm, dip)
         self.mag_ref_ok = np.zeros(n, dtype=bool)
         self.mag_cand = np.zeros((n, 2))
@@ -220,7 +219,7 @@ class FilterBank:
         self.mag_disturbed = np.zeros(n, dtype=bool)
 
     _STATE = [
-        "q", "bias", "P", "initialized", "gyr_lp", "acc_lp", "acc_earth_lp", "rest_t", "lp_started", "mag_ref",
+        "q", "bias", "P", "initialized", "gyr_lp", "acc_lp", "acc_earth_lp", "rest_t", "mag_ref",
         "mag_ref_ok", "mag_cand", "mag_cand_t", "mag_cand_ok", "mag_calm_t", "skipped", "mag_skipped", "fused", "at_rest",
         "acc_rejected", "mag_disturbed",
     ]
@@ -455,7 +454,6 @@ class FilterBank:
         self.acc_earth_lp[idx, 0] = (1.0 - np.asarray(b0))[..., None] * x0
         self.acc_earth_lp[idx, 1] = (np.asarray(b2) - np.asarray(a2))[..., None] * x0
         self.mag_calm_t[idx] = CALM_AT_START
-        self.lp_started[idx] = True
 
     @staticmethod
     def _scalar_update(P, delta, i, sign, innovation, r, keep, use):
@@ -507,7 +505,7 @@ class FilterBank:
         A_new = A + G @ np.swapaxes(B, 1, 2) + B @ np.swapaxes(G, 1, 2) + GC @ np.swapaxes(G, 1, 2)
         B_new = B + GC
         qa = p("gyr_noise") ** 2 * scale_proc
-        qb = p("bias_walk") ** 2 * scale_proc if self.params.estimate_bias else 0.0 * scale_proc
+        qb = p("bias_walk") ** 2 * scale_proc if self.params.estimate_bias else 0.0
         eye3 = np.eye(3)
         P = np.empty((k, 6, 6))
         P[:, :3, :3] = A_new + np.asarray(qa)[..., None, None] * eye3
