@@ -3,9 +3,9 @@
 Same file format and the same calls as ``mcap.writer.Writer`` (start, register_schema,
 register_channel, add_message, add_metadata, flush, finish), written for speed: a message is one
 ``struct.pack`` into a ``bytearray`` and one packed index entry, about 6× cheaper than the
-generic writer, which matters at tens of thousands of samples per second.  Files are read by the
+generic writer (offline writers may compress chunks in a worker thread: ``compress_in_thread``), which matters at tens of thousands of samples per second.  Files are read by the
 ``mcap`` package (every test reads them with it).  It writes no attachments and no CRCs (a CRC of
-0 means "not computed" in the MCAP spec).  It must never be used from two threads at once.
+0 means "not computed" in the MCAP spec).  It must never be used from two threads at once (its own compression worker aside).
 
 Many messages of one channel whose data have one length (fixed-width JSON rows, see
 ``server.session_format``) are added at once with :func:`message_block` + :meth:`LeanWriter.add_block`:
@@ -67,8 +67,17 @@ def _record(op: int, body: bytes) -> bytes:
 class LeanWriter:
     """Writes MCAP to a binary stream; ``chunk_size`` bytes (uncompressed) per chunk."""
 
-    def __init__(self, stream: IO[bytes], chunk_size: int = 64 * 1024, zstd_level: int = 3):
+    def __init__(self, stream: IO[bytes], chunk_size: int = 64 * 1024, zstd_level: int = 3,
+                 compress_in_thread: bool = False):
         self._out = stream
+        # compress_in_thread: chunks are compressed by one worker thread (zstandard releases the
+        # GIL) while the caller fills the next one; written in order when done (offline writes)
+        self._pool = None
+        self._pending: list = []
+        if compress_in_thread:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(1, thread_name_prefix="mcap-zstd")
         self._pos = 0
         self._chunk_size = int(chunk_size)
         self._zstd = zstandard.ZstdCompressor(level=zstd_level)
@@ -179,6 +188,7 @@ class LeanWriter:
             i = j
 
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        self._drain()
         rec = _record(OP_METADATA, _str(name) + _map_str(data))
         offset = self._pos
         self._write(rec)
@@ -188,11 +198,14 @@ class LeanWriter:
     def flush(self) -> None:
         """Close the open chunk and flush the stream (no fsync)."""
         self._finish_chunk()
+        self._drain()
         self._out.flush()
 
     def finish(self) -> None:
         """Write the summary and footer (does not close the stream)."""
         self._finish_chunk()
+        self._drain()
+        self.close_worker()
         self._write(_record(OP_DATA_END, struct.pack("<I", 0)))
         summary_start = self._pos
         offsets = []
@@ -224,9 +237,33 @@ class LeanWriter:
     def _finish_chunk(self) -> None:
         if self._chunk_msgs == 0:
             return  # schema/channel records wait for the chunk of their first message
-        raw = self._chunk
-        compressed = self._zstd.compress(raw)
-        start, end = self._chunk_start, self._chunk_end
+        raw, start, end, entries = self._chunk, self._chunk_start, self._chunk_end, self._chunk_index_entries
+        if self._message_count == 0:
+            self._start, self._end = start, end
+        else:
+            self._start, self._end = min(self._start, start), max(self._end, end)
+        self._message_count += self._chunk_msgs
+        self._chunk_count += 1
+        self._chunk = bytearray()  # the old one is never touched again: a worker may read it
+        self._chunk_msgs = 0
+        self._chunk_index_entries = {}
+        if self._pool is None:
+            self._write_chunk(raw, self._zstd.compress(raw), start, end, entries)
+            return
+        while len(self._pending) >= 2:  # bounded: at most two chunks waiting to be written
+            self._write_pending(self._pending.pop(0))
+        self._pending.append((raw, self._pool.submit(self._zstd.compress, raw), start, end, entries))
+
+    def _write_pending(self, item) -> None:
+        raw, future, start, end, entries = item
+        self._write_chunk(raw, future.result(), start, end, entries)
+
+    def _drain(self) -> None:
+        """Write every chunk still being compressed (in order) before anything else is written."""
+        while self._pending:
+            self._write_pending(self._pending.pop(0))
+
+    def _write_chunk(self, raw, compressed: bytes, start: int, end: int, entries: dict[int, bytearray]) -> None:
         body = (struct.pack("<QQQI", start, end, len(raw), 0) + _str("zstd")
                 + struct.pack("<Q", len(compressed)))
         chunk_offset = self._pos
@@ -236,20 +273,18 @@ class LeanWriter:
         chunk_length = self._pos - chunk_offset
         index_offsets = []
         index_start = self._pos
-        for cid, entries in self._chunk_index_entries.items():
+        for cid, ent in entries.items():
             index_offsets.append(struct.pack("<HQ", cid, self._pos))
-            self._write(_record(OP_MESSAGE_INDEX, struct.pack("<HI", cid, len(entries)) + bytes(entries)))
+            self._write(_record(OP_MESSAGE_INDEX, struct.pack("<HI", cid, len(ent)) + bytes(ent)))
         offsets_map = b"".join(index_offsets)
         self._chunk_indexes.append(_record(OP_CHUNK_INDEX, struct.pack("<QQQQ", start, end, chunk_offset, chunk_length)
                                            + struct.pack("<I", len(offsets_map)) + offsets_map
                                            + struct.pack("<Q", self._pos - index_start) + _str("zstd")
                                            + struct.pack("<QQ", len(compressed), len(raw))))
-        if self._message_count == 0:
-            self._start, self._end = start, end
-        else:
-            self._start, self._end = min(self._start, start), max(self._end, end)
-        self._message_count += self._chunk_msgs
-        self._chunk_count += 1
-        self._chunk = bytearray()
-        self._chunk_msgs = 0
-        self._chunk_index_entries = {}
+
+    def close_worker(self) -> None:
+        """Stop the compression thread (after :meth:`finish`, or to abandon the file)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+            self._pending = []

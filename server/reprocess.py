@@ -10,8 +10,8 @@ analyze and export work on it.
 Speed: the causal ``two-stage-ekf`` runs in one ``estimators.FilterBank`` holding every segment,
 stepped sample after sample with the node-clock ``dt`` as the live server steps it (the same
 parameters give the live orientations again, see tests/sessions); other methods run per segment through
-``estimators.estimate``.  The input is read once (:func:`read_session`: decoded samples and
-the ``/raw`` messages to copy), and the output is written a block of frames at a time through
+``estimators.estimate``.  The input is read once (``sessions.load_session(keep_raw=True)``: decoded
+samples and the ``/raw`` messages to copy), and the output is written a block of frames at a time through
 the session writer's batch encoder.
 
 This module reads files and writes a new one; it never modifies its input, never talks to zenoh
@@ -357,43 +357,7 @@ def frames(est: Estimates, model, steps: list[CalibrationStep], rate_hz: float =
 
 FRAMES_PER_BLOCK = 500   # frames encoded per call of the batch writer (about 11 MB of text)
 OUTPUT_ZSTD_LEVEL = 1    # level 3 (the recorder's) costs ~2x the time for ~5 % fewer bytes here
-
-
-def read_session(src: Path, copy_imu: bool = False) -> tuple[sessions.SessionData, list]:
-    """``sessions.load_session(src, frames=False, orientations=False)`` and, from the same single
-    pass over the file, the ``/raw`` messages themselves (and ``/imu`` with ``copy_imu``), in file
-    order: the output copies them without reading the input again (a second pass cost as much
-    as a third of the write phase).  tests/sessions hold it equal to ``load_session``."""
-    from server import wire
-
-    src = Path(src)
-    result = sessions.ScanResult()
-    metadata: dict[str, dict[str, str]] = {}
-    raw: dict[str, list] = {}
-    bad: dict[str, int] = {}
-    events: list[dict] = []
-    kept: list = []
-    prefixes = ("/raw/", "/imu/") if copy_imu else ("/raw/",)
-    for topic, msg in sessions.iter_messages(src, {"/events"}, prefixes, metadata=metadata, result=result):
-        if topic == "/events":
-            ev = json.loads(msg.data)
-            ev["log_time_ns"] = msg.log_time
-            events.append(ev)
-            continue
-        kept.append((topic, msg))
-        if not topic.startswith("/raw/"):
-            continue
-        seg = topic[5:]
-        try:
-            batch = wire.decode_batch(msg.data)
-        except Exception:  # noqa: BLE001 — counted, as load_session counts it
-            bad[seg] = bad.get(seg, 0) + 1
-            continue
-        raw.setdefault(seg, []).append((msg.log_time, batch, msg.data))
-    segments = {seg: sessions._concat(batches, bad.get(seg, 0)) for seg, batches in raw.items()}
-    data = sessions.SessionData(path=src, metadata=metadata, segments=segments, frames=[], events=events,
-                                orientations={}, complete=result.complete, read_error=result.error)
-    return data, kept
+COMPRESS_IN_THREAD = True  # output chunks compressed by a worker thread while the next block is formatted
 
 
 def write_session(out: Path, data: sessions.SessionData, series: FrameSeries, extra_config: dict, *,
@@ -403,15 +367,15 @@ def write_session(out: Path, data: sessions.SessionData, series: FrameSeries, ex
     orientations, frames and joints, encoded a block of frames at a time
     (``SessionWriter.write_orientation_series`` / ``write_frame_series``).
 
-    ``raw_messages``: the ``(topic, message)`` to copy, as :func:`read_session` returns them;
-    without it they are read from ``data.path`` again."""
+    ``raw_messages``: the ``(topic, message)`` to copy, as ``sessions.load_session(...,
+    keep_raw=True)`` keeps them; without it they are read from ``data.path`` again."""
     meta = data.metadata.get(fmt.META_SESSION, {})
     start_ns = int(meta.get("start_time_ns", int(series.t[0] * 1e9)))
     labels = data.metadata.get(fmt.META_LABELS, {})
     config = {**sessions.decode_meta(data.metadata.get(fmt.META_CONFIG, {})), **extra_config}
     writer = fmt.SessionWriter(out, suit=data.suit, session_id=out.stem, start_ns=start_ns, labels=labels,
                                config=config, chunk_size=1024 * 1024,
-                               zstd_level=OUTPUT_ZSTD_LEVEL)
+                               zstd_level=OUTPUT_ZSTD_LEVEL, compress_in_thread=COMPRESS_IN_THREAD)
     try:
         if copy_raw:
             wanted = ("/raw/", "/imu/") if copy_imu else ("/raw/",)
@@ -481,8 +445,8 @@ def run(src: Path, out: Path, *, method: str = "two-stage-ekf", params: dict | N
     bar = progress_factory or (lambda label: None)
     seconds = {}
     t = time.perf_counter()
-    data, raw_messages = read_session(src, copy_imu) if copy_raw else (
-        sessions.load_session(src, frames=False, orientations=False), None)
+    data = sessions.load_session(src, frames=False, orientations=False, keep_raw=copy_raw, keep_imu=copy_imu)
+    raw_messages = data.raw_messages
     seconds["read"] = time.perf_counter() - t
     if not data.segments:
         raise ValueError(f"{src} holds no raw samples to reprocess")

@@ -496,7 +496,7 @@ class SessionWriter:
     def __init__(self, path: Path, *, suit: str, session_id: str, start_ns: int,
                  labels: Mapping[str, Any] | None = None, config: Mapping[str, Any] | None = None,
                  chunk_size: int = CHUNK_SIZE, versions: Mapping[str, str] | None = None,
-                 zstd_level: int = 3):
+                 zstd_level: int = 3, compress_in_thread: bool = False):
         self.path = Path(path)
         self.suit = suit
         self.session_id = session_id
@@ -510,7 +510,8 @@ class SessionWriter:
         self._parents: dict[str, str | None] = body_parents(self.config)
         self._file = open(self.path, "xb", buffering=256 * 1024)
         try:
-            self._writer = LeanWriter(self._file, chunk_size=chunk_size, zstd_level=zstd_level)
+            self._writer = LeanWriter(self._file, chunk_size=chunk_size, zstd_level=zstd_level,
+                                      compress_in_thread=compress_in_thread)
             self._writer.start(profile=PROFILE, library=f"bodycap {_version()}")
             self._schemas: dict[str, int] = {}
             self._channels: dict[str, int] = {}
@@ -520,6 +521,8 @@ class SessionWriter:
             self._dirty = {META_LABELS, META_CONFIG}
             self.write_metadata()
         except BaseException:
+            if hasattr(self, "_writer"):
+                self._writer.close_worker()
             self._file.close()
             raise
         self._closed = False
@@ -828,6 +831,7 @@ class SessionWriter:
             self.write_metadata()
             self._writer.finish()
         finally:
+            self._writer.close_worker()
             self._file.close()
 
     def abort(self) -> None:
@@ -835,6 +839,7 @@ class SessionWriter:
         if self._closed:
             return
         self._closed = True
+        self._writer.close_worker()
         try:
             self._file.close()
         except OSError:

@@ -100,6 +100,7 @@ class Msg(NamedTuple):
 
 
 _MSG_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+_REC_HEAD = struct.Struct("<BQH")   # opcode, record length, then a message's channel id
 
 
 def _chunk_bytes(chunk) -> bytes:
@@ -193,13 +194,16 @@ def iter_messages(path: Path, topics: set[str] | None = None, prefixes: tuple[st
                 return
             view = memoryview(data)
             pos, end = 0, len(data)
-            while pos + 9 <= end:
-                op = data[pos]
-                length = int.from_bytes(view[pos + 1:pos + 9], "little")
+            # one unpack reads a record's opcode, length and (for a message) channel id; the
+            # messages of unwanted channels are passed over with nothing else done (a record
+            # shorter than 2 bytes at the very end of a chunk holds no message or channel)
+            last = end - 11
+            while pos <= last:
+                op, length, cid = _REC_HEAD.unpack_from(data, pos)
                 body = pos + 9
                 if op == 0x05:
-                    cid, seq, log_time, publish_time = _MSG_HEAD.unpack_from(data, body)
                     if wanted.get(cid):
+                        _, seq, log_time, publish_time = _MSG_HEAD.unpack_from(data, body)
                         yield channels[cid], Msg(log_time, publish_time, seq, bytes(view[body + 22:body + length]))
                 elif op == 0x04:
                     cid = int.from_bytes(view[body:body + 2], "little")  # then schema id (u16)
@@ -467,6 +471,7 @@ class SessionData:
     orientations: dict[str, tuple[np.ndarray, np.ndarray]]  # segment → (time_s (n,), q (n,4))
     complete: bool = True
     read_error: str | None = None
+    raw_messages: list | None = None        # (topic, Msg) of /raw (and /imu), with load_session(keep_raw=True)
 
     @property
     def suit(self) -> str:
@@ -488,29 +493,35 @@ def decode_meta(strings: Mapping[str, str]) -> dict[str, Any]:
     return out
 
 
-def load_session(path: Path, *, frames: bool = True, orientations: bool = True) -> SessionData:
-    """Read raw samples (decoded from the exact wire bytes), frames, events and orientations."""
+def load_session(path: Path, *, frames: bool = True, orientations: bool = True, keep_raw: bool = False,
+                 keep_imu: bool = False) -> SessionData:
+    """Read raw samples (decoded from the exact wire bytes), frames, events and orientations.
+
+    ``keep_raw``: also keep the ``/raw`` messages themselves (and the ``/imu`` ones with
+    ``keep_imu``), in file order, in ``raw_messages``: reprocessing copies them into its output
+    from this one pass instead of reading the file again.
+    """
     from server import wire
 
     path = Path(path)
     result = ScanResult()
     metadata: dict[str, dict[str, str]] = {}
-    raw: dict[str, list] = {}
-    bad: dict[str, int] = {}
+    raw: dict[str, tuple[list, list]] = {}
     frame_list: list[dict] = []
     events: list[dict] = []
     ors: dict[str, list] = {}
+    kept: list | None = [] if keep_raw else None
     topics = {"/events"} | ({"/pose"} if frames else set())
-    prefixes = ("/raw/",) + (("/orientation/",) if orientations else ())
+    prefixes = ("/raw/",) + (("/orientation/",) if orientations else ()) + (("/imu/",) if keep_raw and keep_imu else ())
     for topic, msg in iter_messages(path, topics, prefixes, metadata=metadata, result=result):
         if topic.startswith("/raw/"):
-            seg = topic[5:]
-            try:
-                batch = wire.decode_batch(msg.data)
-            except Exception:  # noqa: BLE001 — counted; never expected for recorded data
-                bad[seg] = bad.get(seg, 0) + 1
-                continue
-            raw.setdefault(seg, []).append((msg.log_time, batch, msg.data))
+            times, payloads = raw.setdefault(topic[5:], ([], []))
+            times.append(msg.log_time)
+            payloads.append(msg.data)
+            if kept is not None:
+                kept.append((topic, msg))
+        elif topic.startswith("/imu/"):
+            kept.append((topic, msg))  # only asked for with keep_raw and keep_imu
         elif topic == "/pose":
             frame_list.append(json.loads(msg.data))
         elif topic == "/events":
@@ -521,29 +532,29 @@ def load_session(path: Path, *, frames: bool = True, orientations: bool = True) 
             m = json.loads(msg.data)
             o = m["pose"]["orientation"]
             ors.setdefault(topic[13:], []).append((msg.log_time / 1e9, o["w"], o["x"], o["y"], o["z"]))
-    segments = {seg: _concat(batches, bad.get(seg, 0)) for seg, batches in raw.items()}
+    segments = {seg: _segment(wire.decode_batches(payloads), times) for seg, (times, payloads) in raw.items()}
     orient = {}
     for seg, rows in ors.items():
         a = np.asarray(rows, dtype=float)
         orient[seg] = (a[:, 0], a[:, 1:5])
     return SessionData(path=path, metadata=metadata, segments=segments, frames=frame_list,
                        events=events, orientations=orient, complete=result.complete,
-                       read_error=result.error)
+                       read_error=result.error, raw_messages=kept)
 
 
-def _concat(batches: list, bad: int) -> SegmentData:
-    t, seq, ts, g, a, m = [], [], [], [], [], []
-    for recv_ns, b, payload in batches:
-        n = len(b.t_us)
-        t_us = np.asarray(b.t_us, dtype=np.int64)
-        t.append(t_us)
-        seq.append(fmt.sample_seqs(b, payload))
-        ts.append((recv_ns - (int(t_us[-1]) - t_us) * 1000) / 1e9 if n else np.zeros(0))
-        g.append(np.asarray(b.gyr, dtype=float).reshape(n, 3))
-        a.append(np.asarray(b.acc, dtype=float).reshape(n, 3))
-        m.append(np.full((n, 3), np.nan) if b.mag is None else np.asarray(b.mag, dtype=float).reshape(n, 3))
-    if not t:
-        z = np.zeros((0, 3))
-        return SegmentData(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), z, z, z, 0, bad)
-    return SegmentData(np.concatenate(t), np.concatenate(seq), np.concatenate(ts), np.concatenate(g),
-                       np.concatenate(a), np.concatenate(m), len(batches), bad)
+def _segment(dec, recv_ns: list[int]) -> SegmentData:
+    """One segment's samples from its decoded payloads (``wire.decode_batches``) and their
+    receive times; a payload that did not decode is counted in ``bad_batches`` (never expected
+    for recorded data)."""
+    n = dec.counts[dec.good]
+    if len(dec.t_us):
+        # server time of a sample: its batch's receive time minus how much earlier than the
+        # batch's last sample it was taken (node clock)
+        last = np.cumsum(dec.counts) - 1
+        last_t = np.repeat(dec.t_us[last[dec.good & (dec.counts > 0)]], n[n > 0])
+        recv = np.repeat(np.asarray(recv_ns, dtype=np.int64)[dec.good & (dec.counts > 0)], n[n > 0])
+        time_s = (recv - (last_t - dec.t_us) * 1000) / 1e9
+    else:
+        time_s = np.zeros(0)
+    return SegmentData(dec.t_us, dec.sample_seq, time_s, dec.gyr, dec.acc, dec.mag, int(dec.good.sum()),
+                       len(dec.errors))

@@ -232,6 +232,121 @@ def decode_batch(payload) -> Batch:
                  count=count, dropped=count - kept, mag_blanked=mag_blanked, kept=index)
 
 
+@dataclass
+class DecodedBatches:
+    """Many payloads of one stream decoded together (:func:`decode_batches`).
+
+    Samples of the payloads that decoded, concatenated in payload order: ``t_us`` int64 (n,),
+    ``sample_seq`` int64 (n,) (the batch ``seq`` plus the sample's index on the wire),
+    ``gyr``/``acc``/``mag`` float64 (n,3) (``mag`` all NaN rows where a batch carries none),
+    ``batch`` (n,) index of the payload each sample came from.  Per payload: ``good`` (bool) and
+    ``counts`` (samples kept, 0 for a bad payload); ``errors`` the ``(index, WireError)`` of each
+    payload that did not decode — exactly what :func:`decode_batch` raises for it.
+    """
+
+    good: np.ndarray
+    counts: np.ndarray
+    errors: list
+    t_us: np.ndarray
+    sample_seq: np.ndarray
+    gyr: np.ndarray
+    acc: np.ndarray
+    mag: np.ndarray
+    batch: np.ndarray
+
+
+def _payload_dtype(count: int, has_mag: bool) -> np.dtype:
+    """A whole payload of ``count`` samples as one record: header, samples, CRC."""
+    sample = DTYPE_MAG if has_mag else DTYPE_NO_MAG
+    return np.dtype({"names": ["clock_id", "seq", "samples", "crc"],
+                     "formats": ["<u4", "<u8", (sample, (count,)), "<u4"],
+                     "offsets": [8, 12, HEADER_SIZE, HEADER_SIZE + count * sample.itemsize],
+                     "itemsize": HEADER_SIZE + count * sample.itemsize + CRC_SIZE})
+
+
+def decode_batches(payloads) -> DecodedBatches:
+    """:func:`decode_batch` over many payloads at once, the result concatenated.
+
+    Payloads sharing a length and header prefix (magic, version, flags, count) that pass those
+    checks are parsed with one ``numpy.frombuffer`` per group; their CRC, timestamp order and
+    finiteness are checked vectorised.  Any payload that is not such a plain valid batch goes
+    through :func:`decode_batch` itself, so errors, dropped non-finite samples and blanked
+    magnetometer rows are exactly its own (tests/test_wire.py holds the two equal).  Never
+    raises for a bad payload: it is reported in ``errors``.
+    """
+    payloads = list(payloads)
+    P = len(payloads)
+    groups: dict[tuple, list[int]] = {}
+    slow: list[int] = []
+    for i, p in enumerate(payloads):
+        if type(p) is bytes and len(p) >= HEADER_SIZE + CRC_SIZE:
+            groups.setdefault((len(p), p[:8]), []).append(i)
+        else:
+            slow.append(i)
+    fast: list[tuple[np.ndarray, np.ndarray]] = []  # (payload indices, records)
+    for (size, head), idx in groups.items():
+        magic, version, flags, count = struct.unpack("<4sBBH", head)
+        has_mag = bool(flags & FLAG_MAG)
+        itemsize = (DTYPE_MAG if has_mag else DTYPE_NO_MAG).itemsize
+        if (magic != MAGIC or version != VERSION or flags & ~FLAG_MAG or not 0 < count <= MAX_SAMPLES
+                or size != HEADER_SIZE + count * itemsize + CRC_SIZE):
+            slow += idx
+            continue
+        joined = b"".join([payloads[i] for i in idx])
+        rec = np.frombuffer(joined, dtype=_payload_dtype(count, has_mag), count=len(idx))
+        crc_ok = np.fromiter((zlib.crc32(payloads[i][:-CRC_SIZE]) for i in idx), np.uint32, len(idx)) == rec["crc"]
+        samples = rec["samples"]
+        t = samples["t_us"]
+        ok = crc_ok & np.isfinite(samples["values"]).all(axis=(1, 2))
+        if count > 1:
+            ok &= (t[:, 1:] > t[:, :-1]).all(axis=1)
+        idx_a = np.asarray(idx, dtype=np.intp)
+        if not ok.all():
+            slow += idx_a[~ok].tolist()
+            idx_a, rec = idx_a[ok], rec[ok]
+        if len(idx_a):
+            fast.append((idx_a, rec))
+    errors: list[tuple[int, WireError]] = []
+    decoded: dict[int, Batch] = {}
+    for i in sorted(slow):
+        try:
+            decoded[i] = decode_batch(payloads[i])
+        except WireError as err:
+            errors.append((i, err))
+    counts = np.zeros(P, dtype=np.int64)
+    for idx_a, rec in fast:
+        counts[idx_a] = rec["samples"].shape[1]
+    for i, b in decoded.items():
+        counts[i] = len(b.t_us)
+    good = np.ones(P, dtype=bool)
+    for i, _ in errors:
+        good[i] = False
+    starts = np.zeros(P, dtype=np.int64)
+    np.cumsum(counts[:-1], out=starts[1:])
+    n = int(counts.sum())
+    t_us = np.empty(n, dtype=np.int64)
+    sample_seq = np.empty(n, dtype=np.int64)
+    values = np.full((n, 9), np.nan)
+    for idx_a, rec in fast:
+        s = rec["samples"]
+        k = s.shape[1]
+        at = (starts[idx_a][:, None] + np.arange(k)).ravel()
+        t_us[at] = s["t_us"].ravel()
+        sample_seq[at] = (rec["seq"].astype(np.int64)[:, None] + np.arange(k)).ravel()
+        v = s["values"]
+        values[at, :v.shape[2]] = v.reshape(-1, v.shape[2])
+    for i, b in decoded.items():
+        a, k = int(starts[i]), len(b.t_us)
+        t_us[a:a + k] = b.t_us
+        base = np.arange(b.count, dtype=np.int64) if b.kept is None else b.kept.astype(np.int64)
+        sample_seq[a:a + k] = (b.seq + base) if b.seq < 1 << 63 else (np.int64(b.seq - _U64) + base)
+        values[a:a + k, 0:3], values[a:a + k, 3:6] = b.gyr, b.acc
+        if b.mag is not None:
+            values[a:a + k, 6:9] = b.mag
+    return DecodedBatches(good, counts, errors, t_us, sample_seq, values[:, 0:3].copy(), values[:, 3:6].copy(),
+                          values[:, 6:9].copy(), np.repeat(np.arange(P), counts))
+
+
 class StreamChecker:
     """Checks consecutive batches of one node (docs/wire-format.md, "Stream checks").
 

@@ -149,9 +149,10 @@ def test_message_blocks_mixed_with_single_messages_are_indexed_and_read_back():
     assert [json.loads(d)["v"] for c, *_, d in sent if c == a][-1] == 2149
 
 
-def test_read_session_reads_what_load_session_reads_and_the_raw_messages_in_one_pass(tmp_path):
+def test_load_session_keep_raw_reads_the_same_and_the_raw_messages_in_one_pass(tmp_path):
     path = simulated_session(tmp_path, suit="arm", preset="arm", duration_s=2.0)
-    data, raw = reprocess.read_session(path)
+    data = sessions.load_session(path, frames=False, orientations=False, keep_raw=True)
+    raw = data.raw_messages
     ref = sessions.load_session(path, frames=False, orientations=False)
     assert data.metadata == ref.metadata and data.events == ref.events and data.complete == ref.complete
     assert set(data.segments) == set(ref.segments)
@@ -161,6 +162,7 @@ def test_read_session_reads_what_load_session_reads_and_the_raw_messages_in_one_
             assert np.array_equal(getattr(d, field), getattr(s, field), equal_nan=True), (seg, field)
         assert (d.batches, d.bad_batches) == (s.batches, s.bad_batches)
     assert [(t, m.data) for t, m in raw] == [(t, m.data) for t, m in sessions.iter_messages(path, prefixes=("/raw/",))]
-    _, with_imu = reprocess.read_session(path, copy_imu=True)
+    with_imu = sessions.load_session(path, frames=False, orientations=False, keep_raw=True,
+                                     keep_imu=True).raw_messages
     assert sum(t.startswith("/imu/") for t, _ in with_imu) == sum(len(s.t_us) for s in ref.segments.values())
     assert len(raw) == sum(s.batches for s in ref.segments.values())

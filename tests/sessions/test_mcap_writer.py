@@ -13,9 +13,9 @@ from mcap.stream_reader import StreamReader
 from server.mcap_writer import LeanWriter
 
 
-def _write(n: int = 3000, chunk_size: int = 4096):
+def _write(n: int = 3000, chunk_size: int = 4096, compress_in_thread: bool = False):
     buf = io.BytesIO()
-    w = LeanWriter(buf, chunk_size=chunk_size)
+    w = LeanWriter(buf, chunk_size=chunk_size, compress_in_thread=compress_in_thread)
     w.start(profile="bodycap", library="test")
     sid = w.register_schema("s.A", "jsonschema", b'{"type":"object"}')
     chans = [w.register_channel(f"/t{i}", "json", sid, {"k": str(i)}) for i in range(3)]
@@ -81,3 +81,9 @@ def test_message_indexes_point_at_their_messages():
             assert index.channel_id == cid
             seen.setdefault(cid, []).extend(t for t, _ in index.records)
     assert {c: sorted(v) for c, v in seen.items()} == {c: sorted(v) for c, v in by_time.items()}
+
+
+def test_chunks_compressed_in_a_worker_thread_give_the_same_file_byte_for_byte():
+    plain, _ = _write()
+    threaded, _ = _write(compress_in_thread=True)
+    assert threaded == plain and len(plain) > 50_000
