@@ -19,9 +19,11 @@ This module does arithmetic only: it must never touch zenoh, threads, the filter
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 
 import numpy as np
+from pydantic import PrivateAttr
 
 from estimators import quaternion as qt
 from server.schemas import SkeletonFrame
@@ -206,11 +208,101 @@ class SuitInput:
     root_position: tuple[float, float, float] | None = None
 
 
+class LazySkeletonFrame(SkeletonFrame):
+    """A :class:`SkeletonFrame` made from its published JSON, its segments parsed on first use.
+
+    The frame thread builds the JSON bytes directly (:class:`FrameEncoder`); consumers that only
+    need ``suit``/``seq``/``time`` (routing, decimation) never pay for a pydantic model of every
+    segment, and the first access to ``segments`` or ``joints`` (the recorder thread, a stream
+    selecting segments) validates the JSON against the schema once.  Everything else — dumping,
+    copying, comparing — sees a fully validated frame.
+    """
+
+    _json: bytes = PrivateAttr(default=b"")
+
+    @classmethod
+    def from_json(cls, suit: str, seq: int, time: float, data: bytes) -> LazySkeletonFrame:
+        frame = cls.model_construct(suit=suit, seq=seq, time=time)
+        frame.__dict__.pop("joints", None)  # absent until parsed (see __getattr__)
+        frame._json = data
+        return frame
+
+    def materialize(self) -> LazySkeletonFrame:
+        if "segments" not in self.__dict__:
+            full = SkeletonFrame.model_validate_json(self._json)
+            self.__dict__.update(full.__dict__)
+            self.__pydantic_fields_set__ = set(full.__pydantic_fields_set__)
+        return self
+
+    def __getattr__(self, name):
+        if name in ("segments", "joints"):
+            return self.materialize().__dict__[name]
+        return super().__getattr__(name)
+
+    def model_dump(self, **kwargs):
+        return super(LazySkeletonFrame, self.materialize()).model_dump(**kwargs)
+
+    def model_dump_json(self, **kwargs):
+        return super(LazySkeletonFrame, self.materialize()).model_dump_json(**kwargs)
+
+    def model_copy(self, **kwargs):
+        return super(LazySkeletonFrame, self.materialize()).model_copy(**kwargs)
+
+    def __eq__(self, other):  # equal to the plain frame of the same content
+        if not isinstance(other, SkeletonFrame):
+            return NotImplemented
+        return self.model_dump() == other.model_dump()
+
+    __hash__ = None
+
+    def __repr_args__(self):
+        return super(LazySkeletonFrame, self.materialize()).__repr_args__()
+
+    def full(self) -> SkeletonFrame:
+        """A plain :class:`SkeletonFrame` (validated from the JSON), e.g. for the REST API."""
+        return SkeletonFrame.model_validate_json(self._json)
+
+
 @dataclass
 class AssembledFrame:
     frame: SkeletonFrame
     json: bytes
     names: list[str]  # segments with data (their values are in frame.segments)
+    orientations: list | None = None  # rounded [w,x,y,z] of each of ``names`` (as published)
+    status: dict[str, str] | None = None
+
+
+def _lit(value) -> str:
+    """A JSON literal for a template (``%`` escaped for %-formatting)."""
+    return json.dumps(value).replace("%", "%%")
+
+
+class FrameEncoder:
+    """The frame JSON, built directly from arrays with one ``%``-template per joint set.
+
+    The output is the JSON of ``SkeletonFrame.model_validate(doc).model_dump_json()`` — same keys
+    in the same order, same float values (Python's shortest round-trip ``repr``; pydantic writes
+    the same numbers, sometimes spelt differently, e.g. ``1e-06`` vs ``1e-6``) — proven by
+    tests/test_pipeline_units.py.  Non-finite values (which pydantic writes as ``null``) are the
+    caller's to route to the pydantic path.
+    """
+
+    def __init__(self, names: list[str]):
+        self.names = list(names)
+        self._templates: dict[tuple, str] = {}
+
+    def template(self, joints: tuple) -> str:
+        """``joints``: ``((name, convention, angle_names), ...)`` in output order."""
+        t = self._templates.get(joints)
+        if t is None:
+            segs = ",".join(f'{_lit(n)}:{{"orientation":[%r,%r,%r,%r],"position":[%r,%r,%r],"status":"%s"}}'
+                            for n in self.names)
+            js = ",".join(f'{_lit(j)}:{{"convention":{_lit(c)},"names":{_lit(list(a))},"degrees":['
+                          + ",".join(["%r"] * len(a)) + "]}" for j, c, a in joints)
+            t = '{"suit":"%s","seq":%d,"time":%r,"segments":{' + segs + '},"joints":{' + js + '}}'
+            if len(self._templates) < 256:
+                self._templates[joints] = t
+        return t
 
 
 def _topological(parent: dict[str, str | None]) -> list[str]:
@@ -233,14 +325,17 @@ def _topological(parent: dict[str, str | None]) -> list[str]:
 class FrameAssembler:
     """Builds frames for suits that share one body model (batched kinematics)."""
 
-    def __init__(self, model, forward_kinematics, joint_angles):
+    def __init__(self, model, forward_kinematics, joint_angles, *, pydantic_encoding: bool = False):
         self.model = model
+        self.pydantic_encoding = pydantic_encoding  # True: every frame through pydantic (the reference)
         self._fk = forward_kinematics
         self._ja = joint_angles
         self.parent = {s.name: s.parent for s in model.segments}
         self.names = _topological(self.parent)
         self.col = {name: j for j, name in enumerate(self.names)}
         self._joint_sets: dict[frozenset, frozenset] = {}
+        self._plans: dict[tuple, tuple[str, np.ndarray]] = {}
+        self._encoder = FrameEncoder(self.names)
 
     def build(self, suits: list[SuitInput]) -> list[AssembledFrame]:
         if not suits:
@@ -266,28 +361,65 @@ class FrameAssembler:
         fk = self._fk(self.model, q_seg) if root is None else self._fk(self.model, q_seg, root_position=root)
         positions = np.stack([np.broadcast_to(fk[name], (n, 3)) for name in names], axis=1)
         joints = self._ja(self.model, q_seg)
-        q_list = np.round(q_all, Q_DECIMALS).tolist()
-        p_list = np.round(positions, POS_DECIMALS).tolist()
-        joint_rows = {j: (series.convention, list(series.names),
-                          np.round(np.broadcast_to(series.degrees, (n, len(series.names))), ANGLE_DECIMALS).tolist())
-                      for j, series in joints.items()}
+        qr = np.round(q_all, Q_DECIMALS)
+        pr = np.round(positions, POS_DECIMALS)
+        jnames = list(joints)
+        widths = [len(joints[j].names) for j in jnames]
+        if jnames:
+            deg = np.round(np.concatenate([np.broadcast_to(joints[j].degrees, (n, w)).reshape(n, w)
+                                           for j, w in zip(jnames, widths)], axis=1), ANGLE_DECIMALS)
+        else:
+            deg = np.zeros((n, 0))
+        finite_qp = np.isfinite(qr).all(axis=(1, 2)) & np.isfinite(pr).all(axis=(1, 2))
+        finite_deg = np.isfinite(deg)
+        # one object table (floats and status strings in template order) for every suit at once
+        table = np.empty((n, len(names), 8), dtype=object)
+        table[..., :4] = qr
+        table[..., 4:7] = pr
+        table[..., 7] = [[s.status.get(name, "missing") for name in names] for s in suits]
         out = []
         for k, s in enumerate(suits):
             present = frozenset(s.names)
-            allowed = self._allowed_joints(present, joints)
-            seg_json = {}
-            for j, name in enumerate(names):
-                seg_json[name] = {"orientation": q_list[k][j], "position": p_list[k][j],
-                                  "status": s.status.get(name, "missing")}
-            joint_json = {jname: {"convention": convention, "names": angle_names, "degrees": rows[k]}
-                          for jname, (convention, angle_names, rows) in joint_rows.items() if jname in allowed}
-            doc = {"suit": s.suit, "seq": s.seq, "time": s.time, "segments": seg_json, "joints": joint_json}
-            # validating the plain dict and serialising the model (both in pydantic-core) is
-            # ~3x cheaper than model_construct per segment plus json.dumps, and proves the schema
-            frame = _VALIDATE(doc)
-            data = _SERIALIZE(frame)
-            out.append(AssembledFrame(frame, data, s.names))
+            template, dcols = self._plan(self._allowed_joints(present, joints), jnames, widths, joints)
+            rows = [self.col[name] for name in s.names]
+            if finite_qp[k] and finite_deg[k, dcols].all() and not self.pydantic_encoding:
+                data = (template % (s.suit, int(s.seq), float(s.time), *table[k].ravel().tolist(),
+                                    *deg[k, dcols].tolist())).encode()
+                frame = LazySkeletonFrame.from_json(s.suit, int(s.seq), float(s.time), data)
+            else:  # NaN/inf somewhere: pydantic's own encoding (null) — rare, exact
+                frame, data = self._pydantic_frame(s, k, qr, pr, joints, self._allowed_joints(present, joints))
+            out.append(AssembledFrame(frame, data, s.names, qr[k, rows].tolist(), s.status))
         return out
+
+    def _plan(self, allowed: frozenset, jnames: list[str], widths: list[int], joints: dict):
+        """The template and the columns of the flat angle table for one set of allowed joints."""
+        key = (allowed, tuple(jnames))
+        plan = self._plans.get(key)
+        if plan is None:
+            chosen, cols, start = [], [], 0
+            for j, w in zip(jnames, widths):
+                if j in allowed:
+                    chosen.append((j, joints[j].convention, tuple(joints[j].names)))
+                    cols.extend(range(start, start + w))
+                start += w
+            plan = (self._encoder.template(tuple(chosen)), np.array(cols, dtype=np.intp))
+            if len(self._plans) < 256:
+                self._plans[key] = plan
+        return plan
+
+    def _pydantic_frame(self, s: SuitInput, k: int, qr, pr, joints: dict, allowed: frozenset):
+        """The reference encoding: a plain dict validated and serialised by pydantic-core."""
+        seg_json = {name: {"orientation": qr[k, j].tolist(), "position": pr[k, j].tolist(),
+                           "status": s.status.get(name, "missing")} for j, name in enumerate(self.names)}
+        joint_json = {}
+        for jname, series in joints.items():
+            if jname in allowed:
+                d = np.broadcast_to(series.degrees, (len(qr), len(series.names)))[k]
+                joint_json[jname] = {"convention": series.convention, "names": list(series.names),
+                                     "degrees": np.round(d, ANGLE_DECIMALS).tolist()}
+        doc = {"suit": s.suit, "seq": s.seq, "time": s.time, "segments": seg_json, "joints": joint_json}
+        frame = _VALIDATE(doc)
+        return frame, _SERIALIZE(frame)
 
     def _allowed_joints(self, present: frozenset, joints: dict) -> frozenset:
         """Joints whose segments all have data (asks ``joint_angles`` once per distinct set)."""

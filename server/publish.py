@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 
 import zenoh
 
@@ -40,18 +41,22 @@ class Publishers:
             pub = self._pose[suit] = self.session.declare_publisher(keys.pose(suit), encoding=JSON)
         pub.put(data)
 
-    def orientations(self, suit: str, frame, names) -> None:
-        """One SegmentOrientation message per segment of ``names`` (segments with data in ``frame``)."""
+    def orientations(self, suit: str, time: float, names, orientations, status) -> None:
+        """One SegmentOrientation message per segment of ``names`` (segments with data in the
+        frame), from the frame's rounded ``orientations`` (one ``[w,x,y,z]`` per name) and
+        ``status`` (name → status)."""
         head = f'{{"suit":"{suit}","segment":"'
-        tail_time = f'","time":{frame.time!r},"orientation":'
-        for name in names:
+        tail_time = f'","time":{float(time)!r},"orientation":['
+        for name, q in zip(names, orientations):
             pub = self._orientation.get((suit, name))
             if pub is None:
                 pub = self._orientation[(suit, name)] = self.session.declare_publisher(
                     keys.orientation(suit, name), encoding=JSON)
-            seg = frame.segments[name]
-            # the frame's rounded values, formatted by hand (the SegmentOrientation schema)
-            pub.put(f'{head}{name}{tail_time}{json.dumps(seg.orientation)},"status":"{seg.status}"}}'.encode())
+            # formatted by hand (the SegmentOrientation schema); a non-finite value is written as
+            # null, as pydantic writes it
+            body = "%r,%r,%r,%r" % tuple(q) if all(map(math.isfinite, q)) else ",".join(
+                "null" if not math.isfinite(v) else repr(v) for v in q)
+            pub.put(f'{head}{name}{tail_time}{body}],"status":"{status.get(name, "missing")}"}}'.encode())
 
     def _on_query(self, query: zenoh.Query) -> None:
         try:

@@ -38,7 +38,7 @@ import numpy as np
 import estimators
 import skeleton
 from server.clock import ClockAligner
-from server.frames import FrameAssembler, MountMap, SegmentHistory, SuitInput, slerp_many
+from server.frames import FrameAssembler, LazySkeletonFrame, MountMap, SegmentHistory, SuitInput, slerp_many
 from server.ingest import Ingest, LivelinessItem, SampleItem, WorkQueue
 from server.interface import CalibrationRefused, FrameListener, UnknownSuit
 from server.schemas import (
@@ -461,7 +461,8 @@ class Runtime:
             rate = self.config.orientation_rate_hz
             if rate is None or now_wall - suit.last_orientation_time >= 1.0 / rate - 1e-4:
                 suit.last_orientation_time = now_wall
-                self.publishers.orientations(suit.name, frame, assembled.names)
+                self.publishers.orientations(suit.name, frame.time, assembled.names, assembled.orientations,
+                                             assembled.status)
         if self.recorder is not None:
             self.recorder.frame(frame, data)
         for listener in list(self._listeners):
@@ -543,7 +544,10 @@ class Runtime:
 
     def latest_frame(self, suit: str) -> SkeletonFrame | None:
         with self._lock:
-            return self._require(suit).latest
+            s = self._require(suit)
+            if isinstance(s.latest, LazySkeletonFrame):  # a plain, validated model for the API
+                s.latest = s.latest.full()
+            return s.latest
 
     def add_frame_listener(self, listener: FrameListener) -> Callable[[], None]:
         with self._lock:

@@ -152,3 +152,97 @@ def test_rotation_table_readings_are_those_of_a_rigid_sensor_on_the_turning_tabl
     assert np.degrees(qt.angle_between(q, chunk.q_sensor[-1])) < 1.0  # one step at the reversal
     yaw_rate = qt.rotate(chunk.q_sensor, chunk.gyr)[:, 2]
     assert set(np.round(np.degrees(np.unique(np.abs(yaw_rate))), 6)) == {0.0, 90.0}
+
+
+def _assembler_inputs(model, rng):
+    """Suits covering the encoder's cases: full and partial, calibrated or not, stale segments,
+    values small enough to print with an exponent (``1e-06``), a negative zero."""
+    from server.frames import SuitInput
+
+    names = [s.name for s in model.segments]
+    chunks = simulate_suit(model, "still", 2.5, seed=5)
+    window = slice(20, 220)
+    cal = skeleton.calibrate(model, "n-pose", {n: c.q_sensor[window] for n, c in chunks.items()},
+                             {n: c.gyr[window] for n, c in chunks.items()})
+    mounts = MountMap(cal, names)
+    partial = [n for n in names if n not in ("head", "hand_l", "forearm_l")]
+    tiny = np.array([1.0, 1e-6, -3e-7, 2.5e-6])
+    suits = []
+    for k, (segs, m) in enumerate([(names, None), (names, mounts), (partial, None), (partial, mounts),
+                                   (["pelvis"], None), ([], None)]):
+        q = qt.normalize(rng.normal(size=(len(segs), 4))) if segs else np.zeros((0, 4))
+        if k == 0:
+            q[0] = tiny / np.linalg.norm(tiny)
+            q[1] = [1.0, -0.0, 0.0, 0.0]
+        status = {n: ("stale" if i % 4 == 3 else "ok" if m is not None else "uncalibrated")
+                  for i, n in enumerate(segs)}
+        suits.append(SuitInput(f"s-{k}", 7 * k, 1765600000.0 + k / 3, list(segs), q, status, m))
+    return suits
+
+
+def test_templated_frame_json_has_the_keys_order_and_values_of_the_pydantic_encoding_and_validates():
+    import json as _json
+
+    from server.frames import FrameAssembler, LazySkeletonFrame
+
+    model = skeleton.load_preset("full_body")
+    ja = lambda m, q: skeleton.joint_angles(m, q, unwrap=False)  # noqa: E731
+    fast = FrameAssembler(model, skeleton.forward_kinematics, ja)
+    reference = FrameAssembler(model, skeleton.forward_kinematics, ja, pydantic_encoding=True)
+    suits = _assembler_inputs(model, np.random.default_rng(3))
+    made, ref = fast.build(suits), reference.build(suits)
+    assert len(made) == len(ref) == len(suits)
+    for s, m, r in zip(suits, made, ref):
+        assert isinstance(m.frame, LazySkeletonFrame) and not isinstance(r.frame, LazySkeletonFrame)
+        ours, theirs = _json.loads(m.json), _json.loads(r.json)
+        assert ours == theirs                                   # same values
+        assert _key_paths(ours) == _key_paths(theirs)           # same keys in the same order
+        assert SkeletonFrame.model_validate_json(m.json) == r.frame
+        assert set(ours["segments"]) == {x.name for x in model.segments}
+        assert {n: v["status"] for n, v in ours["segments"].items()} == {
+            x.name: s.status.get(x.name, "missing") for x in model.segments}
+        assert m.orientations == [ours["segments"][n]["orientation"] for n in s.names]
+    assert "e-0" in made[0].json.decode()  # the exponent spelling was exercised
+    assert made[2].frame.joints.keys() < made[0].frame.joints.keys()  # partial suits lose joints
+
+
+def _key_paths(doc, prefix=()):
+    out = []
+    if isinstance(doc, dict):
+        for k, v in doc.items():
+            out.append(prefix + (k,))
+            out.extend(_key_paths(v, prefix + (k,)))
+    return out
+
+
+def test_lazy_frame_routes_by_suit_seq_time_without_parsing_and_parses_to_the_validated_frame_on_use():
+    from server.frames import FrameAssembler
+
+    model = skeleton.load_preset("full_body")
+    asm = FrameAssembler(model, skeleton.forward_kinematics, lambda m, q: skeleton.joint_angles(m, q, unwrap=False))
+    (m, *_rest) = asm.build(_assembler_inputs(model, np.random.default_rng(4)))
+    f = m.frame
+    assert (f.suit, f.seq, f.time) == ("s-0", 0, 1765600000.0)
+    assert "segments" not in f.__dict__ and "joints" not in f.__dict__
+    full = SkeletonFrame.model_validate_json(m.json)
+    assert f.segments == full.segments and f.joints == full.joints
+    assert f == full and f.model_dump() == full.model_dump()
+    assert f.model_dump_json() == full.model_dump_json()
+    chosen = {k: v for k, v in f.segments.items() if k == "pelvis"}
+    assert list(f.model_copy(update={"segments": chosen}).segments) == ["pelvis"]
+
+
+def test_frames_with_non_finite_values_fall_back_to_pydantic_and_stay_valid_json():
+    import json as _json
+
+    from server.frames import FrameAssembler, SuitInput
+
+    model = skeleton.load_preset("full_body")
+    asm = FrameAssembler(model, skeleton.forward_kinematics, lambda m, q: skeleton.joint_angles(m, q, unwrap=False))
+    names = [s.name for s in model.segments]
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (len(names), 1))
+    q[names.index("thigh_l")] = 0.0  # zero quaternion: NaN positions and angles downstream
+    (m,) = asm.build([SuitInput("s1", 0, 1.0, names, q, {n: "ok" for n in names}, None)])
+    doc = _json.loads(m.json)  # strict JSON: no NaN literal
+    assert doc["segments"]["shank_l"]["position"] == [None, None, None]
+    assert doc["segments"]["pelvis"]["position"] == m.frame.segments["pelvis"].position
