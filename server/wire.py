@@ -2,7 +2,9 @@
 
 ``decode_batch`` turns one zenoh payload into a :class:`Batch` or raises :class:`WireError` with
 a short ``reason`` code; it parses the samples with a single ``numpy.frombuffer`` over a
-structured dtype (no per-sample Python loop).  :class:`StreamChecker` compares consecutive
+structured dtype (no per-sample Python loop).  ``decode_batches`` decodes many payloads of one
+stream at once (offline reads), with the same dtypes and checks, falling back to ``decode_batch``
+for any payload that is not a plain valid batch.  :class:`StreamChecker` compares consecutive
 batches of one node (sequence numbers, timestamps, clock id).
 
 This module must never raise anything but ``WireError`` from ``decode_batch`` whatever the

@@ -1,13 +1,15 @@
 """Benchmark of ``bodycap reprocess`` on a simulated 15-segment session (target: ≥ 200× real time).
 
-Run: ``.venv/bin/python tests/bench/bench_reprocess.py [--seconds 60] [--zstd-level N]``.
+Run: ``.venv/bin/python tests/bench/bench_reprocess.py [--seconds 60] [--zstd-level N] [--no-thread]``.
 
 Records a simulated full-body suit (15 segments × 100 Hz, walking) through the real Recorder,
 then times each phase of ``server.reprocess.run`` in this one process (one core): reading the
-raw payloads (one pass that also keeps the ``/raw`` messages for the copy), estimation (one
+raw payloads (``sessions.load_session(keep_raw=True)``: one pass that also keeps the ``/raw``
+messages for the copy, payloads decoded together by ``wire.decode_batches``), estimation (one
 ``estimators.FilterBank`` of 15 instances, stepped sample after sample), calibration +
 kinematics, writing the output session (frames encoded a block at a time, zstd level
-``reprocess.OUTPUT_ZSTD_LEVEL``).  Beside it, the peers: the bare
+``reprocess.OUTPUT_ZSTD_LEVEL``, chunks compressed in a worker thread unless ``--no-thread``).
+Besides wall time it prints the CPU time of the whole run (all threads): the one-core figure.  Beside it, the peers: the bare
 FilterBank stepping the same arrays (the estimation floor of this design) and ``vqf.offlineVQF``
 (C++) over the same samples, one segment after another.  Prints figures only; asserts nothing.
 """
@@ -29,6 +31,8 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=60.0, help="session length (default 60 s)")
     ap.add_argument("--zstd-level", type=int, default=None,
                     help="zstd level of the output's chunks (default reprocess.OUTPUT_ZSTD_LEVEL)")
+    ap.add_argument("--no-thread", action="store_true",
+                    help="compress output chunks in the calling thread (reprocess.COMPRESS_IN_THREAD off)")
     args = ap.parse_args()
 
     import numpy as np
@@ -38,6 +42,8 @@ def main() -> None:
 
     if args.zstd_level is not None:
         reprocess.OUTPUT_ZSTD_LEVEL = args.zstd_level
+    if args.no_thread:
+        reprocess.COMPRESS_IN_THREAD = False
 
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
@@ -45,16 +51,20 @@ def main() -> None:
         print(f"session: 15 segments x 100 Hz x {args.seconds:g} s, {path.stat().st_size / 1e6:.1f} MB "
               f"(recorded in {time.perf_counter() - t:.1f} s)")
         out = Path(tmp) / "out.mcap"
+        cpu = time.process_time()
         report = reprocess.run(path, out)
+        cpu = time.process_time() - cpu
         dur = report.duration_s
         print(f"output: {report.frames} frames, {out.stat().st_size / 1e6:.1f} MB "
-              f"(zstd level {reprocess.OUTPUT_ZSTD_LEVEL})")
+              f"(zstd level {reprocess.OUTPUT_ZSTD_LEVEL}, "
+              f"{'worker thread' if reprocess.COMPRESS_IN_THREAD else 'no thread'})")
         compute = report.seconds["read"] + report.seconds["estimate"] + report.seconds["calibrate+kinematics"]
         print(f"\n{'phase':24s} {'seconds':>8s} {'x real time':>12s}")
         for phase, sec in report.seconds.items():
             print(f"{phase:24s} {sec:8.2f} {dur / sec:12.0f}")
         print(f"{'compute (no output)':24s} {compute:8.2f} {dur / compute:12.0f}")
         print(f"{'end to end':24s} {sum(report.seconds.values()):8.2f} {report.realtime_factor:12.0f}")
+        print(f"{'end to end, CPU time':24s} {cpu:8.2f} {dur / cpu:12.0f}   (one core: all threads' CPU)")
         print(f"{'target':24s} {'':8s} {200:12d}")
 
         # peers on the same samples

@@ -89,3 +89,26 @@ def test_load_session_segments_equal_the_batches_decoded_one_by_one(tmp_path):
         gyr = np.concatenate([b.gyr for _, b, _ in batches])
         assert np.array_equal(s.t_us, t) and np.array_equal(s.time_s, ts) and np.array_equal(s.seq, seq)
         assert np.array_equal(s.gyr, gyr) and (s.batches, s.bad_batches) == (len(batches), 0)
+
+
+def test_decode_batches_equals_decode_batch_on_randomly_damaged_payloads():
+    rng = np.random.default_rng(61)
+    good = _payloads()[:10]
+    payloads: list = [None, 7, "text"]  # not bytes-like: bad_type, as decode_batch says
+    for _ in range(300):
+        p = bytearray(good[int(rng.integers(len(good)))])
+        for _ in range(int(rng.integers(0, 3))):
+            p[int(rng.integers(len(p)))] ^= 1 << int(rng.integers(8))
+        if rng.random() < 0.1:
+            p = p[: int(rng.integers(len(p)))]
+        payloads.append(bytes(p))
+    dec = wire.decode_batches(payloads)
+    ref = []
+    for i, p in enumerate(payloads):
+        try:
+            ref.append((i, len(wire.decode_batch(p).t_us), None))
+        except wire.WireError as err:
+            ref.append((i, 0, err.reason))
+    errors = dict((i, e.reason) for i, e in dec.errors)
+    assert [(i, int(dec.counts[i]), errors.get(i)) for i in range(len(payloads))] == ref
+    assert any(r for *_, r in ref) and not all(r for *_, r in ref)
