@@ -68,7 +68,7 @@ class LeanWriter:
     """Writes MCAP to a binary stream; ``chunk_size`` bytes (uncompressed) per chunk."""
 
     def __init__(self, stream: IO[bytes], chunk_size: int = 64 * 1024, zstd_level: int = 3,
-                 compress_in_thread: bool = False):
+                 compress_in_thread: bool = False, zstd_params: Mapping[str, int] | None = None):
         self._out = stream
         # compress_in_thread: chunks are compressed by one worker thread (zstandard releases the
         # GIL) while the caller fills the next one; written in order when done (offline writes)
@@ -80,7 +80,9 @@ class LeanWriter:
             self._pool = ThreadPoolExecutor(1, thread_name_prefix="mcap-zstd")
         self._pos = 0
         self._chunk_size = int(chunk_size)
-        self._zstd = zstandard.ZstdCompressor(level=zstd_level)
+        # zstd_params: zstandard.ZstdCompressionParameters fields overriding those of zstd_level
+        self._zstd = zstandard.ZstdCompressor(level=zstd_level) if not zstd_params else zstandard.ZstdCompressor(
+            compression_params=zstandard.ZstdCompressionParameters.from_level(zstd_level, **zstd_params))
         self._schemas: dict[int, bytes] = {}    # id → record
         self._channels: dict[int, bytes] = {}
         self._chunk = bytearray()

@@ -357,6 +357,9 @@ def frames(est: Estimates, model, steps: list[CalibrationStep], rate_hz: float =
 
 FRAMES_PER_BLOCK = 500   # frames encoded per call of the batch writer (about 11 MB of text)
 OUTPUT_ZSTD_LEVEL = 1    # level 3 (the recorder's) costs ~2x the time for ~5 % fewer bytes here
+# level 1 with a 1 MB window, a smaller hash table and 7-byte minimum matches: on these fixed-width
+# JSON rows ~15 % faster than plain level 1 for the same ratio (docs/sessions.md, "Performance")
+OUTPUT_ZSTD_PARAMS = {"window_log": 20, "hash_log": 12, "min_match": 7}
 COMPRESS_IN_THREAD = True  # output chunks compressed by a worker thread while the next block is formatted
 
 
@@ -375,7 +378,8 @@ def write_session(out: Path, data: sessions.SessionData, series: FrameSeries, ex
     config = {**sessions.decode_meta(data.metadata.get(fmt.META_CONFIG, {})), **extra_config}
     writer = fmt.SessionWriter(out, suit=data.suit, session_id=out.stem, start_ns=start_ns, labels=labels,
                                config=config, chunk_size=1024 * 1024,
-                               zstd_level=OUTPUT_ZSTD_LEVEL, compress_in_thread=COMPRESS_IN_THREAD)
+                               zstd_level=OUTPUT_ZSTD_LEVEL, compress_in_thread=COMPRESS_IN_THREAD,
+                               zstd_params=OUTPUT_ZSTD_PARAMS)
     try:
         if copy_raw:
             wanted = ("/raw/", "/imu/") if copy_imu else ("/raw/",)

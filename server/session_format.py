@@ -496,7 +496,8 @@ class SessionWriter:
     def __init__(self, path: Path, *, suit: str, session_id: str, start_ns: int,
                  labels: Mapping[str, Any] | None = None, config: Mapping[str, Any] | None = None,
                  chunk_size: int = CHUNK_SIZE, versions: Mapping[str, str] | None = None,
-                 zstd_level: int = 3, compress_in_thread: bool = False):
+                 zstd_level: int = 3, compress_in_thread: bool = False,
+                 zstd_params: Mapping[str, int] | None = None):
         self.path = Path(path)
         self.suit = suit
         self.session_id = session_id
@@ -511,7 +512,7 @@ class SessionWriter:
         self._file = open(self.path, "xb", buffering=256 * 1024)
         try:
             self._writer = LeanWriter(self._file, chunk_size=chunk_size, zstd_level=zstd_level,
-                                      compress_in_thread=compress_in_thread)
+                                      compress_in_thread=compress_in_thread, zstd_params=zstd_params)
             self._writer.start(profile=PROFILE, library=f"bodycap {_version()}")
             self._schemas: dict[str, int] = {}
             self._channels: dict[str, int] = {}
