@@ -222,9 +222,13 @@ class LazySkeletonFrame(SkeletonFrame):
 
     @classmethod
     def from_json(cls, suit: str, seq: int, time: float, data: bytes) -> LazySkeletonFrame:
-        frame = cls.model_construct(suit=suit, seq=seq, time=time)
-        frame.__dict__.pop("joints", None)  # absent until parsed (see __getattr__)
-        frame._json = data
+        # what model_construct does, without its per-call signature inspection (~30 µs)
+        frame = cls.__new__(cls)
+        setattr_ = object.__setattr__
+        setattr_(frame, "__dict__", {"suit": suit, "seq": seq, "time": time})  # segments/joints: on use
+        setattr_(frame, "__pydantic_fields_set__", {"suit", "seq", "time"})
+        setattr_(frame, "__pydantic_extra__", None)
+        setattr_(frame, "__pydantic_private__", {"_json": data})
         return frame
 
     def materialize(self) -> LazySkeletonFrame:
@@ -274,15 +278,16 @@ class AssembledFrame:
 
 def _lit(value) -> str:
     """A JSON literal for a template (``%`` escaped for %-formatting)."""
-    return json.dumps(value).replace("%", "%%")
+    return json.dumps(value, separators=(",", ":")).replace("%", "%%")
 
 
 class FrameEncoder:
     """The frame JSON, built directly from arrays with one ``%``-template per joint set.
 
     The output is the JSON of ``SkeletonFrame.model_validate(doc).model_dump_json()`` — same keys
-    in the same order, same float values (Python's shortest round-trip ``repr``; pydantic writes
-    the same numbers, sometimes spelt differently, e.g. ``1e-06`` vs ``1e-6``) — proven by
+    in the same order, same float values, spelt with fixed decimals (``%.6f`` of a value already
+    rounded to 6 decimals parses back to exactly that double; twice as fast as ``repr``; pydantic
+    spells the same number ``0.5``, we ``0.500000``) — proven by
     tests/test_pipeline_units.py.  Non-finite values (which pydantic writes as ``null``) are the
     caller's to route to the pydantic path.
     """
@@ -295,10 +300,11 @@ class FrameEncoder:
         """``joints``: ``((name, convention, angle_names), ...)`` in output order."""
         t = self._templates.get(joints)
         if t is None:
-            segs = ",".join(f'{_lit(n)}:{{"orientation":[%r,%r,%r,%r],"position":[%r,%r,%r],"status":"%s"}}'
+            q, p, a = f"%.{Q_DECIMALS}f", f"%.{POS_DECIMALS}f", f"%.{ANGLE_DECIMALS}f"
+            segs = ",".join(f'{_lit(n)}:{{"orientation":[{q},{q},{q},{q}],"position":[{p},{p},{p}],"status":"%s"}}'
                             for n in self.names)
-            js = ",".join(f'{_lit(j)}:{{"convention":{_lit(c)},"names":{_lit(list(a))},"degrees":['
-                          + ",".join(["%r"] * len(a)) + "]}" for j, c, a in joints)
+            js = ",".join(f'{_lit(j)}:{{"convention":{_lit(c)},"names":{_lit(list(names))},"degrees":['
+                          + ",".join([a] * len(names)) + "]}" for j, c, names in joints)
             t = '{"suit":"%s","seq":%d,"time":%r,"segments":{' + segs + '},"joints":{' + js + '}}'
             if len(self._templates) < 256:
                 self._templates[joints] = t
@@ -359,7 +365,10 @@ class FrameAssembler:
         q_seg = {name: q_all[:, j] for j, name in enumerate(names)}
         root = suits[0].root_position
         fk = self._fk(self.model, q_seg) if root is None else self._fk(self.model, q_seg, root_position=root)
-        positions = np.stack([np.broadcast_to(fk[name], (n, 3)) for name in names], axis=1)
+        rows = [fk[name] for name in names]
+        if any(r.shape != (n, 3) for r in rows):
+            rows = [np.broadcast_to(r, (n, 3)) for r in rows]
+        positions = np.stack(rows, axis=1)
         joints = self._ja(self.model, q_seg)
         qr = np.round(q_all, Q_DECIMALS)
         pr = np.round(positions, POS_DECIMALS)

@@ -103,11 +103,6 @@ def joint_rotation(joint: Joint, anatomical_rad: np.ndarray) -> np.ndarray:
     return from_sequence(joint.sequence, np.asarray(anatomical_rad, dtype=float) * np.asarray(joint.signs))
 
 
-def _stack(arrays: list[np.ndarray]) -> np.ndarray:
-    """Stack ``(..., 4)`` arrays of broadcastable leading shapes into ``(..., n, 4)``."""
-    return np.stack(np.broadcast_arrays(*arrays), axis=-2)
-
-
 def _tait_bryan(seq: str, r: np.ndarray) -> np.ndarray:
     """Intrinsic angles (rad) of rotation matrices ``(..., 3, 3)`` — as :func:`to_sequence`."""
     i, j, k = ("xyz".index(c) for c in seq)
@@ -118,20 +113,35 @@ def _tait_bryan(seq: str, r: np.ndarray) -> np.ndarray:
     return np.stack([first, middle, third], axis=-1)
 
 
+def _unit_stack(q_segments: dict[str, np.ndarray], names: list[str]) -> np.ndarray:
+    """``unit_or_nan`` of the named orientations stacked on axis -2: ``(..., len(names), 4)``.
+
+    One normalisation for all segments (same arithmetic per row as one call per segment);
+    inputs of different (broadcastable) leading shapes are broadcast first.
+    """
+    arrays = [np.asarray(q_segments[n], dtype=float) for n in names]
+    shape = arrays[0].shape
+    if any(a.shape != shape for a in arrays):
+        arrays = np.broadcast_arrays(*arrays)
+    return unit_or_nan(np.stack(arrays, axis=-2))
+
+
 def joint_angles(model: BodyModel, q_segments: dict[str, np.ndarray], *, unwrap: bool = True) -> dict[str, JointAngleSeries]:
     """Angles (degrees) of every joint of ``model`` whose two segments are in ``q_segments``.
 
     With ``unwrap`` (default) the first and third angles are made continuous along axis 0
     (time), so a movement through ±180° gives no jump.  A zero or non-finite quaternion gives
     NaN angles for its joints (never a silent zero).  All joints are computed together (one
-    relative rotation and one matrix per joint, stacked).
+    normalisation of every segment, one relative rotation and one matrix per joint, stacked).
     """
     joints = [j for j in model_joints(model) if j.parent in q_segments and j.child in q_segments]
     if not joints:
         return {}
-    unit = {name: unit_or_nan(q_segments[name]) for name in {j.parent for j in joints} | {j.child for j in joints}}
-    parents = _stack([unit[j.parent] for j in joints])
-    children = _stack([unit[j.child] for j in joints])
+    used = list(dict.fromkeys([j.parent for j in joints] + [j.child for j in joints]))
+    col = {n: i for i, n in enumerate(used)}
+    unit = _unit_stack(q_segments, used)  # (..., U, 4)
+    parents = unit[..., [col[j.parent] for j in joints], :]
+    children = unit[..., [col[j.child] for j in joints], :]
     r = quat.to_matrix(quat.multiply(quat.conjugate(parents), children))  # (..., J, 3, 3)
     raw = np.empty(r.shape[:-2] + (3,))
     for seq in {j.sequence for j in joints}:
@@ -144,14 +154,22 @@ def joint_angles(model: BodyModel, q_segments: dict[str, np.ndarray], *, unwrap:
             for n, j in enumerate(joints)}
 
 
-def _orientations(model: BodyModel, q_segments: dict[str, np.ndarray], lead: tuple[int, ...]) -> np.ndarray:
-    """``(..., S, 4)`` orientations in ``model.order``; a missing segment takes its parent's."""
-    known = {k: unit_or_nan(v) for k, v in q_segments.items() if k in model}
-    orient: dict[str, np.ndarray] = {}
-    for name in model.order:
+def _orientations(model: BodyModel, q_segments: dict[str, np.ndarray], lead: tuple[int, ...],
+                  order: tuple[str, ...]) -> np.ndarray:
+    """``(..., S, 4)`` orientations in ``order``; a missing segment takes its parent's (the
+    root: identity)."""
+    known = [n for n in order if n in q_segments]
+    source: dict[str, int] = {}
+    for name in order:  # index into [known..., identity]
         parent = model.segment(name).parent
-        orient[name] = known.get(name, orient[parent] if parent else quat.identity(lead))
-    return np.stack([np.broadcast_to(orient[n], lead + (4,)) for n in model.order], axis=-2)
+        source[name] = known.index(name) if name in q_segments else (source[parent] if parent else len(known))
+    rows = [np.asarray(q_segments[n], dtype=float) for n in known]
+    if any(r.shape != lead + (4,) for r in rows):
+        rows = [np.broadcast_to(r, lead + (4,)) for r in rows]
+    rows.append(quat.identity(lead))
+    table = np.stack(rows, axis=-2)
+    table[..., :len(known), :] = unit_or_nan(table[..., :len(known), :])
+    return table[..., [source[n] for n in order], :]
 
 
 def forward_kinematics(model: BodyModel, q_segments: dict[str, np.ndarray],
@@ -168,13 +186,18 @@ def forward_kinematics(model: BodyModel, q_segments: dict[str, np.ndarray],
     root_position = np.asarray(root_position, dtype=float)
     shapes = [np.shape(v)[:-1] for k, v in q_segments.items() if k in model]
     lead = np.broadcast_shapes(*shapes, root_position.shape[:-1])
-    r = quat.to_matrix(_orientations(model, q_segments, lead))  # (..., S, 3, 3)
-    col = {n: i for i, n in enumerate(model.order)}
+    order = model.order
+    r = quat.to_matrix(_orientations(model, q_segments, lead, order))  # (..., S, 3, 3)
+    col = {n: i for i, n in enumerate(order)}
+    rest = order[1:]
+    # every segment's offset rotated by its parent at once, then summed down the tree
+    pcols = [col[model.segment(n).parent] for n in rest]
+    offsets = np.stack([model.offset_of(n) for n in rest]) if rest else np.zeros((0, 3))
+    step = (r[..., pcols, :, :] @ offsets[:, :, None])[..., 0]  # (..., S-1, 3)
     pos: dict[str, np.ndarray] = {model.root.name: np.broadcast_to(root_position, lead + (3,)).copy()}
-    for name in model.order[1:]:
-        parent = model.segment(name).parent
-        pos[name] = pos[parent] + r[..., col[parent], :, :] @ model.offset_of(name)
-    return {n: pos[n] for n in model.order}
+    for i, name in enumerate(rest):
+        pos[name] = pos[model.segment(name).parent] + step[..., i, :]
+    return {n: pos[n] for n in order}
 
 
 def distal_positions(model: BodyModel, q_segments: dict[str, np.ndarray],

@@ -202,7 +202,8 @@ def test_templated_frame_json_has_the_keys_order_and_values_of_the_pydantic_enco
         assert {n: v["status"] for n, v in ours["segments"].items()} == {
             x.name: s.status.get(x.name, "missing") for x in model.segments}
         assert m.orientations == [ours["segments"][n]["orientation"] for n in s.names]
-    assert "e-0" in made[0].json.decode()  # the exponent spelling was exercised
+    text = made[0].json.decode()
+    assert "[1.000000,0.000001,-0.000000,0.000002]" in text  # tiny values and -0.0 were exercised
     assert made[2].frame.joints.keys() < made[0].frame.joints.keys()  # partial suits lose joints
 
 

@@ -167,3 +167,60 @@ def test_a_single_frame_gives_principal_values_equal_to_each_frame_of_a_series()
             assert a.degrees.shape == (3,)
             assert np.all(np.abs(a.degrees) <= 180.0 + 1e-9)
             np.testing.assert_allclose(a.degrees, series[j].degrees[k], atol=1e-9, err_msg=j)
+
+
+# --- the batched implementation against a plain per-segment one (the previous code) -----------
+def _reference_fk(model, q_segments, root_position=None):
+    from skeleton.rotations import unit_or_nan
+
+    root = np.asarray((0.0, 0.0, model.root_height) if root_position is None else root_position, dtype=float)
+    lead = np.broadcast_shapes(*[np.shape(v)[:-1] for k, v in q_segments.items() if k in model], root.shape[:-1])
+    orient = {}
+    for name in model.order:
+        parent = model.segment(name).parent
+        orient[name] = unit_or_nan(q_segments[name]) if name in q_segments else (
+            orient[parent] if parent else quat.identity(lead))
+    pos = {model.root.name: np.broadcast_to(root, lead + (3,))}
+    for name in model.order[1:]:
+        parent = model.segment(name).parent
+        pos[name] = pos[parent] + np.broadcast_to(quat.to_matrix(orient[parent]), lead + (3, 3)) @ model.offset_of(name)
+    return pos
+
+
+def _reference_angles(model, q_segments):
+    from skeleton.kinematics import model_joints
+    from skeleton.rotations import unit_or_nan
+
+    out = {}
+    for j in model_joints(model):
+        if j.parent in q_segments and j.child in q_segments:
+            rel = quat.multiply(quat.conjugate(unit_or_nan(q_segments[j.parent])), unit_or_nan(q_segments[j.child]))
+            out[j.name] = np.degrees(to_sequence(j.sequence, rel) * np.array(j.signs))
+    return out
+
+
+@pytest.mark.parametrize("case", ["suits", "series", "missing", "broadcast", "bad"])
+def test_batched_kinematics_equal_a_per_segment_computation_to_1e_12(case):
+    model = load_preset("full_body", height_m=1.8)
+    rng = np.random.default_rng(7)
+    names = list(model.order)
+    shape = {"suits": (20,), "series": (50,), "missing": (4,), "broadcast": (6,), "bad": (5,)}[case]
+    q = {n: quat.normalize(rng.normal(size=shape + (4,))) * rng.uniform(0.5, 2.0) for n in names}
+    if case == "missing":
+        for n in ("head", "thigh_l", "hand_r", "pelvis"):
+            del q[n]
+    if case == "broadcast":
+        q["torso"] = quat.normalize(rng.normal(size=4))
+    if case == "bad":
+        q["shank_r"][1] = 0.0
+        q["torso"][2, 0] = np.nan
+    fk, ref = forward_kinematics(model, q), _reference_fk(model, q)
+    assert list(fk) == names
+    for n in names:
+        np.testing.assert_allclose(fk[n], ref[n], atol=1e-12, rtol=0)
+    angles, ref_angles = joint_angles(model, q, unwrap=False), _reference_angles(model, q)
+    assert set(angles) == set(ref_angles) and angles
+    for j, series in angles.items():
+        np.testing.assert_allclose(series.degrees, ref_angles[j], atol=1e-12, rtol=0)
+    if case == "bad":
+        assert np.isnan(fk["foot_r"][1]).all() and not np.isnan(fk["foot_r"][0]).any()
