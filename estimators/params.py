@@ -117,7 +117,7 @@ class PaperParams(_Record):
     """σ_ω of eq. 7 per 100 Hz sample, rad/s; Q = σ_ω²·(Δt/2)²·Ξ Ξᵀ."""
     acc_noise: float = 0.02
     """σ_a: floor of R1 (normalised accelerometer units) so R1 is not singular at rest."""
-    acc_adapt: float = 2.0
+    acc_adapt: float = 0.1
     """k_a of eq. 17 (per m/s² of |‖a‖ − g|); 0 gives the DKF of Sabatelli et al. 2013."""
     mag_noise: float = 0.2
     """σ_m of eq. 7 (normalised magnetometer units)."""
