@@ -47,6 +47,10 @@ class SegmentHistory:
         self._g = np.zeros((2 * self.capacity, 3))
         self._start = 0
         self._end = 0
+        # the newest output as a Python float and a row view (the frame thread's fast path);
+        # +inf while empty so that path is never taken then
+        self.last_t = float("inf")
+        self.last_q = self._q[0]
 
     def __len__(self) -> int:
         return self._end - self._start
@@ -97,11 +101,13 @@ class SegmentHistory:
         self._end += n
         if len(self) > self.capacity:
             self._start = self._end - self.capacity
+        self.last_t = float(self._t[self._end - 1])
+        self.last_q = self._q[self._end - 1]
 
     def bracket(self, t: float) -> tuple[np.ndarray, np.ndarray, float]:
         """``(q0, q1, u)`` with the orientation at ``t`` = slerp(q0, q1, u); held at the ends."""
-        if self._end > self._start and t >= self._t[self._end - 1]:  # the common live case
-            q = self._q[self._end - 1]
+        if t >= self.last_t:  # the common live case (never while empty: last_t is +inf then)
+            q = self.last_q
             return q, q, 0.0
         times = self.times
         i = int(np.searchsorted(times, t, side="right"))

@@ -55,6 +55,7 @@ log = logging.getLogger(__name__)
 NOMINAL_RATE_HZ = 100.0
 RESET_GAP_S = 0.5          # a node-time gap longer than this restarts the segment's filter
 RATE_WINDOW_S = 2.0        # sample rate is measured over this window
+FRAME_BACKLOG_S = 0.05     # a frame thread this far behind catches up (ticks at once); further: skips
 LEFT_GRACE_S = 0.2         # samples arriving this long after a node's token vanished revive it
 LATENCY_BUCKETS_MS = (0.1, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 5.0, 7.5, 10.0, 20.0, 50.0, 100.0, 250.0, 1000.0)
 
@@ -383,16 +384,18 @@ class Runtime:
     # ==========================================================================================
     def _frame_loop(self) -> None:
         period = 1.0 / self.config.frame_rate_hz
+        backlog = max(period, FRAME_BACKLOG_S)  # lateness made up by ticking at once
         next_tick = time.perf_counter()
         while not self._stop.is_set():
             next_tick += period
             wait = next_tick - time.perf_counter()
             if wait > 0:
                 self._stop.wait(wait)
-            elif -wait > period:  # more than a whole period late: skip ticks, count them
-                skipped = int(-wait // period)
+            elif -wait > backlog:  # further behind than the backlog: skip ticks, count them
+                skipped = int((-wait - backlog) // period) + 1
                 self.frames_late += skipped
                 next_tick += skipped * period
+            # else: behind by less than the backlog: tick now and catch up (frames keep the rate)
             try:
                 self.tick(time.time())
             except Exception:
@@ -422,11 +425,17 @@ class Runtime:
                     else:
                         status[name] = "ok" if name in calibrated else "uncalibrated"
                         any_fresh = True
-                    q0, q1, u = seg.history.bracket(frame_time)
                     names.append(name)
-                    q0s.append(q0)
-                    q1s.append(q1)
-                    us.append(u)
+                    h = seg.history
+                    if frame_time >= h.last_t:  # newest output held: bracket's fast path, inlined
+                        q0s.append(h.last_q)
+                        q1s.append(h.last_q)
+                        us.append(0.0)
+                    else:
+                        q0, q1, u = h.bracket(frame_time)
+                        q0s.append(q0)
+                        q1s.append(q1)
+                        us.append(u)
                 if not (any_fresh or suit.last_had_fresh):
                     continue
                 suit.last_had_fresh = any_fresh
