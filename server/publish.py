@@ -1,13 +1,16 @@
 """Zenoh publishers of the server: pose frames, segment orientations, the status queryable.
 
-- ``bodycap/<suit>/pose``: the frame JSON exactly as encoded once by the frame thread;
+- ``bodycap/<suit>/pose``: the frame JSON exactly as encoded once by the frame thread, put with
+  congestion control BLOCK (a frame dropped by zenoh is a lost frame; the cost: a zenoh
+  subscriber that stops reading stalls the frame thread until zenoh closes its link);
 - ``bodycap/<suit>/orientation/<segment>``: :class:`server.schemas.SegmentOrientation` JSON;
 - ``bodycap/<suits>/status`` (queryable): :class:`server.schemas.SuitStatus` JSON, one reply
   per owned suit matching the query (a query for an owned but unknown suit gets an error reply).
 
 Publishers are declared once per key (lazily) and undeclared by :meth:`Publishers.close`.  The
 queryable callback runs on a zenoh thread and only reads the runtime's status (fast, no I/O).
-This module must never import ``api`` or filter code, and never block the frame thread.
+This module must never import ``api`` or filter code, and never block the frame thread beyond
+zenoh's own back-pressure on pose frames.
 """
 
 from __future__ import annotations
@@ -38,7 +41,10 @@ class Publishers:
     def pose(self, suit: str, data: bytes) -> None:
         pub = self._pose.get(suit)
         if pub is None:
-            pub = self._pose[suit] = self.session.declare_publisher(keys.pose(suit), encoding=JSON)
+            # BLOCK: one tick publishes every suit's frame at once (20 suits ≈ 70 KB), more than
+            # zenoh's default transmit queue holds; with DROP 1–2 % of frames were lost there
+            pub = self._pose[suit] = self.session.declare_publisher(
+                keys.pose(suit), encoding=JSON, congestion_control=zenoh.CongestionControl.BLOCK)
         pub.put(data)
 
     def orientations(self, suit: str, time: float, names, orientations, status) -> None:

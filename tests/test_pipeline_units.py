@@ -247,3 +247,27 @@ def test_frames_with_non_finite_values_fall_back_to_pydantic_and_stay_valid_json
     doc = _json.loads(m.json)  # strict JSON: no NaN literal
     assert doc["segments"]["shank_l"]["position"] == [None, None, None]
     assert doc["segments"]["pelvis"]["position"] == m.frame.segments["pelvis"].position
+
+
+def test_frame_thread_catches_up_after_a_stalled_tick_instead_of_skipping_frames():
+    rt = Runtime(None, RuntimeConfig(frame_rate_hz=100.0))
+    calls = []
+
+    def tick(now_wall):  # every 10th tick stalls 25 ms (2.5 periods, within the 50 ms backlog)
+        calls.append(now_wall)
+        if len(calls) % 10 == 0:
+            time.sleep(0.025)
+        return []
+
+    rt.tick = tick
+    rt.start()
+    try:
+        time.sleep(0.3)
+        n0, t0 = len(calls), time.perf_counter()
+        time.sleep(1.2)
+        n1, t1 = len(calls), time.perf_counter()
+    finally:
+        rt.close()
+    rate = (n1 - n0) / (t1 - t0)
+    assert rate > 96.0, f"{rate:.1f} ticks/s, {rt.frames_late} skipped"  # skipping would give ~83
+    assert rt.frames_late == 0
