@@ -381,8 +381,10 @@ class FrameAssembler:
         jnames = list(joints)
         widths = [len(joints[j].names) for j in jnames]
         if jnames:
-            deg = np.round(np.concatenate([np.broadcast_to(joints[j].degrees, (n, w)).reshape(n, w)
-                                           for j, w in zip(jnames, widths)], axis=1), ANGLE_DECIMALS)
+            parts = [joints[j].degrees for j in jnames]
+            if any(d.shape != (n, w) for d, w in zip(parts, widths)):
+                parts = [np.broadcast_to(d, (n, w)).reshape(n, w) for d, w in zip(parts, widths)]
+            deg = np.round(np.concatenate(parts, axis=1), ANGLE_DECIMALS)
         else:
             deg = np.zeros((n, 0))
         finite_qp = np.isfinite(qr).all(axis=(1, 2)) & np.isfinite(pr).all(axis=(1, 2))
