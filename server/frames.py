@@ -11,8 +11,10 @@ Pieces, each usable on its own (tests, benchmarks, offline tools):
   every segment of every suit is one ``einsum`` (falls back to ``Calibration.apply`` when the
   calibration is not of the linear form ``q ↦ h ⊗ q ⊗ m``).
 - :class:`FrameAssembler` — orientations of many suits sharing one body model → forward
-  kinematics and joint angles in one batched call, then :class:`server.schemas.SkeletonFrame`
-  plus its JSON bytes, encoded once per frame and shared by every consumer.
+  kinematics and joint angles in one batched call, then each frame's JSON bytes filled into a
+  template (:class:`FrameEncoder`, equal to the :class:`server.schemas.SkeletonFrame` encoding)
+  and a :class:`LazySkeletonFrame` over them, encoded once per frame and shared by every
+  consumer; no pydantic model is built per frame unless a consumer reads its segments.
 
 This module does arithmetic only: it must never touch zenoh, threads, the filter bank or ``api``.
 """
