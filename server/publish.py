@@ -1,8 +1,9 @@
 """Zenoh publishers of the server: pose frames, segment orientations, the status queryable.
 
 - ``bodycap/<suit>/pose``: the frame JSON exactly as encoded once by the frame thread, put with
-  congestion control BLOCK (a frame dropped by zenoh is a lost frame; the cost: a zenoh
-  subscriber that stops reading stalls the frame thread until zenoh closes its link);
+  congestion control DROP: a zenoh subscriber that cannot keep up misses frames (each frame
+  supersedes the last) instead of stalling the frame thread — and with it every suit, the API
+  streams and the recorder's frame feed, which take frames inside the process;
 - ``bodycap/<suit>/orientation/<segment>``: :class:`server.schemas.SegmentOrientation` JSON;
 - ``bodycap/<suits>/status`` (queryable): :class:`server.schemas.SuitStatus` JSON, one reply
   per owned suit matching the query (a query for an owned but unknown suit gets an error reply).
@@ -41,10 +42,10 @@ class Publishers:
     def pose(self, suit: str, data: bytes) -> None:
         pub = self._pose.get(suit)
         if pub is None:
-            # BLOCK: one tick publishes every suit's frame at once (20 suits ≈ 70 KB), more than
-            # zenoh's default transmit queue holds; with DROP 1–2 % of frames were lost there
+            # DROP, not BLOCK: never let one slow zenoh subscriber stall the frame thread (with
+            # BLOCK it would hold it until zenoh closes that link); see docs/architecture.md
             pub = self._pose[suit] = self.session.declare_publisher(
-                keys.pose(suit), encoding=JSON, congestion_control=zenoh.CongestionControl.BLOCK)
+                keys.pose(suit), encoding=JSON, congestion_control=zenoh.CongestionControl.DROP)
         pub.put(data)
 
     def orientations(self, suit: str, time: float, names, orientations, status) -> None:
