@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import tempfile
 import signal
 import subprocess
 import sys
@@ -72,7 +73,7 @@ def line(name: str, value: float, unit: str, target: float | None = None, better
 class Server:
     def __init__(self, *extra: str):
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
-        self.log = Path(f"/tmp/bodycap-bench-serve-{os.getpid()}-{time.time():.0f}.log")
+        self.log = Path(tempfile.gettempdir()) / f"bodycap-bench-serve-{os.getpid()}-{time.time():.0f}.log"
         self.proc = spawn("serve", "--zenoh-listen", self.endpoint, "--http", "off", "--no-record", *extra,
                           log=self.log)
 
