@@ -19,7 +19,6 @@ import base64
 import csv
 import html
 import io
-import threading
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -247,23 +246,12 @@ def analyze(path: Path) -> Analysis:
                     _t=t, _angles=angles, _mag=mag_series)
 
 
-_cache: dict[Path, tuple[tuple[int, int], dict]] = {}
-_cache_lock = threading.Lock()
+_summary_cache = sessions.FileVersionCache()
 
 
 def summary(path: Path) -> dict[str, Any]:
     """The analysis as JSON-able dict, cached per file version (size, mtime)."""
-    path = Path(path)
-    st = path.stat()
-    key = (st.st_size, st.st_mtime_ns)
-    with _cache_lock:
-        hit = _cache.get(path)
-        if hit and hit[0] == key:
-            return hit[1]
-    result = analyze(path).to_dict()
-    with _cache_lock:
-        _cache[path] = (key, result)
-    return result
+    return _summary_cache.get(path, lambda p, _size: analyze(p).to_dict())
 
 
 # ------------------------------------------------------------------------------------------

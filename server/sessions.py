@@ -234,22 +234,33 @@ def read_metadata(path: Path) -> dict[str, dict[str, str]]:
 # Session info (cached by file size and mtime)
 # ------------------------------------------------------------------------------------------
 
-_cache: dict[Path, tuple[tuple[int, int], SessionInfo]] = {}
-_cache_lock = threading.Lock()
+class FileVersionCache:
+    """Values computed from a file, kept per file version (size, mtime); thread-safe."""
+
+    def __init__(self) -> None:
+        self._values: dict[Path, tuple[tuple[int, int], Any]] = {}
+        self._lock = threading.Lock()
+
+    def get(self, path: Path, compute):
+        """The cached value for this version of ``path``, else ``compute(path, size)`` stored."""
+        path = Path(path)
+        st = path.stat()
+        key = (st.st_size, st.st_mtime_ns)
+        with self._lock:
+            hit = self._values.get(path)
+            if hit and hit[0] == key:
+                return hit[1]
+        value = compute(path, st.st_size)
+        with self._lock:
+            self._values[path] = (key, value)
+        return value
+
+
+_info_cache = FileVersionCache()
 
 
 def read_session_info(path: Path) -> SessionInfo:
-    path = Path(path)
-    st = path.stat()
-    key = (st.st_size, st.st_mtime_ns)
-    with _cache_lock:
-        hit = _cache.get(path)
-        if hit and hit[0] == key:
-            return hit[1].model_copy(deep=True)
-    info = _scan_info(path, st.st_size)
-    with _cache_lock:
-        _cache[path] = (key, info)
-    return info.model_copy(deep=True)
+    return _info_cache.get(path, _scan_info).model_copy(deep=True)
 
 
 def _scan_info(path: Path, size: int) -> SessionInfo:
