@@ -18,7 +18,7 @@
 #include <stddef.h>
 #include <stdint.h>
 
-#define BODYCAP_KERNEL_ABI 2
+#define BODYCAP_KERNEL_ABI 3
 
 /* estimators/params.py and estimators/bank.py constants */
 #define GRAVITY 9.81
@@ -46,7 +46,7 @@ enum {
     P_GYR_NOISE, P_BIAS_WALK, P_BIAS_SIGMA0, P_ACC_NOISE, P_ACC_ADAPT, P_ACC_REJECT, P_MAG_NOISE,
     P_MAG_NORM_TOL, P_ACC_TAU, P_MAG_DIP_TOL, P_MAG_ADAPT, P_MAG_REJECT, P_MAG_REF_TAU,
     P_MAG_NEW_FIELD_S, P_MAG_NEW_MIN_GYR, P_MAG_SETTLE_S, P_REST_GYR, P_REST_GYR_MAX, P_REST_ACC, P_REST_TIME,
-    P_REST_LP_TAU, P_REST_BIAS_NOISE, P_COUNT
+    P_REST_LP_TAU, P_REST_BIAS_NOISE, P_OUTPUT_LEAD, P_COUNT
 };
 
 #ifndef BODYCAP_KERNEL_SRC_SHA
@@ -65,7 +65,7 @@ const char *bodycap_kernel_layout(void)
            "mag_cand_t,mag_cand_ok,mag_calm_t,skipped,mag_skipped,fused,at_rest,acc_rejected,mag_disturbed;"
            "gyr_noise,bias_walk,bias_sigma0,acc_noise,acc_adapt,acc_reject,mag_noise,mag_norm_tol,acc_tau,"
            "mag_dip_tol,mag_adapt,mag_reject,mag_ref_tau,mag_new_field_s,mag_new_min_gyr,mag_settle_s,rest_gyr,"
-           "rest_gyr_max,rest_acc,rest_time,rest_lp_tau,rest_bias_noise";
+           "rest_gyr_max,rest_acc,rest_time,rest_lp_tau,rest_bias_noise,output_lead";
 }
 
 /* ------------------------------------------------------------------ helpers (numpy semantics) */
@@ -182,16 +182,24 @@ static void from_two_vectors(const double *a_in, const double *b_in, double *q)
     double c[3];
     cross(a, b, c);
     double d = ((0.0 + a[0] * b[0]) + a[1] * b[1]) + a[2] * b[2];
-    if (1.0 + d < 1e-9) { /* antiparallel: π about an axis orthogonal to a */
+    if (1.0 + d < 1e-6) { /* (nearly) antiparallel: π about an axis orthogonal to a, then −a onto b */
         static const double ex[3] = {1.0, 0.0, 0.0}, ey[3] = {0.0, 1.0, 0.0};
-        double o[3];
+        double o[3], na_[3] = {-a[0], -a[1], -a[2]}, cr[3], flip[4], rest[4];
         cross(a, ex, o);
-        if (norm3(o) < 1e-6)
+        if (norm3(o) < 1e-3)
             cross(a, ey, o);
-        q[0] = 0.0;
-        q[1] = o[0];
-        q[2] = o[1];
-        q[3] = o[2];
+        flip[0] = 0.0;
+        flip[1] = o[0];
+        flip[2] = o[1];
+        flip[3] = o[2];
+        qnormalize(flip);
+        cross(na_, b, cr);
+        rest[0] = 1.0 - d;
+        rest[1] = cr[0];
+        rest[2] = cr[1];
+        rest[3] = cr[2];
+        qnormalize(rest);
+        qmul(rest, flip, q);
     } else {
         q[0] = 1.0 + d;
         q[1] = c[0];
@@ -586,10 +594,25 @@ int bodycap_bank_step(int64_t n, int64_t k, const int64_t *idx, const double *gy
             s_fused[i] += 1;
         }
     out:
-        q_out[4 * j] = s_q[4 * i];
-        q_out[4 * j + 1] = s_q[4 * i + 1];
-        q_out[4 * j + 2] = s_q[4 * i + 2];
-        q_out[4 * j + 3] = s_q[4 * i + 3];
+        /* FilterBank._output: the state carried forward by output_lead periods along the rate */
+        if (valid) {
+            double h = PRM(P_OUTPUT_LEAD) * dt, v[3], e[4], r[4];
+            v[0] = (g[0] - b[0]) * h;
+            v[1] = (g[1] - b[1]) * h;
+            v[2] = (g[2] - b[2]) * h;
+            qexp(v, e);
+            qmul(s_q + 4 * i, e, r);
+            qnormalize(r);
+            q_out[4 * j] = r[0];
+            q_out[4 * j + 1] = r[1];
+            q_out[4 * j + 2] = r[2];
+            q_out[4 * j + 3] = r[3];
+        } else {
+            q_out[4 * j] = s_q[4 * i];
+            q_out[4 * j + 1] = s_q[4 * i + 1];
+            q_out[4 * j + 2] = s_q[4 * i + 2];
+            q_out[4 * j + 3] = s_q[4 * i + 3];
+        }
     }
     return 0;
 }

@@ -41,6 +41,7 @@ _FLOAT_PARAMS = [
     "gyr_noise", "bias_walk", "bias_sigma0", "acc_noise", "acc_adapt", "acc_reject",
     "mag_noise", "mag_norm_tol", "acc_tau", "mag_dip_tol", "mag_adapt", "mag_reject", "mag_ref_tau",
     "mag_new_field_s", "mag_new_min_gyr", "mag_settle_s", "rest_gyr", "rest_gyr_max", "rest_acc", "rest_time", "rest_lp_tau", "rest_bias_noise",
+    "output_lead",
 ]
 
 INIT_TILT_SIGMA = 0.05  # rad: σ of the tilt taken from the first accelerometer sample
@@ -93,7 +94,7 @@ def initial_orientation(acc: np.ndarray, mag: np.ndarray | None) -> tuple[np.nda
 
 
 # ---------------------------------------------------------------- compiled kernel (ctypes)
-_KERNEL_ABI = 2  # must equal BODYCAP_KERNEL_ABI in _kernel.c
+_KERNEL_ABI = 3  # must equal BODYCAP_KERNEL_ABI in _kernel.c
 _kernel_lib = None
 _kernel_error: str | None = None
 _kernel_loaded = False
@@ -433,7 +434,15 @@ class FilterBank:
             self._update(sel, gyr[run], acc[run], an[run], mag[run], mn[run], mag_ok[run], dt[run])
             self.fused[sel] += 1
         self.fused[idx[init]] += 1
-        return self.q[idx]
+        return self._output(idx, gyr, dt, valid)
+
+    def _output(self, idx, gyr, dt, valid) -> np.ndarray:
+        """What ``step`` reports: the state carried forward by ``output_lead`` sample periods
+        along the current rate (``q ⊗ exp((ω − δ)·lead·Δt)``); skipped samples report the state."""
+        q = self.q[idx]
+        h = np.where(valid, np.asarray(self._param("output_lead", idx), dtype=float) * dt, 0.0)
+        w = np.where(valid[:, None], gyr - self.bias[idx], 0.0)
+        return quat.normalize(quat.multiply(q, quat.exp_map(w * h[:, None])))
 
     def _initialize(self, idx, acc, mag) -> None:
         q0, has_heading = initial_orientation(acc, mag)

@@ -203,9 +203,16 @@ class TwoStageEKF:
         s.fused += 1
         if not s.initialized:
             self._initialize((ax, ay, az), m)
-            return np.array(s.q)
-        self._update((gx, gy, gz), (ax, ay, az), an, m, dt)
-        return np.array(s.q)
+        else:
+            self._update((gx, gy, gz), (ax, ay, az), an, m, dt)
+        return self._output((gx, gy, gz), dt)
+
+    def _output(self, gyr, dt) -> np.ndarray:
+        """The state carried forward by ``output_lead`` sample periods along the current rate."""
+        s = self.state
+        h = self.params.output_lead * dt
+        rot = _qexp((gyr[0] - s.bias[0]) * h, (gyr[1] - s.bias[1]) * h, (gyr[2] - s.bias[2]) * h)
+        return np.array(_qnorm(_qmul(s.q, rot)))
 
     def _initialize(self, acc, mag) -> None:
         s = self.state

@@ -107,6 +107,14 @@ class Params(_Record):
     rest_bias_noise: float = 0.003
     """σ of the bias measurement at rest per 100 Hz sample, rad/s."""
 
+    # --- output timing ---
+    output_lead: float = 0.5
+    """the estimate is reported carried forward by this many sample periods along the current
+    rate, ``q_out = q ⊗ exp((ω − δ)·lead·Δt)`` (the state itself is not changed). Integrating
+    sample i over (t_{i−1}, t_i] leaves the estimate about half a period behind the sensor's
+    true orientation at t_i on BROAD's IMU (measured: 0.5 periods minimises the error; 0 and 1.5
+    are equally worse). Set 0 for a sensor whose rate samples describe the period before them."""
+
 
 
 @dataclass(frozen=True)

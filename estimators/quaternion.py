@@ -237,11 +237,14 @@ def from_two_vectors(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     c = np.cross(a, b)
     d = np.sum(a * b, axis=-1, keepdims=True)
     q = np.concatenate([1.0 + d, c], axis=-1)
-    # antiparallel: rotate by π about any axis orthogonal to a
-    anti = (1.0 + d)[..., 0] < 1e-9
+    # (nearly) antiparallel: turn a onto −a by π about an axis orthogonal to a, then −a onto b
+    # along the (now well-conditioned) short arc
+    anti = (1.0 + d)[..., 0] < 1e-6
     if np.any(anti):
         ortho = np.cross(a, np.array([1.0, 0.0, 0.0]))
-        weak = np.linalg.norm(ortho, axis=-1) < 1e-6
+        weak = np.linalg.norm(ortho, axis=-1) < 1e-3
         ortho = np.where(weak[..., None], np.cross(a, np.array([0.0, 1.0, 0.0])), ortho)
-        q = np.where(anti[..., None], np.concatenate([np.zeros_like(d), ortho], axis=-1), q)
+        flip = normalize(np.concatenate([np.zeros_like(d), ortho], axis=-1))
+        rest = normalize(np.concatenate([1.0 - d, np.cross(-a, b)], axis=-1))
+        q = np.where(anti[..., None], multiply(rest, flip), q)
     return normalize(q)

@@ -50,14 +50,20 @@ def _stack(recordings, reverse: bool = False):
     return G, A, Mg, lengths
 
 
-def run_bank(bank: FilterBank, G, A, Mg, keep_cov: bool = False):
-    """Step every instance through (L, M, 3) arrays; returns q (L,M,4) and, if asked, P_θθ (L,M,3,3)."""
+def run_bank(bank: FilterBank, G, A, Mg, keep_cov: bool = False, states: bool = False):
+    """Step every instance through (L, M, 3) arrays; returns q (L,M,4) and, if asked, P_θθ (L,M,3,3).
+
+    ``q`` is what ``step`` reports (carried forward by ``output_lead``), or with ``states`` the
+    filter states themselves — the smoother fuses states: its forward and backward passes lag in
+    opposite directions, so their fusion needs no lead.
+    """
     L, M = G.shape[:2]
     idx = np.arange(M)
     q_out = np.empty((L, M, 4))
     p_out = np.empty((L, M, 3, 3)) if keep_cov else None
     for i in range(L):
-        q_out[i] = bank.step(idx, G[i], A[i], Mg[i])
+        reported = bank.step(idx, G[i], A[i], Mg[i])
+        q_out[i] = bank.q if states else reported
         if keep_cov:
             p_out[i] = bank.P[:, :3, :3]
     return q_out, p_out
@@ -70,7 +76,7 @@ def smooth_many(recordings, rate_hz: float, **params) -> list[np.ndarray]:
     G, A, Mg, lengths = _stack(recordings)
     M = len(recordings)
     forward = FilterBank(rate_hz, M, **params)
-    q_f, p_f = run_bank(forward, G, A, Mg, keep_cov=True)
+    q_f, p_f = run_bank(forward, G, A, Mg, keep_cov=True, states=True)
 
     backward = FilterBank(rate_hz, M, **params)
     # start the backward pass from the forward filter's end state: same orientation; the bias
@@ -82,7 +88,7 @@ def smooth_many(recordings, rate_hz: float, **params) -> list[np.ndarray]:
     backward.P[:, 3:, :3] *= -1.0
     backward.gyr_lp *= -1.0
     Gr, Ar, Mr, _ = _stack(recordings, reverse=True)
-    q_b, p_b = run_bank(backward, Gr, Ar, Mr, keep_cov=True)
+    q_b, p_b = run_bank(backward, Gr, Ar, Mr, keep_cov=True, states=True)
 
     out = []
     for j, n in enumerate(lengths):

@@ -13,8 +13,8 @@ from estimators import broad
 
 TRIALS = {
     # trial: tuned total RMSE of two-stage-ekf (docs/accuracy.md)
-    "02_undisturbed_slow_rotation_B": 1.38,
-    "33_disturbed_attached_magnet_2cm": 1.68,
+    "02_undisturbed_slow_rotation_B": 1.34,
+    "33_disturbed_attached_magnet_2cm": 1.65,
 }
 
 DIR = broad.default_broad_dir()
@@ -40,7 +40,7 @@ def ours(trials):
 def test_two_stage_ekf_total_rmse_stays_at_its_tuned_figure(name, trials, ours):
     err = broad.rmse(ours[name], trials[name])
     assert err["total"] <= TRIALS[name] * 1.10, err
-    assert err["inclination"] <= 0.8, err
+    assert err["inclination"] <= 0.65, err
 
 
 @pytest.mark.parametrize("name", list(TRIALS))

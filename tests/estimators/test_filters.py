@@ -214,10 +214,10 @@ def test_per_instance_parameters_tune_each_instance():
     gyr, acc, mag, _ = _wobble(300)
     bank = FilterBank(100.0, 2, acc_noise=np.array([0.02, 0.5]))
     for i in range(300):
-        bank.step([0, 1], np.repeat(gyr[i][None], 2, 0), np.repeat(acc[i][None], 2, 0), np.repeat(mag[i][None], 2, 0))
+        out = bank.step([0, 1], np.repeat(gyr[i][None], 2, 0), np.repeat(acc[i][None], 2, 0), np.repeat(mag[i][None], 2, 0))
     single = estimators.estimate(gyr, acc, mag, 100.0, acc_noise=0.5)
-    np.testing.assert_allclose(bank.q[1], single[-1], atol=1e-9)
-    assert not math.isclose(bank.q[0][0], bank.q[1][0], abs_tol=1e-12)
+    np.testing.assert_allclose(out[1], single[-1], atol=1e-9)
+    assert not math.isclose(out[0][0], out[1][0], abs_tol=1e-12)
 
 
 def test_a_steady_turn_is_not_taken_for_rest_and_absorbed_as_bias():
