@@ -101,19 +101,10 @@ def estimate_many(recordings, rate_hz: float, method: str = "two-stage-ekf", **p
 
 
 def _run_bank(gyr, acc, mag, rate_hz, **params) -> np.ndarray:
-    """One recording: through the compiled kernel when it is built, else the scalar reference
-    (a numpy bank of one instance is the slowest of the three; all agree to 1e-9)."""
-    from estimators.bank import kernel_status
-
-    out = np.empty((len(gyr), 4))
-    if kernel_status()[0]:
-        bank = FilterBank(rate_hz, 1, **params)
-        idx = np.zeros(1, dtype=np.intp)
-        nan_mag = np.full((1, 3), np.nan)
-        for i in range(len(gyr)):
-            out[i] = bank.step(idx, gyr[i : i + 1], acc[i : i + 1], nan_mag if mag is None else mag[i : i + 1])[0]
-        return out
+    """One recording through the online filter (the compiled kernel when built, else the
+    Python reference; both agree to 1e-9)."""
     f = TwoStageEKF(rate_hz, **params)
+    out = np.empty((len(gyr), 4))
     for i in range(len(gyr)):
         out[i] = f.update(gyr[i], acc[i], None if mag is None else mag[i])
     return out

@@ -86,6 +86,13 @@ class State:
         )
 
 
+def _plain(value):
+    """A bank array row as the plain Python value a :class:`State` field holds."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return value.item() if isinstance(value, np.generic) else value
+
+
 def _qmul(p, q):
     pw, px, py, pz = p
     qw, qx, qy, qz = q
@@ -158,29 +165,76 @@ _KEEP_ALL = (1.0,) * 6
 
 
 class TwoStageEKF:
-    """Online two-stage EKF: ``update(gyr, acc, mag=None, dt=None) -> q`` (see module docstring)."""
+    """Online two-stage EKF: ``update(gyr, acc, mag=None, dt=None) -> q`` (see module docstring).
 
-    def __init__(self, rate_hz: float, params: Params | None = None, **overrides):
+    ``backend="python"`` runs the plain-Python reference arithmetic of this module;
+    ``"auto"`` (default) runs the same filter through the compiled kernel of
+    ``estimators.bank`` when it is built (one bank instance, ~20× faster; held to the reference
+    to 1e-9 by the tests), else the reference.  ``state`` is the same :class:`State` record
+    either way (a snapshot to read, or a value to assign to restore).
+    """
+
+    def __init__(self, rate_hz: float, params: Params | None = None, backend: str = "auto", **overrides):
         if not (rate_hz > 0 and math.isfinite(rate_hz)):
             raise ValueError(f"rate_hz must be a positive number, got {rate_hz!r}")
+        if backend not in ("auto", "python", "c"):
+            raise ValueError(f"backend must be 'auto', 'python' or 'c', not {backend!r}")
         self.params = (params or Params()).replace(**overrides)
         self.rate_hz = float(rate_hz)
-        self.state = State()
+        self._bank = None
+        if backend != "python":
+            from estimators.bank import FilterBank, kernel_status
+
+            available, reason = kernel_status()
+            if available:
+                self._bank = FilterBank(rate_hz, 1, params=self.params, backend="c")
+                self._idx = np.zeros(1, dtype=np.intp)
+                self._nan_mag = np.full((1, 3), np.nan)
+            elif backend == "c":
+                raise RuntimeError(f"compiled kernel unavailable: {reason}")
+        self.backend = "python" if self._bank is None else "c"
+        self._state = State()
+
+    @property
+    def state(self) -> State:
+        if self._bank is None:
+            return self._state
+        b = self._bank
+        return State(**{f: _plain(getattr(b, f)[0]) for f in State.__dataclass_fields__})
+
+    @state.setter
+    def state(self, value: State) -> None:
+        if self._bank is None:
+            self._state = value
+            return
+        for f in State.__dataclass_fields__:
+            getattr(self._bank, f)[0] = getattr(value, f)
 
     def reset(self) -> None:
-        self.state = State()
+        if self._bank is None:
+            self._state = State()
+        else:
+            self._bank.reset([0])
 
     @property
     def q(self) -> np.ndarray:
-        return np.array(self.state.q)
+        return np.array(self._bank.q[0] if self._bank is not None else self._state.q)
 
     @property
     def bias(self) -> np.ndarray:
-        return np.array(self.state.bias)
+        return np.array(self._bank.bias[0] if self._bank is not None else self._state.bias)
 
     def update(self, gyr, acc, mag=None, dt: float | None = None) -> np.ndarray:
         """Fuse one sample; invalid samples are skipped and counted (``state.skipped``)."""
-        s = self.state
+        if self._bank is not None:
+            m = self._nan_mag if mag is None else np.asarray(mag, dtype=float).reshape(1, 3)
+            return self._bank.step(self._idx, np.asarray(gyr, dtype=float).reshape(1, 3),
+                                   np.asarray(acc, dtype=float).reshape(1, 3), m,
+                                   None if dt is None else np.full(1, float(dt)))[0]
+        return self._update_python(gyr, acc, mag, dt)
+
+    def _update_python(self, gyr, acc, mag=None, dt: float | None = None) -> np.ndarray:
+        s = self._state
         p = self.params
         gx, gy, gz = (float(v) for v in gyr)
         ax, ay, az = (float(v) for v in acc)
@@ -209,13 +263,13 @@ class TwoStageEKF:
 
     def _output(self, gyr, dt) -> np.ndarray:
         """The state carried forward by ``output_lead`` sample periods along the current rate."""
-        s = self.state
+        s = self._state
         h = self.params.output_lead * dt
         rot = _qexp((gyr[0] - s.bias[0]) * h, (gyr[1] - s.bias[1]) * h, (gyr[2] - s.bias[2]) * h)
         return np.array(_qnorm(_qmul(s.q, rot)))
 
     def _initialize(self, acc, mag) -> None:
-        s = self.state
+        s = self._state
         q0, has_heading = initial_orientation(np.array([acc]), None if mag is None else np.array([mag]))
         s.q = [float(v) for v in q0[0]]
         s.bias = [0.0, 0.0, 0.0]
@@ -234,7 +288,7 @@ class TwoStageEKF:
         s.mag_calm_t = CALM_AT_START
 
     def _update(self, gyr, acc, an, mag, dt) -> None:
-        s = self.state
+        s = self._state
         p = self.params
         scale_proc = dt / NOMINAL_DT
         scale_meas = NOMINAL_DT / dt

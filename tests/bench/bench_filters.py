@@ -51,12 +51,19 @@ def main() -> None:
 
     rows: list[tuple[str, float]] = []
 
-    def scalar_run():
-        f = TwoStageEKF(100.0)
-        for i in range(n_samples):
-            f.update(gyr[i], acc[i], mag[i])
+    for backend in ("python", "c"):
+        try:
+            TwoStageEKF(100.0, backend=backend)
+        except RuntimeError as exc:
+            print(f"TwoStageEKF backend {backend}: {exc}")
+            continue
 
-    rows.append(("TwoStageEKF scalar (python)", timed(scalar_run, args.seconds) / n_samples * 1e6))
+        def scalar_run(backend=backend):
+            f = TwoStageEKF(100.0, backend=backend)
+            for i in range(n_samples):
+                f.update(gyr[i], acc[i], mag[i])
+
+        rows.append((f"TwoStageEKF scalar ({backend})", timed(scalar_run, args.seconds) / n_samples * 1e6))
 
     available, reason = kernel_status()
     backends = ["numpy", "c"] if available else ["numpy"]

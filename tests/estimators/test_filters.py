@@ -65,7 +65,7 @@ def test_unknown_method_and_bad_shapes_say_what_is_wrong():
 def test_bank_matches_scalar_reference_to_1e_9_with_garbage_and_own_dt():
     gyr, acc, mag, _ = _wobble(2000)
     gyr, acc, mag = _with_garbage(gyr, acc, mag)
-    scalar = [TwoStageEKF(100.0), TwoStageEKF(100.0)]
+    scalar = [TwoStageEKF(100.0, backend="python"), TwoStageEKF(100.0, backend="python")]
     bank = FilterBank(100.0, 3)
     dt_b = 0.0125  # instance 1 runs at its own (slower) rate; instance 2 steps only every 3rd sample
     for i in range(len(gyr)):
@@ -84,7 +84,7 @@ def test_bank_matches_scalar_reference_to_1e_9_with_garbage_and_own_dt():
 
 def test_invalid_samples_are_skipped_counted_and_never_fused():
     gyr, acc, mag, _ = _wobble(1000)
-    f = TwoStageEKF(100.0)
+    f = TwoStageEKF(100.0, backend="python")
     q_before = None
     for i in range(1000):
         if i == 250:
@@ -111,7 +111,7 @@ finite_or_not = st.one_of(
 @settings(max_examples=60, deadline=None)
 @given(arrays(float, (40, 10), elements=finite_or_not))
 def test_random_garbage_never_gives_nan_or_non_unit_output(data):
-    f = TwoStageEKF(100.0)
+    f = TwoStageEKF(100.0, backend="python")
     bank = FilterBank(100.0, 1)
     for row in data:
         gyr, acc, mag, dt = row[0:3], row[3:6], row[6:9], row[9]
@@ -148,7 +148,7 @@ def test_tracks_a_turning_and_jiggling_sensor():
 
 def test_gyro_bias_is_estimated_at_rest_and_kept_through_motion():
     gyr, acc, mag, _ = _wobble(6000)
-    f = TwoStageEKF(100.0)
+    f = TwoStageEKF(100.0, backend="python")
     for i, (g, a, m) in enumerate(zip(gyr, acc, mag)):
         f.update(g, a, m)
         if i == 480:  # end of the 5 s rest
@@ -229,8 +229,28 @@ def test_a_steady_turn_is_not_taken_for_rest_and_absorbed_as_bias():
     gyr = np.tile([0.0, 0.0, w], (n, 1))
     acc = np.tile([0.0, 0.0, 9.81], (n, 1))
     mag = quat.rotate(quat.conjugate(q_true), np.broadcast_to(EARTH_FIELD_UT, (n, 3)))
-    f = TwoStageEKF(100.0)
+    f = TwoStageEKF(100.0, backend="python")
     q = np.array([f.update(g, a, m) for g, a, m in zip(gyr, acc, mag)])
     assert not f.state.at_rest
     assert abs(f.bias[2]) < 0.01
     assert np.degrees(quat.angle_between(q[-1], q_true[-1])) < 2.0
+
+
+def test_online_filter_through_the_kernel_equals_the_python_reference_and_shares_its_state():
+    from estimators.bank import kernel_status
+
+    if not kernel_status()[0]:
+        pytest.skip(f"compiled kernel unavailable: {kernel_status()[1]}")
+    gyr, acc, mag, _ = _wobble(1500)
+    gyr, acc, mag = _with_garbage(gyr, acc, mag)
+    ref, fast = TwoStageEKF(100.0, backend="python"), TwoStageEKF(100.0, backend="c")
+    for i in range(len(gyr)):
+        m = None if i % 7 == 0 else mag[i]
+        np.testing.assert_allclose(fast.update(gyr[i], acc[i], m), ref.update(gyr[i], acc[i], m), atol=1e-9)
+    a, b = ref.state, fast.state
+    assert (a.skipped, a.mag_skipped, a.fused, a.at_rest) == (b.skipped, b.mag_skipped, b.fused, b.at_rest)
+    np.testing.assert_allclose(b.P, a.P, atol=1e-9)
+    saved = fast.state  # a value: assigning it back restores the filter
+    q1 = fast.update(gyr[10], acc[10], mag[10])
+    fast.state = saved
+    np.testing.assert_array_equal(fast.update(gyr[10], acc[10], mag[10]), q1)

@@ -91,7 +91,7 @@ def test_c_equals_numpy_and_scalar_on_garbage_with_own_dt_subsets_reset_and_add(
     bc = FilterBank(100.0, 3, backend="c")
     bn = FilterBank(100.0, 3, backend="numpy")
     assert bc.backend == "c" and bn.backend == "numpy"
-    ref = [TwoStageEKF(100.0) for _ in range(3)]
+    ref = [TwoStageEKF(100.0, backend="python") for _ in range(3)]
     seen = set()
     for i in range(len(gyr)):
         if i == 600:  # reset one instance, grow the bank by two (state arrays are concatenated)
@@ -99,7 +99,7 @@ def test_c_equals_numpy_and_scalar_on_garbage_with_own_dt_subsets_reset_and_add(
                 b.reset([1])
                 np.testing.assert_array_equal(b.add(2), [3, 4])
             ref[1].reset()
-            ref += [TwoStageEKF(100.0), TwoStageEKF(100.0)]
+            ref += [TwoStageEKF(100.0, backend="python"), TwoStageEKF(100.0, backend="python")]
         n = bc.n
         # instance 2 steps every 3rd sample only; the order of the indices changes
         idx = [j for j in range(n) if j != 2 or i % 3 == 0]
@@ -143,7 +143,7 @@ def test_per_instance_parameter_arrays_match_scalar_filters_tuned_alike():
     for extra in ({}, {"estimate_bias": False}):
         bc = FilterBank(100.0, 3, backend="c", **tuning, **extra)
         bn = FilterBank(100.0, 3, backend="numpy", **tuning, **extra)
-        ref = [TwoStageEKF(100.0, **{k: float(v[j]) for k, v in tuning.items()}, **extra) for j in range(3)]
+        ref = [TwoStageEKF(100.0, backend="python", **{k: float(v[j]) for k, v in tuning.items()}, **extra) for j in range(3)]
         for i in range(len(gyr)):
             g, a, m = np.repeat(gyr[i][None], 3, 0), np.repeat(acc[i][None], 3, 0), np.repeat(mag[i][None], 3, 0)
             oc, on = bc.step([0, 1, 2], g, a, m), bn.step([0, 1, 2], g, a, m)
