@@ -168,8 +168,11 @@ def test_garbage_on_a_node_key_changes_nothing_but_the_drop_counters(live):
         return s if all(pelvis.drops.get(r, 0) >= before_drops(before, "pelvis", r) + n
                         for r, n in expected.items()) else None
 
-    after = wait_until(drops_arrived, 5.0)
-    assert after is not None, f"drops not counted: {live.status().segments[0].drops}"
+    assert wait_until(drops_arrived, 5.0) is not None, f"drops not counted: {live.status().segments[0].drops}"
+    # the drops can be counted within a few milliseconds, before the next 10 ms sample of every
+    # node: read the status again once the real nodes had time to send more
+    time.sleep(0.5)
+    after = live.status()
     for seg_before, seg_after in zip(before.segments, after.segments):
         assert seg_after.status == seg_before.status == "ok"
         assert seg_after.samples > seg_before.samples, "the real node keeps being fused"
