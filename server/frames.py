@@ -28,6 +28,8 @@ import numpy as np
 from pydantic import PrivateAttr
 
 from estimators import quaternion as qt
+from skeleton.kinematics import plan_for
+from skeleton.rotations import unit_or_nan
 from server.schemas import SkeletonFrame
 
 _VALIDATE = SkeletonFrame.__pydantic_validator__.validate_python
@@ -339,16 +341,24 @@ def _topological(parent: dict[str, str | None]) -> list[str]:
 class FrameAssembler:
     """Builds frames for suits that share one body model (batched kinematics)."""
 
-    def __init__(self, model, forward_kinematics, joint_angles, *, pydantic_encoding: bool = False):
+    def __init__(self, model, *, pydantic_encoding: bool = False):
         self.model = model
         self.pydantic_encoding = pydantic_encoding  # True: every frame through pydantic (the reference)
-        self._fk = forward_kinematics
-        self._ja = joint_angles
+        self.kinematics = plan_for(model)
         self.parent = {s.name: s.parent for s in model.segments}
         self.names = _topological(self.parent)
         self.col = {name: j for j, name in enumerate(self.names)}
+        # frame order (self.names) ↔ the kinematics' order (model.order)
+        self._to_kin = np.array([self.col[n] for n in self.kinematics.order], dtype=np.intp)
+        self._from_kin = np.array([self.kinematics.col[n] for n in self.names], dtype=np.intp)
+        # segments without data inherit their parent's orientation: (column, parent column or -1)
+        self._inherit = [(j, self.col[self.parent[n]] if self.parent[n] else -1) for j, n in enumerate(self.names)]
+        self._joints = self.kinematics.joints
+        self._jnames = [j.name for j in self._joints]
+        self._widths = [len(j.names) for j in self._joints]
         self._joint_sets: dict[frozenset, frozenset] = {}
         self._plans: dict[tuple, tuple[str, np.ndarray]] = {}
+        self._cols: dict[tuple[str, ...], list[int]] = {}
         self._encoder = FrameEncoder(self.names)
 
     def build(self, suits: list[SuitInput]) -> list[AssembledFrame]:
@@ -358,37 +368,28 @@ class FrameAssembler:
         # calibrated orientation per suit and segment; segments without data inherit their parent's
         q_all = np.empty((n, len(names), 4))
         have = np.zeros((n, len(names)), dtype=bool)
+        complete = True
         for k, s in enumerate(suits):
             if not s.names:
+                complete = False
                 continue
-            cols = [self.col[name] for name in s.names]
+            cols = self._columns(s.names)
             q = s.q_sensor if s.mounts is None else s.mounts.apply_rows(s.names, s.q_sensor)
             q_all[k, cols] = q
             have[k, cols] = True
-        for j, name in enumerate(names):  # parents come before their children (see __init__)
-            missing = ~have[:, j]
-            if missing.any():
-                parent = self.parent[name]
-                q_all[missing, j] = q_all[missing, self.col[parent]] if parent else qt.identity()
-        q_seg = {name: q_all[:, j] for j, name in enumerate(names)}
+            complete = complete and len(cols) == len(names)
+        if not complete:
+            for j, parent in self._inherit:  # parents come before their children (see __init__)
+                missing = ~have[:, j]
+                if missing.any():
+                    q_all[missing, j] = q_all[missing, parent] if parent >= 0 else qt.identity()
+        q_kin = unit_or_nan(q_all[:, self._to_kin])
         root = suits[0].root_position
-        fk = self._fk(self.model, q_seg) if root is None else self._fk(self.model, q_seg, root_position=root)
-        rows = [fk[name] for name in names]
-        if any(r.shape != (n, 3) for r in rows):
-            rows = [np.broadcast_to(r, (n, 3)) for r in rows]
-        positions = np.stack(rows, axis=1)
-        joints = self._ja(self.model, q_seg)
+        positions = self.kinematics.positions(q_kin, root)[:, self._from_kin]
+        deg = self.kinematics.angles(q_kin)  # (n, J, 3), joints in self._jnames order
         qr = np.round(q_all, Q_DECIMALS)
         pr = np.round(positions, POS_DECIMALS)
-        jnames = list(joints)
-        widths = [len(joints[j].names) for j in jnames]
-        if jnames:
-            parts = [joints[j].degrees for j in jnames]
-            if any(d.shape != (n, w) for d, w in zip(parts, widths)):
-                parts = [np.broadcast_to(d, (n, w)).reshape(n, w) for d, w in zip(parts, widths)]
-            deg = np.round(np.concatenate(parts, axis=1), ANGLE_DECIMALS)
-        else:
-            deg = np.zeros((n, 0))
+        deg = np.round(deg.reshape(n, -1), ANGLE_DECIMALS)
         finite_qp = np.isfinite(qr).all(axis=(1, 2)) & np.isfinite(pr).all(axis=(1, 2))
         finite_deg = np.isfinite(deg)
         # one object table (floats and status strings in template order) for every suit at once
@@ -399,54 +400,63 @@ class FrameAssembler:
         out = []
         for k, s in enumerate(suits):
             present = frozenset(s.names)
-            template, dcols = self._plan(self._allowed_joints(present, joints), jnames, widths, joints)
-            rows = [self.col[name] for name in s.names]
+            allowed = self._allowed_joints(present)
+            template, dcols = self._plan(allowed)
+            rows = self._columns(s.names)
             if finite_qp[k] and finite_deg[k, dcols].all() and not self.pydantic_encoding:
                 data = (template % (s.suit, int(s.seq), float(s.time), *table[k].ravel().tolist(),
                                     *deg[k, dcols].tolist())).encode()
                 frame = LazySkeletonFrame.from_json(s.suit, int(s.seq), float(s.time), data)
             else:  # NaN/inf somewhere: pydantic's own encoding (null) — rare, exact
-                frame, data = self._pydantic_frame(s, k, qr, pr, joints, self._allowed_joints(present, joints))
+                frame, data = self._pydantic_frame(s, k, qr, pr, deg, allowed)
             out.append(AssembledFrame(frame, data, s.names, qr[k, rows].tolist(), s.status))
         return out
 
-    def _plan(self, allowed: frozenset, jnames: list[str], widths: list[int], joints: dict):
+    def _columns(self, names: list[str]) -> list[int]:
+        key = tuple(names)
+        cols = self._cols.get(key)
+        if cols is None:
+            cols = [self.col[name] for name in names]
+            if len(self._cols) < 256:
+                self._cols[key] = cols
+        return cols
+
+    def _plan(self, allowed: frozenset) -> tuple[str, np.ndarray]:
         """The template and the columns of the flat angle table for one set of allowed joints."""
-        key = (allowed, tuple(jnames))
-        plan = self._plans.get(key)
+        plan = self._plans.get(allowed)
         if plan is None:
             chosen, cols, start = [], [], 0
-            for j, w in zip(jnames, widths):
-                if j in allowed:
-                    chosen.append((j, joints[j].convention, tuple(joints[j].names)))
+            for j, w in zip(self._joints, self._widths):
+                if j.name in allowed:
+                    chosen.append((j.name, j.convention, tuple(j.names)))
                     cols.extend(range(start, start + w))
                 start += w
             plan = (self._encoder.template(tuple(chosen)), np.array(cols, dtype=np.intp))
             if len(self._plans) < 256:
-                self._plans[key] = plan
+                self._plans[allowed] = plan
         return plan
 
-    def _pydantic_frame(self, s: SuitInput, k: int, qr, pr, joints: dict, allowed: frozenset):
+    def _pydantic_frame(self, s: SuitInput, k: int, qr, pr, deg, allowed: frozenset):
         """The reference encoding: a plain dict validated and serialised by pydantic-core."""
         seg_json = {name: {"orientation": qr[k, j].tolist(), "position": pr[k, j].tolist(),
                            "status": s.status.get(name, "missing")} for j, name in enumerate(self.names)}
-        joint_json = {}
-        for jname, series in joints.items():
-            if jname in allowed:
-                d = np.broadcast_to(series.degrees, (len(qr), len(series.names)))[k]
-                joint_json[jname] = {"convention": series.convention, "names": list(series.names),
-                                     "degrees": np.round(d, ANGLE_DECIMALS).tolist()}
+        joint_json, start = {}, 0
+        for j, w in zip(self._joints, self._widths):
+            if j.name in allowed:
+                joint_json[j.name] = {"convention": j.convention, "names": list(j.names),
+                                      "degrees": deg[k, start:start + w].tolist()}
+            start += w
         doc = {"suit": s.suit, "seq": s.seq, "time": s.time, "segments": seg_json, "joints": joint_json}
         frame = _VALIDATE(doc)
         return frame, _SERIALIZE(frame)
 
-    def _allowed_joints(self, present: frozenset, joints: dict) -> frozenset:
-        """Joints whose segments all have data (asks ``joint_angles`` once per distinct set)."""
+    def _allowed_joints(self, present: frozenset) -> frozenset:
+        """Joints whose two segments both have data (as ``skeleton.joint_angles`` chooses them)."""
         if len(present) == len(self.names):
-            return frozenset(joints)
+            return frozenset(self._jnames)
         cached = self._joint_sets.get(present)
         if cached is None:
-            probe = {name: qt.identity() for name in present}
-            cached = frozenset(self._ja(self.model, probe)) if present else frozenset()
-            self._joint_sets[present] = cached
+            cached = frozenset(j.name for j in self._joints if j.parent in present and j.child in present)
+            if len(self._joint_sets) < 256:
+                self._joint_sets[present] = cached
         return cached

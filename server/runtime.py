@@ -193,7 +193,7 @@ class Runtime:
         found = self._models.get(key)
         if found is None:
             model = skeleton.load_preset(preset, height_m=height_m)
-            found = (model, FrameAssembler(model, skeleton.forward_kinematics, _joint_angles_now))
+            found = (model, FrameAssembler(model))
             self._models[key] = found
         return found
 
@@ -685,11 +685,6 @@ class Runtime:
         if s is None:
             raise UnknownSuit(suit)
         return s
-
-
-def _joint_angles_now(model, q_segments):
-    """Joint angles of one instant per suit: no unwrapping (axis 0 is suits here, not time)."""
-    return skeleton.joint_angles(model, q_segments, unwrap=False)
 
 
 def _finite_or_none(value) -> float | None:

@@ -113,45 +113,25 @@ def _tait_bryan(seq: str, r: np.ndarray) -> np.ndarray:
     return np.stack([first, middle, third], axis=-1)
 
 
-def _unit_stack(q_segments: dict[str, np.ndarray], names: list[str]) -> np.ndarray:
-    """``unit_or_nan`` of the named orientations stacked on axis -2: ``(..., len(names), 4)``.
-
-    One normalisation for all segments (same arithmetic per row as one call per segment);
-    inputs of different (broadcastable) leading shapes are broadcast first.
-    """
-    arrays = [np.asarray(q_segments[n], dtype=float) for n in names]
-    shape = arrays[0].shape
-    if any(a.shape != shape for a in arrays):
-        arrays = np.broadcast_arrays(*arrays)
-    return unit_or_nan(np.stack(arrays, axis=-2))
-
-
 def joint_angles(model: BodyModel, q_segments: dict[str, np.ndarray], *, unwrap: bool = True) -> dict[str, JointAngleSeries]:
     """Angles (degrees) of every joint of ``model`` whose two segments are in ``q_segments``.
 
     With ``unwrap`` (default) the first and third angles are made continuous along axis 0
     (time), so a movement through ±180° gives no jump.  A zero or non-finite quaternion gives
     NaN angles for its joints (never a silent zero).  All joints are computed together (one
-    normalisation of every segment, one relative rotation and one matrix per joint, stacked).
+    normalisation of every segment, one relative rotation and one matrix per joint, stacked:
+    :meth:`KinematicsPlan.angles`).
     """
-    joints = [j for j in model_joints(model) if j.parent in q_segments and j.child in q_segments]
-    if not joints:
+    plan = plan_for(model)
+    chosen = [n for n, j in enumerate(plan.joints) if j.parent in q_segments and j.child in q_segments]
+    if not chosen:
         return {}
-    used = list(dict.fromkeys([j.parent for j in joints] + [j.child for j in joints]))
-    col = {n: i for i, n in enumerate(used)}
-    unit = _unit_stack(q_segments, used)  # (..., U, 4)
-    parents = unit[..., [col[j.parent] for j in joints], :]
-    children = unit[..., [col[j.child] for j in joints], :]
-    r = quat.to_matrix(quat.multiply(quat.conjugate(parents), children))  # (..., J, 3, 3)
-    raw = np.empty(r.shape[:-2] + (3,))
-    for seq in {j.sequence for j in joints}:
-        cols = [n for n, j in enumerate(joints) if j.sequence == seq]
-        raw[..., cols, :] = _tait_bryan(seq, r[..., cols, :, :])
-    if unwrap and raw.ndim >= 3:  # (T, ..., J, 3): axis 0 is time
-        raw = unwrap_time(raw)
-    deg = np.degrees(raw * np.array([j.signs for j in joints]))
-    return {j.name: JointAngleSeries(convention=j.convention, names=list(j.names), degrees=deg[..., n, :])
-            for n, j in enumerate(joints)}
+    shapes = [np.shape(v)[:-1] for k, v in q_segments.items() if k in model]
+    table = _orientations(model, q_segments, np.broadcast_shapes(*shapes), plan.order)
+    deg = plan.angles(table, np.asarray(chosen, dtype=np.intp), unwrap=unwrap)
+    return {plan.joints[n].name: JointAngleSeries(convention=plan.joints[n].convention, names=list(plan.joints[n].names),
+                                                  degrees=deg[..., i, :])
+            for i, n in enumerate(chosen)}
 
 
 def _orientations(model: BodyModel, q_segments: dict[str, np.ndarray], lead: tuple[int, ...],
@@ -181,23 +161,97 @@ def forward_kinematics(model: BodyModel, q_segments: dict[str, np.ndarray],
     their leading axes, so a whole recording ``(T, 4)`` per segment gives ``(T, 3)`` positions.
     A zero or non-finite quaternion makes the positions that depend on it NaN.
     """
-    if root_position is None:
-        root_position = (0.0, 0.0, model.root_height)
-    root_position = np.asarray(root_position, dtype=float)
+    plan = plan_for(model)
+    root = np.asarray(plan.default_root if root_position is None else root_position, dtype=float)
     shapes = [np.shape(v)[:-1] for k, v in q_segments.items() if k in model]
-    lead = np.broadcast_shapes(*shapes, root_position.shape[:-1])
-    order = model.order
-    r = quat.to_matrix(_orientations(model, q_segments, lead, order))  # (..., S, 3, 3)
-    col = {n: i for i, n in enumerate(order)}
-    rest = order[1:]
-    # every segment's offset rotated by its parent at once, then summed down the tree
-    pcols = [col[model.segment(n).parent] for n in rest]
-    offsets = np.stack([model.offset_of(n) for n in rest]) if rest else np.zeros((0, 3))
-    step = (r[..., pcols, :, :] @ offsets[:, :, None])[..., 0]  # (..., S-1, 3)
-    pos: dict[str, np.ndarray] = {model.root.name: np.broadcast_to(root_position, lead + (3,)).copy()}
-    for i, name in enumerate(rest):
-        pos[name] = pos[model.segment(name).parent] + step[..., i, :]
-    return {n: pos[n] for n in order}
+    lead = np.broadcast_shapes(*shapes, root.shape[:-1])
+    pos = plan.positions(_orientations(model, q_segments, lead, plan.order), root)
+    return {n: pos[..., i, :] for i, n in enumerate(plan.order)}
+
+
+class KinematicsPlan:
+    """One body model's index tables, for kinematics of orientation *arrays*.
+
+    Orientations are one array ``(..., S, 4)`` of unit quaternions in :attr:`order` (``model.order``:
+    parents before children), so a caller that already holds them stacked — the frame thread,
+    one row per suit — pays no per-segment Python work; :func:`forward_kinematics` and
+    :func:`joint_angles` are the dict front ends of the same arithmetic.
+    """
+
+    def __init__(self, model: BodyModel):
+        self.model = model
+        self.order = model.order
+        col = {n: i for i, n in enumerate(self.order)}
+        self.col = col
+        rest = self.order[1:]
+        self.parent_cols = np.array([col[model.segment(n).parent] for n in rest], dtype=np.intp)
+        self.offsets = np.stack([model.offset_of(n) for n in rest]) if rest else np.zeros((0, 3))
+        self.default_root = (0.0, 0.0, model.root_height)
+        # positions summed down the tree one depth at a time: (child cols, parent cols, step rows)
+        depth = {self.order[0]: 0}
+        for n in rest:
+            depth[n] = depth[model.segment(n).parent] + 1
+        self.levels = []
+        for d in range(1, max(depth.values(), default=0) + 1):
+            rows = [i for i, n in enumerate(rest) if depth[n] == d]
+            self.levels.append((np.array([col[rest[i]] for i in rows], dtype=np.intp),
+                                self.parent_cols[rows], np.array(rows, dtype=np.intp)))
+        self.joints = model_joints(model)
+        self.joint_parent = np.array([col[j.parent] for j in self.joints], dtype=np.intp)
+        self.joint_child = np.array([col[j.child] for j in self.joints], dtype=np.intp)
+        self.signs = np.array([j.signs for j in self.joints], dtype=float).reshape(-1, 3)
+        self._groups: dict[tuple[int, ...], list[tuple[str, np.ndarray]]] = {}
+
+    def positions(self, q: np.ndarray, root_position=None) -> np.ndarray:
+        """Proximal-joint positions ``(..., S, 3)`` of unit orientations ``q`` ``(..., S, 4)``."""
+        root = np.asarray(self.default_root if root_position is None else root_position, dtype=float)
+        lead = np.broadcast_shapes(q.shape[:-2], root.shape[:-1])
+        r = quat.to_matrix(q)  # (..., S, 3, 3)
+        # every segment's offset rotated by its parent at once, then summed down the tree
+        step = (r[..., self.parent_cols, :, :] @ self.offsets[:, :, None])[..., 0]  # (..., S-1, 3)
+        pos = np.empty(lead + (len(self.order), 3))
+        pos[..., 0, :] = root
+        for child, parent, rows in self.levels:
+            pos[..., child, :] = pos[..., parent, :] + step[..., rows, :]
+        return pos
+
+    def angles(self, q: np.ndarray, chosen: np.ndarray | None = None, *, unwrap: bool = False) -> np.ndarray:
+        """Joint angles (degrees) ``(..., J, 3)`` of :attr:`joints` (or the ``chosen`` indices of
+        them) from unit orientations ``q`` ``(..., S, 4)``; ``unwrap`` along axis 0 (time)."""
+        chosen = np.arange(len(self.joints)) if chosen is None else np.asarray(chosen, dtype=np.intp)
+        parents = q[..., self.joint_parent[chosen], :]
+        children = q[..., self.joint_child[chosen], :]
+        r = quat.to_matrix(quat.multiply(quat.conjugate(parents), children))  # (..., J, 3, 3)
+        raw = np.empty(r.shape[:-2] + (3,))
+        for seq, cols in self._sequence_groups(chosen):
+            raw[..., cols, :] = _tait_bryan(seq, r[..., cols, :, :])
+        if unwrap and raw.ndim >= 3:  # (T, ..., J, 3): axis 0 is time
+            raw = unwrap_time(raw)
+        return np.degrees(raw * self.signs[chosen])
+
+    def _sequence_groups(self, chosen: np.ndarray) -> list[tuple[str, np.ndarray]]:
+        key = tuple(chosen.tolist())
+        groups = self._groups.get(key)
+        if groups is None:
+            seqs = [self.joints[n].sequence for n in key]
+            groups = [(seq, np.array([i for i, s in enumerate(seqs) if s == seq], dtype=np.intp))
+                      for seq in dict.fromkeys(seqs)]
+            if len(self._groups) < 256:
+                self._groups[key] = groups
+        return groups
+
+
+_PLANS: dict[int, KinematicsPlan] = {}
+
+
+def plan_for(model: BodyModel) -> KinematicsPlan:
+    """The (cached) :class:`KinematicsPlan` of ``model``."""
+    plan = _PLANS.get(id(model))
+    if plan is None or plan.model is not model:
+        if len(_PLANS) >= 64:
+            _PLANS.clear()
+        plan = _PLANS[id(model)] = KinematicsPlan(model)
+    return plan
 
 
 def distal_positions(model: BodyModel, q_segments: dict[str, np.ndarray],

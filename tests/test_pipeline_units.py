@@ -186,9 +186,8 @@ def test_templated_frame_json_has_the_keys_order_and_values_of_the_pydantic_enco
     from server.frames import FrameAssembler, LazySkeletonFrame
 
     model = skeleton.load_preset("full_body")
-    ja = lambda m, q: skeleton.joint_angles(m, q, unwrap=False)  # noqa: E731
-    fast = FrameAssembler(model, skeleton.forward_kinematics, ja)
-    reference = FrameAssembler(model, skeleton.forward_kinematics, ja, pydantic_encoding=True)
+    fast = FrameAssembler(model)
+    reference = FrameAssembler(model, pydantic_encoding=True)
     suits = _assembler_inputs(model, np.random.default_rng(3))
     made, ref = fast.build(suits), reference.build(suits)
     assert len(made) == len(ref) == len(suits)
@@ -207,6 +206,52 @@ def test_templated_frame_json_has_the_keys_order_and_values_of_the_pydantic_enco
     assert made[2].frame.joints.keys() < made[0].frame.joints.keys()  # partial suits lose joints
 
 
+def _reordered_full_body():
+    """full_body with its segments listed so that the frame order (parents first, listing order)
+    differs from model.order (breadth first, children of earlier parents first)."""
+    base = skeleton.load_preset("full_body")
+    doc = base.to_dict()
+    depth = {}
+    for name in base.order:
+        parent = base.segment(name).parent
+        depth[name] = 0 if parent is None else depth[parent] + 1
+    rank = {n: i for i, n in enumerate(base.order)}
+    doc["segments"] = sorted(doc["segments"], key=lambda seg: (depth[seg["name"]], -rank.get(seg.get("parent") or "", 0)))
+    return skeleton.model_from_dict(doc)
+
+
+@pytest.mark.parametrize("reordered", [False, True])
+def test_frame_positions_and_joint_angles_are_the_skeleton_functions_of_the_published_orientations(reordered):
+    """The assembler's batched kinematics (one KinematicsPlan call for every suit, its own
+    segment order and parent inheritance) against skeleton.forward_kinematics / joint_angles
+    called per suit on dicts — full, partial, calibrated and single-segment suits."""
+    import json as _json
+
+    from server.frames import ANGLE_DECIMALS, POS_DECIMALS, FrameAssembler
+
+    model = _reordered_full_body() if reordered else skeleton.load_preset("full_body")
+    if reordered:
+        assert list(FrameAssembler(model).names) != list(model.order)
+    suits = _assembler_inputs(model, np.random.default_rng(11))
+    made = FrameAssembler(model).build(suits)
+    checked = 0
+    for s, m in zip(suits, made):
+        doc = _json.loads(m.json)
+        q = {n: np.array(doc["segments"][n]["orientation"]) for n in s.names}
+        fk = skeleton.forward_kinematics(model, q)
+        ja = skeleton.joint_angles(model, q, unwrap=False)
+        # the published orientation is rounded to 1e-6: positions and angles agree to what
+        # that rounding moves them
+        for n, seg in doc["segments"].items():
+            assert np.allclose(seg["position"], fk[n], atol=10 * 10.0 ** -POS_DECIMALS + 1e-5), (s.suit, n)
+        assert set(doc["joints"]) == set(ja), s.suit
+        for j, series in ja.items():
+            assert doc["joints"][j]["names"] == series.names and doc["joints"][j]["convention"] == series.convention
+            assert np.allclose(doc["joints"][j]["degrees"], series.degrees, atol=10 ** -ANGLE_DECIMALS + 2e-3), (s.suit, j)
+            checked += 1
+    assert checked >= 20, "full and partial suits have joints"
+
+
 def _key_paths(doc, prefix=()):
     out = []
     if isinstance(doc, dict):
@@ -220,7 +265,7 @@ def test_lazy_frame_routes_by_suit_seq_time_without_parsing_and_parses_to_the_va
     from server.frames import FrameAssembler
 
     model = skeleton.load_preset("full_body")
-    asm = FrameAssembler(model, skeleton.forward_kinematics, lambda m, q: skeleton.joint_angles(m, q, unwrap=False))
+    asm = FrameAssembler(model)
     (m, *_rest) = asm.build(_assembler_inputs(model, np.random.default_rng(4)))
     f = m.frame
     assert (f.suit, f.seq, f.time) == ("s-0", 0, 1765600000.0)
@@ -239,7 +284,7 @@ def test_frames_with_non_finite_values_fall_back_to_pydantic_and_stay_valid_json
     from server.frames import FrameAssembler, SuitInput
 
     model = skeleton.load_preset("full_body")
-    asm = FrameAssembler(model, skeleton.forward_kinematics, lambda m, q: skeleton.joint_angles(m, q, unwrap=False))
+    asm = FrameAssembler(model)
     names = [s.name for s in model.segments]
     q = np.tile([1.0, 0.0, 0.0, 0.0], (len(names), 1))
     q[names.index("thigh_l")] = 0.0  # zero quaternion: NaN positions and angles downstream

@@ -196,6 +196,11 @@ def bench_latency(duration_s: float = 15.0) -> dict:
         server.close()
 
     warm = int(2.0 * rate_hz)  # skip the first seconds (filter start, clock estimate)
+    # what a frame shows for sample k: the filter reports its state carried forward by
+    # `output_lead` sample periods along the rate (estimators.Params), i.e. yaw[k] + lead·step[k]
+    from estimators.params import Params
+
+    shown = yaw + Params().output_lead * steps
     docs = [(recv, json.loads(payload)) for recv, payload in frames]
     ticks = np.array([d["time"] for _, d in docs])
     first_frame: dict[tuple[int, int], int] = {}  # (segment, sample) → index of the first frame with it
@@ -205,12 +210,13 @@ def bench_latency(duration_s: float = 15.0) -> dict:
         if newest < warm:
             continue
         lo = max(0, newest - 40)  # 40 samples turn < 180°: the window is unambiguous
-        window = yaw[lo:newest + 1]
+        window = shown[lo:newest + 1]
         for j, seg in enumerate(SEGMENTS):
             w, _x, _y, z = doc["segments"][seg]["orientation"]
             obs = window[-1] + np.angle(np.exp(1j * (2.0 * np.arctan2(z, w) - window[-1])))
-            # the newest sample the frame depends on: exact, or the upper end of a slerp
-            k = lo + int(np.searchsorted(window, obs - np.radians(0.01)))
+            # the newest sample the frame depends on: exact, or the upper end of a slerp (never
+            # one published after the frame arrived)
+            k = min(newest, lo + int(np.searchsorted(window, obs - np.radians(0.01))))
             for kk in range(max(lo, k - 3), k + 1):  # a frame that shows k also contains k-1, k-2…
                 first_frame.setdefault((j, kk), i)
     recv_times = np.array([r for r, _ in docs])
