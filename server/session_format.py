@@ -19,7 +19,9 @@ Channels (all JSON unless said otherwise; see docs/sessions.md):
 :class:`SessionWriter` is single-threaded and raises ``OSError`` on I/O failure; the recorder's
 thread (``server.recorder``) writes message by message, offline reprocessing writes blocks of
 frames at once (``write_orientation_series`` / ``write_frame_series``: fixed-width JSON rows built
-with numpy, floats exact to the bit, see "Batch encoding").  Both give the same documents.  This
+with numpy, see "Batch encoding").  The block writers give the per-frame documents in the offline
+layout: fixed-point numbers, joint angles in ``/joints`` only, conventions in its channel metadata
+(docs/sessions.md, "Files written offline"); ``sessions.load_session`` reads both alike.  This
 module must never touch zenoh, the API or the filters.
 """
 
@@ -289,11 +291,12 @@ def frame_transforms_json(segments: Mapping[str, Any], parents: Mapping[str, str
 #
 # Offline writers (reprocess) encode thousands of messages of one channel in one go: every row
 # has the same width, so a block of rows is one (n, width) uint8 array filled column by column
-# from a template.  Numbers have fixed widths: a float is 24 bytes, ``±d.dddddddddddddddde±ddd``
-# (17 significant digits, correctly rounded through 80-bit long double: parsing gives back the
-# very same float64, like ``repr``) with a space for ``+`` and ``null`` (space-padded) when not
-# finite; an integer is right-aligned, padded with spaces.  JSON allows that whitespace, so a
-# reader sees the same values as in the live recorder's shortest-``repr`` text.
+# from a template.  Numbers have fixed widths: frame values are fixed-point text of 12 bytes
+# (:func:`fixed_fields`, the precision stated there); others, and frame values out of its range,
+# 24 bytes, ``±d.dddddddddddddddde±ddd`` (:func:`float_fields`: 17 significant digits, correctly
+# rounded through 80-bit long double, so parsing gives back the very same float64, like ``repr``),
+# with a space for ``+``; ``null`` (space-padded) when not finite; an integer is right-aligned,
+# padded with spaces.  JSON allows that whitespace.
 
 def _u32_table(strings) -> np.ndarray:
     return np.frombuffer(b"".join(strings), dtype="<u4").copy()
@@ -345,6 +348,65 @@ def float_fields(x: Any) -> np.ndarray:
     if not all_finite:
         out[~finite] = _NULL
     return out.view(np.uint8)
+
+
+# Numbers of the frame channels written offline (docs/sessions.md, "Numbers in files written
+# offline"): fixed-point text of FIXED_WIDTH bytes, a sign (space or ``-``) in front,
+#   ``UNIT_DECIMALS`` (9) decimals, ``±d.ddddddddd``, for |x| < 10: quaternion components, positions
+#     and translations in metres (error ≤ 5e-10, the float64 product x·10⁹ aside);
+#   ``ANGLE_DECIMALS`` (7) decimals, ``±ddd.ddddddd`` (integer part right-aligned, padded with
+#     spaces), for |x| < 1000: joint angles in degrees (error ≤ 5e-8°).
+# A block with a value out of that range is written with :func:`float_fields` (exact) instead.
+FIXED_WIDTH = 12
+UNIT_DECIMALS = 9
+ANGLE_DECIMALS = 7
+_SINT = _u32_table((b"-%d" % i if neg else b"%d" % i).rjust(4) for neg in (0, 1) for i in range(1000))
+_DOT3 = _u32_table(b".%03d" % i for i in range(1000))
+_NULL_FIXED = np.frombuffer(b"null".rjust(FIXED_WIDTH), "<u4")
+
+
+def fixed_fields(x: Any, decimals: int = UNIT_DECIMALS) -> np.ndarray | None:
+    """``(n, 12)`` uint8: each value of ``x`` (flattened) as fixed-point JSON text with ``decimals``
+    (``UNIT_DECIMALS``: |x| < 10, ``ANGLE_DECIMALS``: |x| < 1000), ``null`` when not finite; None
+    when a finite value does not fit (then write :func:`float_fields`)."""
+    if decimals not in (UNIT_DECIMALS, ANGLE_DECIMALS):
+        raise ValueError(f"fixed_fields writes {UNIT_DECIMALS} or {ANGLE_DECIMALS} decimals, not {decimals}")
+    x = np.asarray(x, dtype=np.float64).ravel()
+    n = len(x)
+    finite = np.isfinite(x)
+    all_finite = bool(finite.all())
+    a = np.abs(x)
+    if not all_finite:
+        a[~finite] = 0.0
+    a *= 10.0 ** decimals
+    np.rint(a, out=a)
+    if n and a.max() >= 1e10:   # 10 digits in all: 1 + 9 or 3 + 7
+        return None
+    m = a.astype(np.int64)
+    out = np.empty((n, 3), "<u4")
+    neg = x < 0
+    if decimals == UNIT_DECIMALS:   # [sign, units, '.', first decimal] [4 decimals] [4 decimals]
+        head, rest = np.divmod(m, 10 ** 8)
+        head += neg * 100
+        hi, lo = np.divmod(rest, 10 ** 4)
+        out[:, 0] = _HEAD[head]
+        out[:, 1] = _DIG4[hi]
+    else:                           # [sign and up to 3 digits] ['.', 3 decimals] [4 decimals]
+        head, rest = np.divmod(m, 10 ** 7)
+        head += neg * 1000
+        hi, lo = np.divmod(rest, 10 ** 4)
+        out[:, 0] = _SINT[head]
+        out[:, 1] = _DOT3[hi]
+    out[:, 2] = _DIG4[lo]
+    if not all_finite:
+        out[~finite] = _NULL_FIXED
+    return out.view(np.uint8)
+
+
+def compact_fields(x: Any, decimals: int = UNIT_DECIMALS) -> np.ndarray:
+    """:func:`fixed_fields` when every value fits, else :func:`float_fields` (exact, 24 bytes)."""
+    out = fixed_fields(x, decimals)
+    return float_fields(x) if out is None else out
 
 
 def int_fields(v: Any, width: int | None = None) -> np.ndarray:
@@ -509,6 +571,7 @@ class SessionWriter:
         self.segments: set[str] = set()
         self.last_ns = self.start_ns
         self._parents: dict[str, str | None] = body_parents(self.config)
+        self._joint_conventions: dict[str, str] = {}  # of /joints, when written by write_frame_series
         self._file = open(self.path, "xb", buffering=256 * 1024)
         try:
             self._writer = LeanWriter(self._file, chunk_size=chunk_size, zstd_level=zstd_level,
@@ -650,8 +713,9 @@ class SessionWriter:
     def write_orientation_series(self, t_ns: Any, orientations: Mapping[str, Any]) -> None:
         """:meth:`write_orientations` of many instants: ``t_ns`` (T,), segment → (T,4) w,x,y,z.
 
-        Each segment's block goes to its channel in one call (see "Batch encoding").  A segment
-        with a non-finite value is not written and raises ValueError after the others.
+        Each segment's block goes to its channel in one call (see "Batch encoding"), numbers in
+        the offline fixed-point text (:func:`compact_fields`).  A segment with a non-finite value
+        is not written and raises ValueError after the others.
         """
         t_ns = np.maximum(np.asarray(t_ns, dtype=np.int64).ravel(), 0)
         T = len(t_ns)
@@ -662,12 +726,13 @@ class SessionWriter:
         for i, s in enumerate(names):
             Q[:, i] = orientations[s]
         ok = np.isfinite(Q).all(axis=(0, 2))
-        F = float_fields(Q).reshape(T, len(names), 4, FLOAT_WIDTH)
+        F = compact_fields(Q, UNIT_DECIMALS)
+        W = F.shape[1]
+        F = F.reshape(T, len(names), 4, W)
         sec, nsec = _stamp_fields(t_ns)
         tpl = RowTemplate([b'{"timestamp":{"sec":', sec.shape[1], b',"nsec":', 9,
                            b'},"frame_id":"world","pose":{"position":{"x":0.0,"y":0.0,"z":0.0},'
-                           b'"orientation":{"x":', FLOAT_WIDTH, b',"y":', FLOAT_WIDTH, b',"z":', FLOAT_WIDTH,
-                           b',"w":', FLOAT_WIDTH, b'}}}'])
+                           b'"orientation":{"x":', W, b',"y":', W, b',"z":', W, b',"w":', W, b'}}}'])
         for i, segment in enumerate(names):
             if not ok[i]:
                 continue
@@ -681,14 +746,20 @@ class SessionWriter:
 
     def write_frame_series(self, time_s: Any, seq: Any, segments: Mapping[str, tuple[Any, Any, Any]],
                            joints: list[tuple[str, str, list[str], Any]]) -> None:
-        """Skeleton frames of many instants: ``/pose``, ``/skeleton`` and ``/joints`` blocks.
+        """Skeleton frames of many instants in the offline layout: ``/pose``, ``/skeleton``, ``/joints`` blocks.
 
         ``time_s`` (T,) server time; ``seq`` (T,) frame numbers; ``segments``: name →
         ``(orientation (T,4) w,x,y,z, position (T,3), status (T,) str)``; ``joints``:
         ``[(name, convention, angle names, degrees (T,k))]``.  The documents are those of
-        :meth:`write_frame` (``/pose`` with suit, seq, time, segments, joints; ``/skeleton`` as
-        :func:`frame_transforms`; ``/joints`` as ``bodycap.JointAngles``); non-finite numbers are
-        ``null``.
+        :meth:`write_frame` (``/pose`` with suit, seq, time, segments; ``/skeleton`` as
+        :func:`frame_transforms`; ``/joints`` as ``bodycap.JointAngles``) with three differences
+        (docs/sessions.md, "Files written offline"): numbers are fixed-point text
+        (:func:`compact_fields`; ``time`` exact, non-finite ``null``); ``/pose`` holds
+        ``"joints":{}``, the angles being in ``/joints`` only (the ``/pose`` channel's metadata
+        ``joints`` says so; ``sessions.load_session`` puts them back into its frames); a
+        ``/joints`` joint holds ``names`` and ``degrees``, its convention being in the channel's
+        metadata ``conventions`` (JSON, joint → convention), written out in the message only for
+        a joint whose convention differs from the channel's.
         """
         time_s = np.asarray(time_s, dtype=np.float64).ravel()
         T = len(time_s)
@@ -700,42 +771,44 @@ class SessionWriter:
         q = {s: np.asarray(segments[s][0], dtype=np.float64).reshape(T, 4) for s in names}
         p = {s: np.asarray(segments[s][1], dtype=np.float64).reshape(T, 3) for s in names}
         tfs = transforms_series(names, q, p, self._parents)
+        # one fixed-point group for quaternion components and metres, one for degrees
+        unit = np.concatenate([q[s] for s in names] + [p[s] for s in names]
+                              + [np.concatenate([d, r[:, 1:], r[:, :1]], axis=1) for _, _, d, r in tfs], axis=1)
+        U = compact_fields(unit, UNIT_DECIMALS)
+        W = U.shape[1]
+        U = U.reshape(T, unit.shape[1], W)
+        n_seg = len(names)
+        q_cols = {s: [U[:, 4 * k + i] for i in range(4)] for k, s in enumerate(names)}
+        p_cols = {s: [U[:, 4 * n_seg + 3 * k + i] for i in range(3)] for k, s in enumerate(names)}
+        tf_cols = [[U[:, 7 * n_seg + 7 * k + i] for i in range(7)] for k in range(len(tfs))]
         degs = [np.asarray(d, dtype=np.float64).reshape(T, -1) for _, _, _, d in joints]
-        cols = [time_s[:, None]] + [q[s] for s in names] + [p[s] for s in names]
-        cols += [np.concatenate([d, r[:, 1:], r[:, :1]], axis=1) for _, _, d, r in tfs] + degs
-        X = np.concatenate(cols, axis=1)
-        F = float_fields(X).reshape(T, X.shape[1], FLOAT_WIDTH)
-        fields = iter(range(X.shape[1]))
-        W = FLOAT_WIDTH
+        deg_cols: list[list[np.ndarray]] = [[] for _ in degs]
+        WA = FIXED_WIDTH
+        if degs and sum(d.shape[1] for d in degs):
+            A = np.concatenate(degs, axis=1)
+            AF = compact_fields(A, ANGLE_DECIMALS)
+            WA = AF.shape[1]
+            AF = AF.reshape(T, A.shape[1], WA)
+            start = 0
+            for i, d in enumerate(degs):
+                deg_cols[i] = [AF[:, start + c] for c in range(d.shape[1])]
+                start += d.shape[1]
         sec, nsec = _stamp_fields(t_ns)
         seq_f = int_fields(seq)
 
-        # /pose
-        time_col = next(fields)
-        seg_cols = {s: [next(fields) for _ in range(4)] for s in names}
-        pos_cols = {s: [next(fields) for _ in range(3)] for s in names}
+        # /pose: the frame without its joint angles (they are in /joints)
         parts: list[bytes | int] = [b'{"suit":' + json.dumps(self.suit).encode() + b',"seq":', seq_f.shape[1],
-                                    b',"time":', W, b',"segments":{']
-        values = [seq_f, F[:, time_col]]
+                                    b',"time":', FLOAT_WIDTH, b',"segments":{']
+        values = [seq_f, float_fields(time_s)]
         for k, s in enumerate(names):
             status = string_fields(segments[s][2])
             parts += [(b"," if k else b"") + json.dumps(s).encode() + b':{"orientation":[', W, b",", W, b",", W,
                       b",", W, b'],"position":[', W, b",", W, b",", W, b'],"status":', status.shape[1], b"}"]
-            values += [F[:, c] for c in seg_cols[s]] + [F[:, c] for c in pos_cols[s]] + [status]
-        tf_cols = [[next(fields) for _ in range(7)] for _ in tfs]
-        deg_cols = [[next(fields) for _ in range(d.shape[1])] for d in degs]
-        joint_parts: list[bytes | int] = []
-        joint_values = []
-        for k, ((name, convention, angle_names, _), dc) in enumerate(zip(joints, deg_cols)):
-            head = (b"," if k else b"") + json.dumps(name).encode() + b':{"convention":' + json.dumps(convention).encode() \
-                + b',"names":' + json.dumps(list(angle_names), separators=(",", ":")).encode() + b',"degrees":['
-            for i, c in enumerate(dc):
-                joint_parts += [head if i == 0 else b",", W]
-                joint_values.append(F[:, c])
-            joint_parts += [head + b"]}" if not dc else b"]}"]
-        parts += [b'},"joints":{'] + joint_parts + [b"}}"]
-        cid = self._channel("/pose", "bodycap.SkeletonFrame", {"suit": self.suit})
-        self._block(cid, RowTemplate(parts), values + joint_values, t_ns, seq)
+            values += q_cols[s] + p_cols[s] + [status]
+        parts.append(b'},"joints":{}}')
+        cid = self._channels.get("/pose") or self._channel("/pose", "bodycap.SkeletonFrame",
+                                                           {"suit": self.suit, "joints": "/joints"})
+        self._block(cid, RowTemplate(parts), values, t_ns, seq)
 
         # /skeleton
         parts = [b'{"transforms":[']
@@ -745,17 +818,32 @@ class SessionWriter:
                       b'},"parent_frame_id":' + json.dumps(parent).encode() + b',"child_frame_id":'
                       + json.dumps(child).encode() + b',"translation":{"x":', W, b',"y":', W, b',"z":', W,
                       b'},"rotation":{"x":', W, b',"y":', W, b',"z":', W, b',"w":', W, b"}}"]
-            values += [sec, nsec] + [F[:, c] for c in tc]
+            values += [sec, nsec] + tc
         parts.append(b"]}")
         cid = self._channel("/skeleton", "foxglove.FrameTransforms", {"suit": self.suit})
         self._block(cid, RowTemplate(parts), values, t_ns, seq)
 
-        # /joints
-        if joints:
-            parts = [b'{"timestamp":{"sec":', sec.shape[1], b',"nsec":', 9, b'},"seq":', seq_f.shape[1],
-                     b',"joints":{'] + joint_parts + [b"}}"]
-            cid = self._channel("/joints", "bodycap.JointAngles", {"suit": self.suit})
-            self._block(cid, RowTemplate(parts), [sec, nsec, seq_f] + joint_values, t_ns, seq)
+        # /joints: names and degrees; conventions once, in the channel metadata
+        if not joints:
+            return
+        cid = self._channels.get("/joints")
+        if cid is None:
+            self._joint_conventions = {name: str(convention) for name, convention, _, _ in joints}
+            cid = self._channel("/joints", "bodycap.JointAngles",
+                                {"suit": self.suit, "conventions": json.dumps(self._joint_conventions)})
+        parts = [b'{"timestamp":{"sec":', sec.shape[1], b',"nsec":', 9, b'},"seq":', seq_f.shape[1], b',"joints":{']
+        values = [sec, nsec, seq_f]
+        for k, ((name, convention, angle_names, _), dc) in enumerate(zip(joints, deg_cols)):
+            own = b"" if self._joint_conventions.get(name) == convention else \
+                b'"convention":' + json.dumps(convention).encode() + b","
+            head = (b"," if k else b"") + json.dumps(name).encode() + b":{" + own + b'"names":' \
+                + json.dumps(list(angle_names), separators=(",", ":")).encode() + b',"degrees":['
+            for i, col in enumerate(dc):
+                parts += [head if i == 0 else b",", WA]
+                values.append(col)
+            parts.append(head + b"]}" if not dc else b"]}")
+        parts.append(b"}}")
+        self._block(cid, RowTemplate(parts), values, t_ns, seq)
 
     def copy_messages(self, messages) -> None:
         """Copy ``(topic, mcap Message)`` of ``/raw/*`` and ``/imu/*`` channels verbatim."""

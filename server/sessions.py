@@ -170,19 +170,21 @@ def _iter_top(path: Path, result: ScanResult | None) -> Iterator[Any]:
 
 
 def iter_messages(path: Path, topics: set[str] | None = None, prefixes: tuple[str, ...] = (), *,
-                  metadata: dict | None = None, result: ScanResult | None = None) -> Iterator[tuple[str, Msg]]:
+                  metadata: dict | None = None, result: ScanResult | None = None,
+                  channels: dict | None = None) -> Iterator[tuple[str, Msg]]:
     """``(topic, Msg)`` in file order (= arrival order), for complete or truncated files.
 
     Reads chunks itself (one decompression, a ``struct`` header per record), skipping the
     messages of other channels without decoding them: several times faster than the generic
     reader on sessions dominated by ``/imu`` samples.  ``metadata`` (if given) is filled with
-    the metadata records met (last one wins).
+    the metadata records met (last one wins), ``channels`` with topic → channel metadata of
+    the wanted channels.
     """
     def want(topic: str) -> bool:
         return (topics is None and not prefixes) or bool(topics and topic in topics) or \
             bool(prefixes and topic.startswith(prefixes))
 
-    channels: dict[int, str] = {}
+    topic_of: dict[int, str] = {}
     wanted: dict[int, bool] = {}
     for record in _iter_top(path, result):
         if isinstance(record, _RawChunk):
@@ -204,21 +206,41 @@ def iter_messages(path: Path, topics: set[str] | None = None, prefixes: tuple[st
                 if op == 0x05:
                     if wanted.get(cid):
                         _, seq, log_time, publish_time = _MSG_HEAD.unpack_from(data, body)
-                        yield channels[cid], Msg(log_time, publish_time, seq, bytes(view[body + 22:body + length]))
+                        yield topic_of[cid], Msg(log_time, publish_time, seq, bytes(view[body + 22:body + length]))
                 elif op == 0x04:
                     cid = int.from_bytes(view[body:body + 2], "little")  # then schema id (u16)
                     tl = int.from_bytes(view[body + 4:body + 8], "little")
                     topic = bytes(view[body + 8:body + 8 + tl]).decode("utf-8", "replace")
-                    channels[cid], wanted[cid] = topic, want(topic)
+                    topic_of[cid], wanted[cid] = topic, want(topic)
+                    if channels is not None and wanted[cid]:
+                        channels[topic] = _channel_metadata(view, body + 8 + tl)
                 pos = body + length
         elif isinstance(record, Channel):
-            channels[record.id], wanted[record.id] = record.topic, want(record.topic)
+            topic_of[record.id], wanted[record.id] = record.topic, want(record.topic)
+            if channels is not None and wanted[record.id]:
+                channels[record.topic] = dict(record.metadata)
         elif isinstance(record, Message):
             if wanted.get(record.channel_id):
-                yield channels[record.channel_id], Msg(record.log_time, record.publish_time,
+                yield topic_of[record.channel_id], Msg(record.log_time, record.publish_time,
                                                        record.sequence, record.data)
         elif isinstance(record, Metadata) and metadata is not None:
             metadata[record.name] = dict(record.metadata)
+
+
+def _channel_metadata(view: memoryview, pos: int) -> dict[str, str]:
+    """The metadata map of a channel record whose message encoding starts at ``pos``."""
+    def text(at: int) -> tuple[str, int]:
+        n = int.from_bytes(view[at:at + 4], "little")
+        return bytes(view[at + 4:at + 4 + n]).decode("utf-8", "replace"), at + 4 + n
+
+    _, pos = text(pos)  # message encoding
+    end = pos + 4 + int.from_bytes(view[pos:pos + 4], "little")
+    pos += 4
+    out = {}
+    while pos < end:
+        key, pos = text(pos)
+        out[key], pos = text(pos)
+    return out
 
 
 def read_metadata(path: Path) -> dict[str, dict[str, str]]:
@@ -522,9 +544,11 @@ def load_session(path: Path, *, frames: bool = True, orientations: bool = True, 
     events: list[dict] = []
     ors: dict[str, list] = {}
     kept: list | None = [] if keep_raw else None
-    topics = {"/events"} | ({"/pose"} if frames else set())
+    joint_msgs: dict[int, bytes] = {}
+    channels: dict[str, dict[str, str]] = {}
+    topics = {"/events"} | ({"/pose", "/joints"} if frames else set())
     prefixes = ("/raw/",) + (("/orientation/",) if orientations else ()) + (("/imu/",) if keep_raw and keep_imu else ())
-    for topic, msg in iter_messages(path, topics, prefixes, metadata=metadata, result=result):
+    for topic, msg in iter_messages(path, topics, prefixes, metadata=metadata, result=result, channels=channels):
         if topic.startswith("/raw/"):
             times, payloads = raw.setdefault(topic[5:], ([], []))
             times.append(msg.log_time)
@@ -535,6 +559,8 @@ def load_session(path: Path, *, frames: bool = True, orientations: bool = True, 
             kept.append((topic, msg))  # only asked for with keep_raw and keep_imu
         elif topic == "/pose":
             frame_list.append(json.loads(msg.data))
+        elif topic == "/joints":
+            joint_msgs[msg.sequence] = msg.data  # parsed only for frames without joints (offline files)
         elif topic == "/events":
             ev = json.loads(msg.data)
             ev["log_time_ns"] = msg.log_time
@@ -543,6 +569,8 @@ def load_session(path: Path, *, frames: bool = True, orientations: bool = True, 
             m = json.loads(msg.data)
             o = m["pose"]["orientation"]
             ors.setdefault(topic[13:], []).append((msg.log_time / 1e9, o["w"], o["x"], o["y"], o["z"]))
+    if joint_msgs:
+        _joints_into_frames(frame_list, joint_msgs, channels.get("/joints", {}))
     segments = {seg: _segment(wire.decode_batches(payloads), times) for seg, (times, payloads) in raw.items()}
     orient = {}
     for seg, rows in ors.items():
@@ -551,6 +579,30 @@ def load_session(path: Path, *, frames: bool = True, orientations: bool = True, 
     return SessionData(path=path, metadata=metadata, segments=segments, frames=frame_list,
                        events=events, orientations=orient, complete=result.complete,
                        read_error=result.error, raw_messages=kept)
+
+
+def _joints_into_frames(frames: list[dict], joint_msgs: Mapping[int, bytes], channel_meta: Mapping[str, str]) -> None:
+    """Give each ``/pose`` frame without joint angles those of the ``/joints`` message of its
+    ``seq``, with each joint's convention from the message or else the channel's ``conventions``
+    metadata (files written offline keep both out of the messages, docs/sessions.md)."""
+    try:
+        conventions = json.loads(channel_meta.get("conventions", "{}"))
+    except ValueError:
+        conventions = {}
+    if not isinstance(conventions, dict):
+        conventions = {}
+    for frame in frames:
+        if frame.get("joints"):
+            continue
+        seq = frame.get("seq")
+        data = joint_msgs.get(seq & 0xFFFFFFFF) if isinstance(seq, int) else None
+        if data is None:
+            continue
+        joints = json.loads(data).get("joints") or {}
+        for name, joint in joints.items():
+            joint.setdefault("convention", str(conventions.get(name, "")))
+        frame["joints"] = {name: {"convention": j["convention"], "names": j.get("names", []),
+                                  "degrees": j.get("degrees", [])} for name, j in joints.items()}
 
 
 def _segment(dec, recv_ns: list[int]) -> SegmentData:

@@ -1,8 +1,11 @@
-"""Batch encoding (offline writers): exact numbers, the per-frame documents, indexed blocks, one read.
+"""Batch encoding (offline writers): fixed-point numbers, the per-frame documents, indexed blocks, one read.
 
 The block writers (``SessionWriter.write_orientation_series`` / ``write_frame_series``, used by
-``bodycap reprocess``) must produce the same documents — the same float64 values, bit for bit —
-as the per-frame path the live recorder uses, in files the ``mcap`` package reads fully.
+``bodycap reprocess``) must produce the documents of the per-frame path the live recorder uses,
+with the offline layout's differences only (docs/sessions.md, "Files written offline"): numbers
+as fixed-point text within its stated error, joint angles in ``/joints`` only, conventions in
+that channel's metadata — and ``sessions.load_session`` must give the same frames from both, in
+files the ``mcap`` package reads fully.
 """
 
 from __future__ import annotations
@@ -36,6 +39,25 @@ def test_float_fields_parse_back_to_the_very_same_float64():
     back = np.array(json.loads("[" + ",".join(text) + "]"), dtype=np.float64)
     assert np.array_equal(back.view(np.uint64), x.view(np.uint64))  # -0.0 stays -0.0 too
     assert _rows(fmt.float_fields([np.nan, np.inf, -np.inf])) == ["null".rjust(fmt.FLOAT_WIDTH)] * 3
+
+
+def test_fixed_fields_are_json_numbers_within_their_stated_error():
+    rng = np.random.default_rng(11)
+    unit = np.concatenate([rng.uniform(-1, 1, 100_000), rng.uniform(-9.9999, 9.9999, 10_000),
+                           [0.0, -0.0, 1.0, -1.0, 5e-10, -4.9e-10, 9.9999999994, 1e-300]])
+    angle = np.concatenate([rng.uniform(-999.9, 999.9, 100_000), [0.0, -0.0, 180.0, -180.0, -5e-9, 999.99999994]])
+    for x, decimals, bound in ((unit, fmt.UNIT_DECIMALS, 5e-10), (angle, fmt.ANGLE_DECIMALS, 5e-8)):
+        text = _rows(fmt.fixed_fields(x, decimals))
+        assert all(len(t) == fmt.FIXED_WIDTH for t in text)
+        back = np.array(json.loads("[" + ",".join(text) + "]"), dtype=np.float64)
+        assert np.max(np.abs(back - x)) <= bound * (1 + 1e-6)
+    assert _rows(fmt.fixed_fields([np.nan, np.inf, -np.inf, 0.5])) == \
+        ["null".rjust(fmt.FIXED_WIDTH)] * 3 + [" 0.500000000"]
+    assert _rows(fmt.fixed_fields([-12.5, 7.0], fmt.ANGLE_DECIMALS)) == [" -12.5000000", "   7.0000000"]
+    # out of range: None, and compact_fields writes the exact 24-byte text instead
+    assert fmt.fixed_fields([0.5, 10.0]) is None and fmt.fixed_fields([1000.0], fmt.ANGLE_DECIMALS) is None
+    wide = fmt.compact_fields([0.5, 12.25])
+    assert wide.shape == (2, fmt.FLOAT_WIDTH) and json.loads("[" + ",".join(_rows(wide)) + "]") == [0.5, 12.25]
 
 
 def test_int_and_string_fields_are_padded_json_values():
@@ -102,13 +124,46 @@ def test_block_writer_gives_the_documents_of_the_per_frame_writer(tmp_path):
                [(m.log_time, m.publish_time, m.sequence) for _, m in rb], topic
         da = [json.loads(m.data) for _, m in ra]
         db = [json.loads(m.data) for _, m in rb]
-        assert da == db, topic  # equal floats, not close ones
+        if topic == "/pose":  # the angles are in /joints only
+            assert all(d["joints"] == {} for d in db)
+            da = [{**d, "joints": {}} for d in da]
+        if topic == "/joints":  # the conventions are in the channel metadata only
+            da = [{**d, "joints": {j: {k: v for k, v in a.items() if k != "convention"}
+                                   for j, a in d["joints"].items()}} for d in da]
+        _assert_close(da, db, topic)
+    with open(tmp_path / "b.mcap", "rb") as f:
+        chans = {c.topic: c for c in make_reader(f).get_summary().channels.values()}
+    assert json.loads(chans["/joints"].metadata["conventions"]) == {j: c for j, c, _, _ in joints}
+    assert chans["/pose"].metadata["joints"] == "/joints"
+    # read back: the same frames, joint angles and conventions included
+    fa = sessions.load_session(tmp_path / "a.mcap", orientations=False).frames
+    fb = sessions.load_session(tmp_path / "b.mcap", orientations=False).frames
+    assert len(fa) == T and fb[3]["joints"]["knee_l"]["convention"] == 'knee "convention"'
+    _assert_close(fa, fb, "frames")
     tf = json.loads(mb["/skeleton"][0][1].data)["transforms"]
     assert {t["child_frame_id"]: t["parent_frame_id"] for t in tf} == \
            {"pelvis": "world", "thigh_l": "pelvis", "shank_l": "thigh_l", "loose": "world"}
     with open(tmp_path / "b.mcap", "rb") as f:
         summary = make_reader(f).get_summary()
     assert summary.statistics.message_count == b.messages and summary.statistics.chunk_count > 3
+
+
+def _assert_close(a, b, where: str, key: str = "") -> None:
+    """Equal documents but for the offline fixed-point numbers: quaternion components and metres
+    within 5e-10, degrees within 5e-8, ``time`` exact."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and list(a) == list(b), (where, key)
+        for k in a:
+            _assert_close(a[k], b[k], where, k if key != "degrees" else key)
+    elif isinstance(a, list):
+        assert isinstance(b, list) and len(a) == len(b), (where, key)
+        for x, y in zip(a, b):
+            _assert_close(x, y, where, key)
+    elif isinstance(a, float) and not isinstance(b, bool) and isinstance(b, (int, float)):
+        bound = 0.0 if key == "time" else 5e-8 if key == "degrees" else 5e-10
+        assert abs(a - b) <= bound * (1 + 1e-6), (where, key, a, b)
+    else:
+        assert a == b, (where, key, a, b)
 
 
 def test_a_non_finite_orientation_is_refused_and_the_other_segments_written(tmp_path):

@@ -62,7 +62,14 @@ def test_reprocess_writes_a_new_session_with_frames_and_the_raw_payloads_bit_for
     late = frames[-1]
     assert all(s["status"] == "ok" for s in late["segments"].values())
     assert {n for n, _ in new["/skeleton"]} == {"foxglove.FrameTransforms"}
-    assert 40 < max(f["joints"]["knee_l"]["degrees"][0] for f in frames[400:]) < 90  # walking knee flexion
+    # offline files hold the joint angles in /joints only, the conventions in its channel metadata
+    assert all(f["joints"] == {} for f in frames)
+    joints = [json.loads(m.data) for _, m in new["/joints"]]
+    assert len(joints) == len(frames)
+    assert 40 < max(j["joints"]["knee_l"]["degrees"][0] for j in joints[400:]) < 90  # walking knee flexion
+    merged = sessions.load_session(out, orientations=False).frames  # readers put them back into the frames
+    assert [f["joints"]["knee_l"]["degrees"] for f in merged] == [j["joints"]["knee_l"]["degrees"] for j in joints]
+    assert merged[-1]["joints"]["knee_l"]["convention"] and merged[-1]["joints"]["knee_l"]["names"][0] == "flexion"
     with open(out, "rb") as f:
         meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
     assert json.loads(meta["bodycap.config"]["estimator"]) == {"method": "two-stage-ekf", "params": {}}
