@@ -271,6 +271,62 @@ class FilterBank:
                 return out
         return self._step_numpy(indices, gyr, acc, mag, dt)
 
+    def step_series(self, indices, gyr, acc, mag=None, dt=None) -> np.ndarray:
+        """:meth:`step` of the same instances on each row of a series; returns (T,k,4).
+
+        ``gyr``/``acc``: (T,k,3); ``mag``: (T,k,3) with NaN rows where absent, or None; ``dt``:
+        (T,k) seconds, or None.  The same numbers as T calls of :meth:`step` (offline work: the
+        compiled kernel is called once per row on views of these arrays, with no copies).
+        """
+        idx = np.asarray(indices, dtype=np.intp).reshape(-1)
+        k = len(idx)
+        gyr = np.ascontiguousarray(gyr, dtype=np.float64).reshape(-1, k, 3)
+        T = gyr.shape[0]
+        acc = np.ascontiguousarray(acc, dtype=np.float64).reshape(T, k, 3)
+        mag = None if mag is None else np.ascontiguousarray(mag, dtype=np.float64).reshape(T, k, 3)
+        dt = None if dt is None else np.ascontiguousarray(np.broadcast_to(np.asarray(dt, dtype=np.float64), (T, k)))
+        out = np.empty((T, k, 4))
+        if T == 0 or k == 0:
+            return out
+        if self._lib is not None:
+            with self._c_lock:
+                done = self._step_series_c(idx, gyr, acc, mag, dt, out)
+            if done:
+                return out
+        for j in range(T):
+            out[j] = self.step(idx, gyr[j], acc[j], None if mag is None else mag[j], None if dt is None else dt[j])
+        return out
+
+    def _step_series_c(self, idx, gyr, acc, mag, dt, out) -> bool:
+        """The compiled step on each row; False (nothing changed) when numpy's semantics apply."""
+        T, k = gyr.shape[:2]
+        prepared = self._c_prepare(k)
+        if prepared is None:
+            return False
+        cache, (iv, *_) = prepared
+        args = cache["args"]
+        np.copyto(iv, idx, casting="unsafe")
+        args.k = k
+        args.dt_default = args.dt_init = 1.0 / self.rate_hz
+        step, ref = self._lib.bodycap_bank_step_args, cache["ref"]
+        g0, a0, q0 = _ptr(gyr), _ptr(acc), _ptr(out)
+        m0 = None if mag is None else _ptr(mag)
+        d0 = None if dt is None else _ptr(dt)
+        vec, quat_row = 24 * k, 32 * k
+        try:
+            for j in range(T):
+                args.gyr, args.acc, args.q_out = g0 + j * vec, a0 + j * vec, q0 + j * quat_row
+                args.mag = None if m0 is None else m0 + j * vec
+                args.dt = None if d0 is None else d0 + j * 8 * k
+                if step(ref) != 0:  # an index out of range or listed twice: the same on every row
+                    if j:
+                        raise RuntimeError("the compiled step refused a row after accepting the first")
+                    return False
+        finally:  # step() hands its data through the cache's own buffers
+            bufs = cache["bufs"]
+            args.gyr, args.acc, args.q_out = _ptr(bufs[1]), _ptr(bufs[2]), _ptr(bufs[5])
+        return True
+
     def __getstate__(self):
         # the kernel's pointers belong to this object's arrays: a copy builds its own
         state = dict(self.__dict__)

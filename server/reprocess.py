@@ -187,14 +187,17 @@ def _bank_estimate(segs, rate, params, progress):
     Q = np.empty((steps, len(names), 4))
     inst = order.astype(np.intp)
     len_o = lengths[order]
-    n_active = len(order)
-    for j in range(steps):
-        while n_active and len_o[n_active - 1] <= j:
-            n_active -= 1
-        Q[j, :n_active] = bank.step(inst[:n_active], G[j, :n_active], A[j, :n_active], M[j, :n_active],
-                                    D[j, :n_active])
-        if progress and (j % 200 == 0 or j == steps - 1):
-            progress((j + 1) / steps)
+    # rows [j0, j1) where the same prefix of instances is active, in pieces of at most 1000 rows
+    # (progress); FilterBank.step_series steps each row as step() does
+    j0 = 0
+    while j0 < steps:
+        n_active = int(np.count_nonzero(len_o > j0))
+        j1 = min(steps, j0 + 1000, int(len_o[n_active - 1]))
+        Q[j0:j1, :n_active] = bank.step_series(inst[:n_active], G[j0:j1, :n_active], A[j0:j1, :n_active],
+                                               M[j0:j1, :n_active], D[j0:j1, :n_active])
+        j0 = j1
+        if progress:
+            progress(j1 / steps)
     out = {names[i]: Q[:lengths[i], col].copy() for col, i in enumerate(order)}
     skipped = {k: int(bank.skipped[i]) for i, k in enumerate(names)}
     return out, skipped

@@ -247,3 +247,30 @@ def test_a_copied_bank_steps_its_own_arrays_and_not_the_original():
     np.testing.assert_array_equal(bank.q, frozen[0])  # the original was not stepped through the copies
     np.testing.assert_array_equal(bank.P, frozen[1])
     assert not np.array_equal(twin.q, bank.q)
+
+
+@pytest.mark.parametrize("backend", ["c", "numpy"])
+@pytest.mark.parametrize("with_mag_and_dt", [True, False])
+def test_step_series_gives_the_numbers_of_one_step_per_row(backend, with_mag_and_dt):
+    if backend == "c" and not AVAILABLE:
+        pytest.skip(f"compiled kernel unavailable: {REASON}")
+    gyr, acc, mag = _moving(700)
+    k = 3
+    G = np.stack([gyr, gyr[::-1], np.roll(gyr, 50, axis=0)], axis=1)
+    A = np.stack([acc, acc[::-1], np.roll(acc, 50, axis=0)], axis=1)
+    M = np.stack([mag, mag[::-1], np.roll(mag, 50, axis=0)], axis=1) if with_mag_and_dt else None
+    D = np.array([[_dt_for(j, i) for j in range(k)] for i in range(len(gyr))]) if with_mag_and_dt else None
+    series, stepped = FilterBank(100.0, 4, backend=backend), FilterBank(100.0, 4, backend=backend)
+    idx = np.array([3, 0, 2])  # not every instance, not in order
+    got = series.step_series(idx, G, A, M, D)
+    want = np.stack([stepped.step(idx, G[i], A[i], None if M is None else M[i], None if D is None else D[i])
+                     for i in range(len(G))])
+    assert got.shape == (len(G), k, 4) and np.array_equal(got, want)
+    _assert_banks_equal(series, stepped)
+    # the bank steps on normally afterwards (its own argument buffers are back in place)
+    np.testing.assert_array_equal(series.step(idx, G[0], A[0]), stepped.step(idx, G[0], A[0]))
+    # an index listed twice: numpy's semantics, as for step()
+    twice = np.array([1, 1])
+    np.testing.assert_array_equal(series.step_series(twice, G[:5, :2], A[:5, :2]),
+                                  np.stack([stepped.step(twice, G[i, :2], A[i, :2]) for i in range(5)]))
+    assert series.step_series(idx, G[:0], A[:0]).shape == (0, k, 4)
