@@ -211,15 +211,23 @@ def log_map(q: np.ndarray) -> np.ndarray:
 
 
 def slerp(q0: np.ndarray, q1: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Spherical linear interpolation along the shorter arc; ``t`` in [0, 1] broadcasts."""
+    """Spherical linear interpolation along the shorter arc; ``t`` in [0, 1] broadcasts.
+
+    ``(sin((1−t)θ) q0 + sin(tθ) q1) / sin θ``, normalised, with ``q1`` negated when ``q0·q1 < 0``
+    and the angle between the two taken as ``θ = 2 atan2(|q1 − q0|, |q1 + q0|)`` (accurate for
+    small angles too, unlike ``acos(q0·q1)``); below θ = 1e-8 the weights are ``1 − t`` and ``t``.
+    """
     q0 = np.asarray(q0, dtype=float)
     q1 = np.asarray(q1, dtype=float)
-    t = np.asarray(t, dtype=float)[..., None]
-    dot = np.sum(q0 * q1, axis=-1, keepdims=True)
-    q1 = np.where(dot < 0.0, -q1, q1)
-    dot = np.abs(dot)
-    rel = multiply(conjugate(q0), q1)
-    return normalize(multiply(q0, exp_map(t * log_map(rel))))
+    t = np.asarray(t, dtype=float)
+    dot = np.einsum("...i,...i->...", q0, q1)
+    q1 = np.where((dot < 0.0)[..., None], -q1, q1)
+    theta = 2.0 * np.arctan2(np.linalg.norm(q1 - q0, axis=-1), np.linalg.norm(q1 + q0, axis=-1))
+    small = theta < 1e-8
+    sin_theta = np.where(small, 1.0, np.sin(theta))
+    w0 = np.where(small, 1.0 - t, np.sin((1.0 - t) * theta) / sin_theta)
+    w1 = np.where(small, t, np.sin(t * theta) / sin_theta)
+    return normalize(w0[..., None] * q0 + w1[..., None] * q1)
 
 
 def angle_between(p: np.ndarray, q: np.ndarray) -> np.ndarray:

@@ -60,6 +60,13 @@ def _block_dtype(width: int) -> np.dtype:
                      "offsets": [0, 1, 9, 11, 15, 23], "itemsize": MESSAGE_HEADER + width})
 
 
+def _head_dtype() -> np.dtype:
+    """The 31 header bytes of a message record, packed."""
+    return np.dtype({"names": ["op", "len", "ch", "seq", "log", "pub"],
+                     "formats": ["u1", "<u8", "<u2", "<u4", "<u8", "<u8"],
+                     "offsets": [0, 1, 9, 11, 15, 23], "itemsize": MESSAGE_HEADER})
+
+
 def _record(op: int, body: bytes) -> bytes:
     return _REC.pack(op, len(body)) + body
 
@@ -143,6 +150,57 @@ class LeanWriter:
         self._channel_counts[channel_id] = self._channel_counts.get(channel_id, 0) + 1
         if len(chunk) > self._chunk_size:
             self._finish_chunk()
+
+    def add_messages(self, channel_ids, log_times, publish_times, sequences, datas) -> None:
+        """Add many messages of any channels and lengths, in the given order (a copy of recorded
+        messages): the records of ``datas`` (bytes) with one header array, index entries with
+        numpy, split across chunks so a chunk stays near ``chunk_size``."""
+        n = len(datas)
+        if n == 0:
+            return
+        cids = np.asarray(channel_ids, dtype=np.int64).reshape(n)
+        log = np.asarray(log_times, dtype=np.uint64).reshape(n)
+        head = np.empty(n, _head_dtype())
+        lengths = np.fromiter(map(len, datas), dtype=np.int64, count=n)
+        head["op"] = OP_MESSAGE
+        head["len"] = lengths + 22
+        head["ch"] = cids
+        head["seq"] = np.asarray(sequences, dtype=np.int64).reshape(n) & 0xFFFFFFFF
+        head["log"] = log
+        head["pub"] = np.asarray(publish_times, dtype=np.uint64).reshape(n)
+        heads = head.tobytes()
+        size = lengths + MESSAGE_HEADER
+        ends = np.cumsum(size)
+        starts = ends - size
+        i = 0
+        while i < n:
+            chunk = self._chunk
+            room = self._chunk_size - len(chunk)
+            j = min(n, max(i + 1, int(np.searchsorted(ends, starts[i] + room, side="right"))))
+            parts: list = [None] * (2 * (j - i))
+            parts[0::2] = [heads[k:k + MESSAGE_HEADER] for k in range(i * MESSAGE_HEADER, j * MESSAGE_HEADER, MESSAGE_HEADER)]
+            parts[1::2] = datas[i:j]
+            offsets = (starts[i:j] - starts[i] + len(chunk)).astype(np.uint64)
+            chunk += b"".join(parts)
+            c, lg = cids[i:j], log[i:j]
+            for cid in np.unique(c).tolist():
+                sel = c == cid
+                idx = np.empty((int(sel.sum()), 2), "<u8")
+                idx[:, 0], idx[:, 1] = lg[sel], offsets[sel]
+                entries = self._chunk_index_entries.get(cid)
+                if entries is None:
+                    entries = self._chunk_index_entries[cid] = bytearray()
+                entries += idx.tobytes()
+                self._channel_counts[cid] = self._channel_counts.get(cid, 0) + len(idx)
+            lo, hi = int(lg.min()), int(lg.max())
+            if self._chunk_msgs == 0:
+                self._chunk_start, self._chunk_end = lo, hi
+            else:
+                self._chunk_start, self._chunk_end = min(self._chunk_start, lo), max(self._chunk_end, hi)
+            self._chunk_msgs += j - i
+            if len(chunk) >= self._chunk_size:
+                self._finish_chunk()
+            i = j
 
     def add_block(self, channel_id: int, buf: np.ndarray, log_times, publish_times=None,
                   sequences=None) -> None:

@@ -846,27 +846,21 @@ class SessionWriter:
         self._block(cid, RowTemplate(parts), values, t_ns, seq)
 
     def copy_messages(self, messages) -> None:
-        """Copy ``(topic, mcap Message)`` of ``/raw/*`` and ``/imu/*`` channels verbatim."""
-        cids: dict[str, int] = {}
-        add = self._writer.add_message
-        count = imu = 0
-        last = self.last_ns
-        try:
-            for topic, msg in messages:
-                cid = cids.get(topic)
-                if cid is None:
-                    cid = cids[topic] = self._copy_channel(topic)
-                t_ns = msg.log_time if msg.log_time > 0 else 0
-                add(cid, t_ns, msg.data, msg.publish_time, msg.sequence & 0xFFFFFFFF)
-                count += 1
-                if t_ns > last:
-                    last = t_ns
-                if topic[1] == "i":
-                    imu += 1
-        finally:
-            self.messages += count
-            self.raw_samples += imu
-            self.last_ns = last
+        """Copy ``(topic, mcap Message)`` of ``/raw/*`` and ``/imu/*`` channels verbatim (in one
+        ``LeanWriter.add_messages`` call: log time, publish time, sequence and data as given)."""
+        messages = list(messages)
+        if not messages:
+            return
+        topics, msgs = zip(*messages)
+        cids = {t: self._copy_channel(t) for t in dict.fromkeys(topics)}
+        log = np.maximum(np.fromiter((m.log_time for m in msgs), dtype=np.int64, count=len(msgs)), 0)
+        pub = np.fromiter((m.publish_time for m in msgs), dtype=np.uint64, count=len(msgs))
+        seq = np.fromiter((m.sequence for m in msgs), dtype=np.int64, count=len(msgs))
+        self._writer.add_messages(np.fromiter(map(cids.__getitem__, topics), dtype=np.int64, count=len(topics)),
+                                  log, pub, seq, [m.data for m in msgs])
+        self.messages += len(msgs)
+        self.raw_samples += sum(1 for t in topics if t[1] == "i")
+        self.last_ns = max(self.last_ns, int(log.max()))
 
     def _copy_channel(self, topic: str) -> int:
         parts = topic.split("/", 2)

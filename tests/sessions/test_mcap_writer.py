@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import io
 import random
+import struct
+
+import zstandard
 
 from mcap.data_stream import ReadDataStream
 from mcap.reader import make_reader
-from mcap.records import MessageIndex
+from mcap.records import Chunk, MessageIndex
 from mcap.stream_reader import StreamReader
 
 from server.mcap_writer import LeanWriter
@@ -87,3 +90,39 @@ def test_chunks_compressed_in_a_worker_thread_give_the_same_file_byte_for_byte()
     plain, _ = _write()
     threaded, _ = _write(compress_in_thread=True)
     assert threaded == plain and len(plain) > 50_000
+
+
+def test_many_messages_added_at_once_read_back_like_single_ones():
+    _, sent = _write()
+    buf = io.BytesIO()
+    w = LeanWriter(buf, chunk_size=4096)
+    w.start(profile="bodycap", library="test")
+    sid = w.register_schema("s.A", "jsonschema", b'{"type":"object"}')
+    for i in range(3):
+        w.register_channel(f"/t{i}", "json", sid, {"k": str(i)})
+    w.register_channel("/raw", "bodycap-wire", 0)
+    for a, b in ((0, 1), (1, 700), (700, 701), (701, 2999), (2999, 3000)):  # runs spanning many chunks
+        part = sent[a:b]
+        w.add_messages([c for c, *_ in part], [t for _, t, _, _ in part], [t + 7 for _, t, _, _ in part],
+                       [i for *_, i in part], [d for _, _, d, _ in part])
+    w.add_message(1, 5, b"{}", 5, 0)
+    w.finish()
+    data = buf.getvalue()
+    reader = make_reader(io.BytesIO(data))
+    got = [(c.id, m.log_time, m.data, m.sequence, m.publish_time) for _, c, m in reader.iter_messages(log_time_order=False)]
+    assert got == [(c, t, d, i, t + 7) for c, t, d, i in sent] + [(1, 5, b"{}", 0, 5)]
+    summary = make_reader(io.BytesIO(data)).get_summary()
+    assert summary.statistics.message_count == len(sent) + 1 and len(summary.chunk_indexes) > 10
+    assert all(ci.uncompressed_size <= 4096 + 31 + 60 for ci in summary.chunk_indexes)
+    for ci in summary.chunk_indexes:  # every index entry points at a message of its channel and time
+        chunk = Chunk.read(ReadDataStream(io.BytesIO(data[ci.chunk_start_offset + 9:])))
+        records = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+        for cid, offset in ci.message_index_offsets.items():
+            index = MessageIndex.read(ReadDataStream(io.BytesIO(data[offset + 9:])))
+            assert index.channel_id == cid and index.records
+            for t, at in index.records:
+                op, _, ch, _, log = struct.unpack_from("<BQHIQ", records, at)
+                assert (op, ch, log) == (0x05, cid, t)
+    st = summary.statistics
+    for cid in range(1, 5):
+        assert st.channel_message_counts[cid] == sum(1 for c, *_ in sent if c == cid) + (cid == 1)
