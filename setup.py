@@ -1,10 +1,13 @@
-"""Build of the compiled filter kernel ``estimators/_kernel.c``; all other metadata is in pyproject.toml.
+"""Build of the compiled kernels; all other metadata is in pyproject.toml.
 
-The kernel is plain C99 without the Python C-API: ``estimators.bank`` loads the built library with
-ctypes (it is never imported as a module).  The build is optional: without a C compiler the
-install still succeeds and the bank runs its numpy path (with one logged warning).  The sha256 of
-the source is compiled in, so a library built from an older ``_kernel.c`` is noticed and not used.
-This file must never do anything but declare that one extension.
+- ``estimators/_kernel.c``: the filter bank's step (loaded by ``estimators.bank``);
+- ``skeleton/_kinematics.c``: forward kinematics and joint angles (``skeleton.kinematics``).
+
+Both are plain C99 without the Python C-API, loaded with ctypes through ``estimators.native``
+(never imported as modules).  The builds are optional: without a C compiler the install still
+succeeds and the numpy reference paths run.  The sha256 of each source is compiled in, so a
+library built from an older source is noticed and not used.  This file must never do anything
+but declare these extensions.
 """
 
 import hashlib
@@ -14,8 +17,6 @@ from pathlib import Path
 from setuptools import Extension, setup
 from setuptools.command.build_ext import build_ext
 
-SOURCE = "estimators/_kernel.c"
-
 
 class BuildKernel(build_ext):
     """build_ext for a ctypes library: it exports no ``PyInit_`` function (matters on Windows)."""
@@ -24,18 +25,25 @@ class BuildKernel(build_ext):
         return ext.export_symbols
 
 
-_sha = hashlib.sha256((Path(__file__).resolve().parent / SOURCE).read_bytes()).hexdigest()
+ROOT = Path(__file__).resolve().parent
+
+
+def kernel(name: str, source: str, sha_macro: str) -> Extension:
+    sha = hashlib.sha256((ROOT / source).read_bytes()).hexdigest()
+    return Extension(
+        name,
+        [source],
+        extra_compile_args=["-O2", "-std=c99"],
+        define_macros=[(sha_macro, f'"{sha}"')],
+        libraries=[] if sys.platform == "win32" else ["m"],
+        optional=True,
+    )
+
 
 setup(
     ext_modules=[
-        Extension(
-            "estimators._kernel",
-            [SOURCE],
-            extra_compile_args=["-O2", "-std=c99"],
-            define_macros=[("BODYCAP_KERNEL_SRC_SHA", f'"{_sha}"')],
-            libraries=[] if sys.platform == "win32" else ["m"],
-            optional=True,
-        )
+        kernel("estimators._kernel", "estimators/_kernel.c", "BODYCAP_KERNEL_SRC_SHA"),
+        kernel("skeleton._kinematics", "skeleton/_kinematics.c", "BODYCAP_KIN_SRC_SHA"),
     ],
     cmdclass={"build_ext": BuildKernel},
 )

@@ -21,8 +21,6 @@ This module never imports the server or the API.
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import importlib.machinery
 import logging
 import operator
 import threading
@@ -30,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from estimators import quaternion as quat
+from estimators import native, quaternion as quat
 from estimators.params import ACC_RANGE, GRAVITY, GYR_RANGE, MAX_DT, MIN_DT, NOMINAL_DT, Params
 
 __all__ = ["FilterBank", "kernel_status"]
@@ -107,30 +105,16 @@ def _load_kernel():
     if _kernel_loaded:
         return _kernel_lib
     _kernel_loaded = True
-    here = Path(__file__).resolve().parent
-    candidates = [here / f"_kernel{suffix}" for suffix in importlib.machinery.EXTENSION_SUFFIXES]
-    path = next((c for c in candidates if c.is_file()), None)
-    if path is None:
-        _kernel_error = f"compiled kernel not built (no {candidates[0].name} in {here}; run pip install -e .)"
+    lib, reason = native.load(Path(__file__).resolve().parent, "_kernel", "bodycap_kernel", _KERNEL_ABI,
+                              "compiled kernel")
+    if lib is None:
+        _kernel_error = reason
         return None
     try:
-        # PyDLL keeps the GIL: a call is short, and giving the GIL away costs a thread switch under load
-        lib = ctypes.PyDLL(str(path))
-        lib.bodycap_kernel_abi.restype = ctypes.c_int
-        lib.bodycap_kernel_source_sha.restype = ctypes.c_char_p
         lib.bodycap_kernel_layout.restype = ctypes.c_char_p
-        abi = lib.bodycap_kernel_abi()
-        built_sha = lib.bodycap_kernel_source_sha().decode()
         state_names, param_names = lib.bodycap_kernel_layout().decode().split(";")
-    except (OSError, AttributeError, ValueError) as exc:
-        _kernel_error = f"compiled kernel {path.name} does not load: {exc}"
-        return None
-    source = here / "_kernel.c"
-    if abi != _KERNEL_ABI:
-        _kernel_error = f"compiled kernel {path.name} has ABI {abi}, this bank.py needs {_KERNEL_ABI} (rebuild: pip install -e .)"
-        return None
-    if source.is_file() and built_sha != hashlib.sha256(source.read_bytes()).hexdigest():
-        _kernel_error = f"compiled kernel {path.name} was built from another _kernel.c (stale; rebuild: pip install -e .)"
+    except (AttributeError, ValueError) as exc:
+        _kernel_error = f"compiled kernel does not describe its layout: {exc}"
         return None
     lib.c_state = tuple(state_names.split(","))
     lib.c_params = tuple(param_names.split(","))
@@ -149,8 +133,7 @@ def kernel_status() -> tuple[bool, str]:
     return lib is not None, "" if lib is not None else str(_kernel_error)
 
 
-def _ptr(a: np.ndarray) -> int:
-    return a.__array_interface__["data"][0]
+_ptr = native.address
 
 
 class _StepArgs(ctypes.Structure):

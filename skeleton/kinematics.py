@@ -12,11 +12,15 @@ Pure numpy over ``estimators.quaternion``: this module must never import the ser
 
 from __future__ import annotations
 
+import ctypes
+import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
-from estimators import quaternion as quat
+from estimators import native, quaternion as quat
+from estimators.native import address
 from skeleton.model import BodyModel
 from skeleton.rotations import from_sequence, unit_or_nan, unwrap_time
 
@@ -169,6 +173,29 @@ def forward_kinematics(model: BodyModel, q_segments: dict[str, np.ndarray],
     return {n: pos[..., i, :] for i, n in enumerate(plan.order)}
 
 
+def kinematics(model: BodyModel, q_segments: dict[str, np.ndarray],
+               root_position: np.ndarray | tuple[float, float, float] | None = None, *,
+               unwrap: bool = True) -> tuple[dict[str, np.ndarray], dict[str, JointAngleSeries]]:
+    """:func:`forward_kinematics` and :func:`joint_angles` of the same orientations at once
+    (one normalised orientation table for both): ``(positions, angles)``, the same numbers."""
+    plan = plan_for(model)
+    root = np.asarray(plan.default_root if root_position is None else root_position, dtype=float)
+    shapes = [np.shape(v)[:-1] for k, v in q_segments.items() if k in model]
+    lead = np.broadcast_shapes(*shapes, root.shape[:-1])
+    table = _orientations(model, q_segments, lead, plan.order)
+    pos = plan.positions(table, root)
+    positions = {n: pos[..., i, :] for i, n in enumerate(plan.order)}
+    chosen = [n for n, j in enumerate(plan.joints) if j.parent in q_segments and j.child in q_segments]
+    if not chosen:
+        return positions, {}
+    if table.shape[:-2] != np.broadcast_shapes(*shapes):  # the root position widened the table
+        table = _orientations(model, q_segments, np.broadcast_shapes(*shapes), plan.order)
+    deg = plan.angles(table, np.asarray(chosen, dtype=np.intp), unwrap=unwrap)
+    return positions, {plan.joints[n].name: JointAngleSeries(convention=plan.joints[n].convention,
+                                                             names=list(plan.joints[n].names), degrees=deg[..., i, :])
+                       for i, n in enumerate(chosen)}
+
+
 class KinematicsPlan:
     """One body model's index tables, for kinematics of orientation *arrays*.
 
@@ -201,11 +228,30 @@ class KinematicsPlan:
         self.joint_child = np.array([col[j.child] for j in self.joints], dtype=np.intp)
         self.signs = np.array([j.signs for j in self.joints], dtype=float).reshape(-1, 3)
         self._groups: dict[tuple[int, ...], list[tuple[str, np.ndarray]]] = {}
+        # the compiled kernel's tables (skeleton/_kinematics.c); backend "numpy" forces the reference
+        self.backend = "auto"
+        self._parents_c = np.array([-1] + [col[model.segment(n).parent] for n in rest], dtype=np.int64)
+        self._offsets_c = np.ascontiguousarray(np.vstack([np.zeros((1, 3)), self.offsets]))
+        self._joints_c = (self.joint_parent.astype(np.int64), self.joint_child.astype(np.int64),
+                          np.array([["xyz".index(c) for c in j.sequence] for j in self.joints],
+                                   dtype=np.int64).reshape(-1, 3),
+                          np.ascontiguousarray(self.signs))
+        self._tables_c = (address(self._parents_c), address(self._offsets_c), *map(address, self._joints_c))
 
     def positions(self, q: np.ndarray, root_position=None) -> np.ndarray:
         """Proximal-joint positions ``(..., S, 3)`` of unit orientations ``q`` ``(..., S, 4)``."""
         root = np.asarray(self.default_root if root_position is None else root_position, dtype=float)
+        q = np.asarray(q, dtype=float)
         lead = np.broadcast_shapes(q.shape[:-2], root.shape[:-1])
+        lib = _kernel() if self.backend != "numpy" else None
+        if lib is not None:
+            qc = np.ascontiguousarray(q if q.shape[:-2] == lead else np.broadcast_to(q, lead + q.shape[-2:]))
+            rc = np.ascontiguousarray(root if root.ndim == 1 else np.broadcast_to(root, lead + (3,)))
+            pos = np.empty(lead + (len(self.order), 3))
+            lib.bodycap_kin_positions(math.prod(lead), len(self.order), address(qc),
+                                      *self._tables_c[:2], address(rc),
+                                      0 if root.ndim == 1 else 3, address(pos))
+            return pos
         r = quat.to_matrix(q)  # (..., S, 3, 3)
         # every segment's offset rotated by its parent at once, then summed down the tree
         step = (r[..., self.parent_cols, :, :] @ self.offsets[:, :, None])[..., 0]  # (..., S-1, 3)
@@ -218,7 +264,21 @@ class KinematicsPlan:
     def angles(self, q: np.ndarray, chosen: np.ndarray | None = None, *, unwrap: bool = False) -> np.ndarray:
         """Joint angles (degrees) ``(..., J, 3)`` of :attr:`joints` (or the ``chosen`` indices of
         them) from unit orientations ``q`` ``(..., S, 4)``; ``unwrap`` along axis 0 (time)."""
-        chosen = np.arange(len(self.joints)) if chosen is None else np.asarray(chosen, dtype=np.intp)
+        every = chosen is None
+        chosen = np.arange(len(self.joints)) if every else np.asarray(chosen, dtype=np.intp)
+        q = np.asarray(q, dtype=float)
+        lib = _kernel() if self.backend != "numpy" else None
+        if lib is not None:
+            qc = np.ascontiguousarray(q)
+            lead = q.shape[:-2]
+            deg = np.empty(lead + (len(chosen), 3))
+            if every:
+                tables = self._tables_c[2:]
+            else:
+                subset = [np.ascontiguousarray(a[chosen]) for a in self._joints_c]
+                tables = tuple(map(address, subset))
+            lib.bodycap_kin_angles(math.prod(lead), len(self.order), len(chosen), address(qc), *tables, address(deg))
+            return unwrap_time(deg * (np.pi / 180.0)) * (180.0 / np.pi) if unwrap and deg.ndim >= 3 else deg
         parents = q[..., self.joint_parent[chosen], :]
         children = q[..., self.joint_child[chosen], :]
         r = quat.to_matrix(quat.multiply(quat.conjugate(parents), children))  # (..., J, 3, 3)
@@ -239,6 +299,30 @@ class KinematicsPlan:
             if len(self._groups) < 256:
                 self._groups[key] = groups
         return groups
+
+
+_KERNEL_ABI = 1  # must equal BODYCAP_KIN_ABI in _kinematics.c
+_kernel_state: list = []  # [library or None, reason], loaded on first use
+
+
+def _kernel():
+    if not _kernel_state:
+        lib, reason = native.load(Path(__file__).resolve().parent, "_kinematics", "bodycap_kin", _KERNEL_ABI,
+                                  "compiled kinematics kernel")
+        if lib is not None:
+            i64, ptr = ctypes.c_int64, ctypes.c_void_p
+            lib.bodycap_kin_positions.argtypes = [i64, i64, ptr, ptr, ptr, ptr, i64, ptr]
+            lib.bodycap_kin_positions.restype = None
+            lib.bodycap_kin_angles.argtypes = [i64, i64, i64, ptr, ptr, ptr, ptr, ptr, ptr]
+            lib.bodycap_kin_angles.restype = None
+        _kernel_state[:] = [lib, reason]
+    return _kernel_state[0]
+
+
+def kernel_status() -> tuple[bool, str]:
+    """``(available, reason)`` of the compiled kinematics kernel (reason empty when available)."""
+    _kernel()
+    return _kernel_state[0] is not None, _kernel_state[1]
 
 
 _PLANS: dict[int, KinematicsPlan] = {}
