@@ -154,46 +154,65 @@ def yaw_sequence(n: int, seed: int = 1) -> tuple[np.ndarray, np.ndarray]:
     return np.cumsum(steps), steps
 
 
-def bench_latency(duration_s: float = 15.0) -> dict:
-    """See the module docstring; returns the figures printed."""
+def latency_publisher_main(args) -> int:
+    """The nodes of the latency run, in their own process (as nodes are): 15 segments, one sample
+    per message at 100.25 Hz; writes every sample's publish time (``time.time()``) to ``--out``."""
     from clients.node.publisher import NodePublisher
 
+    n = int(args.samples)
+    _yaw, steps = yaw_sequence(n + 10)
+    gyr = np.zeros((n + 10, 3))
+    gyr[:, 2] = steps / (PUBLISH_DT_US * 1e-6)
+    acc = np.array([[0.0, 0.0, 9.81]])
+    pub_times = np.full((len(SEGMENTS), n), np.nan)
+    with zenoh.open(build_config("node", connect=[args.endpoint])) as session:
+        nodes = [NodePublisher(session, "lat", seg) for seg in SEGMENTS]
+        time.sleep(2.0)
+        print("ready", flush=True)
+        start = time.perf_counter()
+        for k in range(n):
+            target = start + k * PUBLISH_DT_US * 1e-6
+            while (wait := target - time.perf_counter()) > 0:
+                time.sleep(wait if wait > 0.001 else 0)
+            # node clock = exactly PUBLISH_DT_US per sample: the filter integrates the gyro over
+            # node-clock dt, so sample k turns the sensor to exactly yaw[k]
+            t_us = np.array([k * PUBLISH_DT_US], dtype=np.int64)
+            for j, node in enumerate(nodes):
+                pub_times[j, k] = time.time()
+                node.send(t_us, gyr[k:k + 1], acc, None)
+        time.sleep(0.5)
+        for node in nodes:
+            node.close()
+    np.save(args.out, pub_times)
+    return 0
+
+
+def bench_latency(duration_s: float = 15.0) -> dict:
+    """See the module docstring; returns the figures printed."""
     rate_hz = 1e6 / PUBLISH_DT_US
     print(f"latency: 1 suit × 15 segments × {rate_hz:.2f} Hz, 1 sample per message, frames at 100 Hz, "
-          f"{duration_s:g} s")
+          f"{duration_s:g} s; nodes, server and this subscriber in three processes")
     server = Server()
+    n = int(duration_s * rate_hz)
+    yaw, steps = yaw_sequence(n + 10)
+    frames: list[tuple[float, bytes]] = []
+    out = Path(tempfile.gettempdir()) / f"bodycap-bench-latency-{os.getpid()}.npy"
     try:
-        n = int(duration_s * rate_hz)
-        yaw, steps = yaw_sequence(n + 10)
-        gyr = np.zeros((n + 10, 3))
-        gyr[:, 2] = steps / (PUBLISH_DT_US * 1e-6)
-        acc = np.array([[0.0, 0.0, 9.81]])
-        pub_times = np.full((len(SEGMENTS), n), np.nan)
-        frames: list[tuple[float, bytes]] = []
-        with zenoh.open(build_config("node", connect=[server.endpoint])) as session:
+        with zenoh.open(build_config("client", connect=[server.endpoint])) as session:
             sub = session.declare_subscriber("bodycap/lat/pose", lambda smp: frames.append(
                 (time.time(), smp.payload.to_bytes())))
-            nodes = [NodePublisher(session, "lat", seg) for seg in SEGMENTS]
-            time.sleep(2.0)
-            start = time.perf_counter()
-            for k in range(n):
-                target = start + k * PUBLISH_DT_US * 1e-6
-                while (wait := target - time.perf_counter()) > 0:
-                    time.sleep(wait if wait > 0.001 else 0)
-                # node clock = exactly PUBLISH_DT_US per sample: the filter integrates the gyro over
-                # node-clock dt, so sample k turns the sensor to exactly yaw[k]
-                t_us = np.array([k * PUBLISH_DT_US], dtype=np.int64)
-                for j, node in enumerate(nodes):
-                    pub_times[j, k] = time.time()
-                    node.send(t_us, gyr[k:k + 1], acc, None)
-            time.sleep(0.5)
+            nodes = subprocess.run([sys.executable, __file__, "latency-publisher", "--endpoint", server.endpoint,
+                                    "--samples", str(n), "--out", str(out)], cwd=REPO, timeout=duration_s + 60,
+                                   stdout=subprocess.DEVNULL)
+            if nodes.returncode != 0:
+                raise RuntimeError(f"latency publisher failed ({nodes.returncode})")
             status = [json.loads(r.ok.payload.to_bytes()) for r in session.get("bodycap/lat/status", timeout=5)
                       if r.ok is not None]
-            for node in nodes:
-                node.close()
             sub.undeclare()
+        pub_times = np.load(out)
     finally:
         server.close()
+        out.unlink(missing_ok=True)
 
     warm = int(2.0 * rate_hz)  # skip the first seconds (filter start, clock estimate)
     # what a frame shows for sample k: the filter reports its state carried forward by
@@ -404,16 +423,20 @@ def bench_sweep(counts=(6, 8, 10, 12, 14, 16, 20), duration_s: float = 10.0, bat
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("part", nargs="?", default="all", choices=("all", "components", "latency", "scale", "sweep",
-                                                               "publisher"))
+                                                               "publisher", "latency-publisher"))
     p.add_argument("--suits", type=int, default=20)
     p.add_argument("--batch", type=int, default=10)
     p.add_argument("--servers", type=int, default=1, help="scale: server processes sharing the suits")
     p.add_argument("--duration", type=float, default=20.0)
     p.add_argument("--pub-suits", default="")
     p.add_argument("--endpoint", default="")
+    p.add_argument("--samples", type=int, default=0)
+    p.add_argument("--out", default="")
     args = p.parse_args()
     if args.part == "publisher":
         return publisher_main(args)
+    if args.part == "latency-publisher":
+        return latency_publisher_main(args)
     if args.part in ("all", "components"):
         bench_components()
     if args.part in ("all", "latency"):
