@@ -311,13 +311,20 @@ class FrameSeries:
     q_sensor: dict[str, np.ndarray]                # (T,4)
     q_segment: dict[str, np.ndarray]               # (T,4)
     positions: dict[str, np.ndarray]               # (T,3)
-    status: dict[str, np.ndarray]                  # (T,) object: ok | uncalibrated | stale | missing
+    status: dict[str, np.ndarray]                  # (T,) str: ok | uncalibrated | stale | missing
     joints: dict[str, Any]                         # name → skeleton.JointAngleSeries (T,k)
     rate_hz: float
     model: Any
 
 
+STATUS_NAMES = np.array(["ok", "uncalibrated", "stale", "missing"])
+_OK, _UNCALIBRATED, _STALE, _MISSING = range(4)
+
+
 def frames(est: Estimates, model, steps: list[CalibrationStep], rate_hz: float = 100.0) -> FrameSeries:
+    """Frames on a regular grid at ``rate_hz``: every segment's sensor orientation slerped to the
+    grid (one call for all segments), the calibration in force applied, status, then positions
+    and joint angles of the segments in ``model`` (``skeleton.kinematics``)."""
     import skeleton
 
     if not est.segments:
@@ -326,30 +333,43 @@ def frames(est: Estimates, model, steps: list[CalibrationStep], rate_hz: float =
     t1 = max(float(est.t[s][-1]) for s in est.segments)
     n = int(np.floor((t1 - t0) * rate_hz)) + 1
     grid = t0 + np.arange(n) / rate_hz
-    q_sensor, q_segment, status = {}, {}, {}
-    for s in est.segments:
-        ts = est.t[s]
-        qs = resample_quats(ts, est.q[s], grid)
-        q_sensor[s] = qs
-        seg_q = qs.copy()
-        st = np.full(n, "uncalibrated", dtype=object)
-        for k, step in enumerate(steps):
-            until = steps[k + 1].time_s if k + 1 < len(steps) else np.inf
-            sel = (grid >= step.time_s) & (grid < until)
-            if s in step.calibration.segments and np.any(sel):
-                seg_q[sel] = step.calibration.apply(s, qs[sel])
-                st[sel] = "ok"
+    names = list(est.segments)
+    S = len(names)
+    q0, q1, u = np.empty((n, S, 4)), np.empty((n, S, 4)), np.zeros((n, S))
+    code = np.full((n, S), _UNCALIBRATED, dtype=np.intp)
+    for k, s in enumerate(names):
+        ts, qs = est.t[s], est.q[s]
+        # the samples around each frame time, as resample_quats takes them (held at the ends)
+        if len(ts) == 1:
+            q0[:, k] = q1[:, k] = qs[0]
+        else:
+            i = np.clip(np.searchsorted(ts, grid), 1, len(ts) - 1)
+            ta, tb = ts[i - 1], ts[i]
+            u[:, k] = np.clip((grid - ta) / np.where(tb > ta, tb - ta, 1.0), 0.0, 1.0)
+            q0[:, k], q1[:, k] = qs[i - 1], qs[i]
         # freshness: nearest sample within STALE_AFTER_S, none yet → missing
         i = np.clip(np.searchsorted(ts, grid), 0, len(ts) - 1)
         prev = np.clip(i - 1, 0, len(ts) - 1)
         gap = np.minimum(np.abs(ts[i] - grid), np.abs(grid - ts[prev]))
-        st[gap > STALE_AFTER_S] = "stale"
-        st[grid < ts[0] - STALE_AFTER_S] = "missing"
-        q_segment[s] = seg_q
-        status[s] = st
+        code[gap > STALE_AFTER_S, k] = _STALE
+        code[grid < ts[0] - STALE_AFTER_S, k] = _MISSING
+    q_sensor_all = quat.slerp(q0, q1, u)
+    q_segment_all = q_sensor_all.copy()
+    for k_step, step in enumerate(steps):
+        until = steps[k_step + 1].time_s if k_step + 1 < len(steps) else np.inf
+        sel = (grid >= step.time_s) & (grid < until)
+        if not sel.any():
+            continue
+        for k, s in enumerate(names):
+            if s in step.calibration.segments:
+                q_segment_all[sel, k] = step.calibration.apply(s, q_sensor_all[sel, k])
+                fresh = sel & (code[:, k] == _UNCALIBRATED)
+                code[fresh, k] = _OK
+    q_sensor = {s: q_sensor_all[:, k] for k, s in enumerate(names)}
+    q_segment = {s: q_segment_all[:, k] for k, s in enumerate(names)}
+    status = {s: STATUS_NAMES[code[:, k]] for k, s in enumerate(names)}
     in_model = {s: q for s, q in q_segment.items() if s in model}
-    positions = skeleton.forward_kinematics(model, in_model)
-    joints = skeleton.joint_angles(model, in_model)
+    positions, joints = skeleton.kinematics(model, in_model)
     return FrameSeries(grid, q_sensor, q_segment, {s: positions[s] for s in in_model}, status, joints,
                        rate_hz, model)
 

@@ -435,12 +435,19 @@ def int_fields(v: Any, width: int | None = None) -> np.ndarray:
 
 def string_fields(values: Any) -> np.ndarray:
     """``(n, width)`` uint8: each string as a JSON string, space-padded to the longest."""
-    values = np.asarray(values, dtype=object).ravel().tolist()
-    lut = {v: k for k, v in enumerate(dict.fromkeys(values))}
-    texts = [json.dumps(str(v)).encode() for v in lut]
+    arr = np.asarray(values)
+    if arr.dtype.kind == "U":  # numpy strings: the distinct ones by np.unique, no Python per value
+        distinct, index = np.unique(arr.ravel(), return_inverse=True)
+        distinct = distinct.tolist()
+    else:
+        flat = np.asarray(values, dtype=object).ravel().tolist()
+        lut = {v: k for k, v in enumerate(dict.fromkeys(flat))}
+        distinct = list(lut)
+        index = np.fromiter(map(lut.__getitem__, flat), dtype=np.intp, count=len(flat))
+    texts = [json.dumps(str(v)).encode() for v in distinct]
     width = max((len(t) for t in texts), default=2)
     table = np.frombuffer(b"".join(t.ljust(width) for t in texts), np.uint8).reshape(len(texts), width)
-    return table[np.fromiter(map(lut.__getitem__, values), dtype=np.intp, count=len(values))]
+    return table[index]
 
 
 class RowTemplate:

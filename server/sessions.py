@@ -101,6 +101,7 @@ class Msg(NamedTuple):
 
 _MSG_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 _REC_HEAD = struct.Struct("<BQH")   # opcode, record length, then a message's channel id
+_MSG_FULL = struct.Struct("<BQHIQQ")  # a message record's opcode, length, channel id, sequence, times
 
 
 def _chunk_bytes(chunk) -> bytes:
@@ -174,16 +175,30 @@ def iter_messages(path: Path, topics: set[str] | None = None, prefixes: tuple[st
                   channels: dict | None = None) -> Iterator[tuple[str, Msg]]:
     """``(topic, Msg)`` in file order (= arrival order), for complete or truncated files.
 
-    Reads chunks itself (one decompression, a ``struct`` header per record), skipping the
-    messages of other channels without decoding them: several times faster than the generic
-    reader on sessions dominated by ``/imu`` samples.  ``metadata`` (if given) is filled with
-    the metadata records met (last one wins), ``channels`` with topic → channel metadata of
-    the wanted channels.
+    Reads chunks itself (one decompression each), never decoding the messages of other
+    channels: several times faster than the generic reader on sessions dominated by ``/imu``
+    samples.  A complete file is read through its indexes (the summary's chunk indexes, then
+    each chunk's message indexes point at the wanted messages; chunks without any are not even
+    decompressed); anything else, or a complete file whose indexes do not account for every
+    wanted message, is scanned record by record (:func:`_scan_messages`).  ``metadata`` (if
+    given) is filled with the metadata records (last one wins), ``channels`` with topic →
+    channel metadata of the wanted channels.
     """
     def want(topic: str) -> bool:
         return (topics is None and not prefixes) or bool(topics and topic in topics) or \
             bool(prefixes and topic.startswith(prefixes))
 
+    indexed = _indexed_plan(Path(path), want) if is_complete(path) else None
+    if indexed is not None:
+        yield from _iter_indexed(indexed, metadata, result, channels)
+    else:
+        yield from _scan_messages(Path(path), want, metadata, result, channels)
+
+
+def _scan_messages(path: Path, want, metadata: dict | None, result: ScanResult | None,
+                   channels: dict | None) -> Iterator[tuple[str, Msg]]:
+    """:func:`iter_messages` by reading every record (a ``struct`` header per record in a chunk);
+    stops at a torn or corrupt record."""
     topic_of: dict[int, str] = {}
     wanted: dict[int, bool] = {}
     for record in _iter_top(path, result):
@@ -225,6 +240,160 @@ def iter_messages(path: Path, topics: set[str] | None = None, prefixes: tuple[st
                                                        record.sequence, record.data)
         elif isinstance(record, Metadata) and metadata is not None:
             metadata[record.name] = dict(record.metadata)
+
+
+# --- complete files: the summary's chunk indexes and the message indexes lead to the messages --
+
+_STATS_HEAD = struct.Struct("<QHIIIIQQ")
+_CHUNK_INDEX_HEAD = struct.Struct("<QQQQI")
+_MSG_INDEX_HEAD = struct.Struct("<BQHI")
+_PAIRS: dict[int, struct.Struct] = {}
+
+
+@dataclass
+class _IndexedPlan:
+    buf: Any                                  # the file, memory-mapped
+    topics: dict[int, str]                    # wanted channel id → topic
+    channel_meta: dict[str, dict[str, str]]   # wanted topic → channel metadata
+    chunks: list[tuple[int, list[int]]]       # (chunk offset, message index offsets of wanted channels)
+    metadata: list[int]                       # offsets of the metadata records, in file order
+    keep: Any = None                          # the open file behind ``buf``
+
+    def close(self) -> None:
+        self.buf.close()
+        self.keep.close()
+
+
+def _indexed_plan(path: Path, want) -> _IndexedPlan | None:
+    """How to read the wanted channels of a complete file through its indexes, or None when the
+    file lacks what that needs (no summary, statistics, chunk or message indexes, or messages
+    of a wanted channel the indexes do not account for): then it is scanned record by record."""
+    import mmap
+
+    try:
+        f = open(path, "rb")
+    except OSError:
+        return None
+    try:
+        buf = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+    except (OSError, ValueError):
+        f.close()
+        return None
+    try:
+        plan = _read_plan(buf, want)
+    except (struct.error, ValueError, IndexError, UnicodeDecodeError):
+        plan = None
+    if plan is None:
+        buf.close()
+        f.close()
+        return None
+    plan.keep = f
+    return plan
+
+
+def _read_plan(buf, want) -> _IndexedPlan | None:
+    size = len(buf)
+    footer = size - len(MAGIC) - 29
+    if footer < len(MAGIC) or buf[:len(MAGIC)] != MAGIC:
+        return None
+    op, length = _TOP_HEAD.unpack_from(buf, footer)
+    if op != 0x02 or length != 20:
+        return None
+    summary_start = int.from_bytes(buf[footer + 9:footer + 17], "little")
+    if not len(MAGIC) < summary_start < footer:
+        return None
+    topics: dict[int, str] = {}
+    channel_meta: dict[str, dict[str, str]] = {}
+    chunks: list[tuple[int, dict[int, int]]] = []
+    metadata: list[int] = []
+    counts: dict[int, int] | None = None
+    n_chunks = n_meta = -1
+    pos = summary_start
+    while pos < footer:
+        op, length = _TOP_HEAD.unpack_from(buf, pos)
+        body = pos + 9
+        if op == 0x04:  # channel: id, schema id, topic, message encoding, metadata
+            cid = int.from_bytes(buf[body:body + 2], "little")
+            tl = int.from_bytes(buf[body + 4:body + 8], "little")
+            topic = bytes(buf[body + 8:body + 8 + tl]).decode("utf-8")
+            if want(topic):
+                topics[cid] = topic
+                channel_meta[topic] = _channel_metadata(memoryview(buf), body + 8 + tl)
+        elif op == 0x08:  # chunk index: ..., chunk offset, ..., message index offsets (channel id → offset)
+            _, _, chunk_offset, _, map_len = _CHUNK_INDEX_HEAD.unpack_from(buf, body)
+            pairs = np.frombuffer(buf, dtype=np.dtype([("cid", "<u2"), ("off", "<u8")]), count=map_len // 10,
+                                  offset=body + _CHUNK_INDEX_HEAD.size)
+            chunks.append((chunk_offset, dict(zip(pairs["cid"].tolist(), pairs["off"].tolist()))))
+        elif op == 0x0D:  # metadata index: offset, length, name
+            metadata.append(int.from_bytes(buf[body:body + 8], "little"))
+        elif op == 0x0B:  # statistics
+            _, _, _, _, n_meta, n_chunks, _, _ = _STATS_HEAD.unpack_from(buf, body)
+            at = body + _STATS_HEAD.size
+            map_len = int.from_bytes(buf[at:at + 4], "little")
+            pairs = np.frombuffer(buf, dtype=np.dtype([("cid", "<u2"), ("n", "<u8")]), count=map_len // 10, offset=at + 4)
+            counts = dict(zip(pairs["cid"].tolist(), pairs["n"].tolist()))
+        pos = body + length
+    if counts is None or n_chunks != len(chunks) or n_meta != len(metadata):
+        return None
+    chunks.sort()
+    metadata.sort()
+    found = dict.fromkeys(topics, 0)
+    plan_chunks = []
+    for chunk_offset, offsets in chunks:
+        mine = [offsets[cid] for cid in topics if cid in offsets]
+        for off in mine:
+            op, _, cid, records = _MSG_INDEX_HEAD.unpack_from(buf, off)
+            if op != 0x07 or cid not in topics:
+                return None
+            found[cid] += records // 16
+        if mine:
+            plan_chunks.append((chunk_offset, mine))
+    if any(counts.get(cid, 0) != n for cid, n in found.items()):
+        return None  # e.g. messages outside chunks, or a writer that indexes only some channels
+    return _IndexedPlan(buf, topics, channel_meta, plan_chunks, metadata)
+
+
+def _iter_indexed(plan: _IndexedPlan, metadata: dict | None, result: ScanResult | None,
+                  channels: dict | None) -> Iterator[tuple[str, Msg]]:
+    from mcap.data_stream import ReadDataStream
+
+    buf = plan.buf
+    try:
+        if metadata is not None:
+            for off in plan.metadata:
+                op, length = _TOP_HEAD.unpack_from(buf, off)
+                record = Metadata.read(ReadDataStream(io.BytesIO(buf[off + 9:off + 9 + length])))
+                metadata[record.name] = dict(record.metadata)
+        if channels is not None:
+            channels.update(plan.channel_meta)
+        topics = plan.topics
+        unzstd = zstandard.ZstdDecompressor()
+        for chunk_offset, index_offsets in plan.chunks:
+            _, length = _TOP_HEAD.unpack_from(buf, chunk_offset)
+            body = chunk_offset + 9
+            uncompressed = int.from_bytes(buf[body + 16:body + 24], "little")
+            clen = int.from_bytes(buf[body + 28:body + 32], "little")
+            compression = bytes(buf[body + 32:body + 32 + clen]).decode()
+            start = body + 32 + clen + 8
+            if compression == "zstd":
+                with memoryview(buf) as whole, whole[start:body + length] as compressed:
+                    data = unzstd.decompress(compressed, max_output_size=uncompressed)
+            else:
+                data = _chunk_bytes(_RawChunk(compression, buf[start:body + length], uncompressed))
+            at: list[int] = []
+            for off in index_offsets:  # (log time, offset) pairs; a chunk holds few of one raw channel
+                n = _MSG_INDEX_HEAD.unpack_from(buf, off)[3] // 16
+                pairs = _PAIRS.get(n) or _PAIRS.setdefault(n, struct.Struct(f"<{2 * n}Q"))
+                at += pairs.unpack_from(buf, off + _MSG_INDEX_HEAD.size)[1::2]
+            at.sort()
+            view = memoryview(data)
+            for pos in at:
+                _, length, cid, seq, log_time, publish_time = _MSG_FULL.unpack_from(data, pos)
+                yield topics[cid], Msg(log_time, publish_time, seq, bytes(view[pos + 31:pos + 9 + length]))
+        if result is not None:
+            result.complete, result.error, result.good_bytes = True, None, len(buf)
+    finally:
+        plan.close()
 
 
 def _channel_metadata(view: memoryview, pos: int) -> dict[str, str]:
