@@ -430,6 +430,7 @@ def main() -> int:
     p.add_argument("--duration", type=float, default=20.0)
     p.add_argument("--pub-suits", default="")
     p.add_argument("--endpoint", default="")
+    p.add_argument("--counts", default="6,8,10,12,14,16,20", help="sweep: suit counts to try, in order")
     p.add_argument("--samples", type=int, default=0)
     p.add_argument("--out", default="")
     args = p.parse_args()
@@ -444,7 +445,7 @@ def main() -> int:
     if args.part in ("all", "scale"):
         bench_scale(args.suits, args.duration, args.batch, servers=args.servers)
     if args.part in ("all", "sweep"):
-        bench_sweep(batch=args.batch)
+        bench_sweep(tuple(int(c) for c in args.counts.split(",")), batch=args.batch)
     return 0
 
 
