@@ -324,7 +324,7 @@ _OK, _UNCALIBRATED, _STALE, _MISSING = range(4)
 def frames(est: Estimates, model, steps: list[CalibrationStep], rate_hz: float = 100.0) -> FrameSeries:
     """Frames on a regular grid at ``rate_hz``: every segment's sensor orientation slerped to the
     grid (one call for all segments), the calibration in force applied, status, then positions
-    and joint angles of the segments in ``model`` (``skeleton.kinematics``)."""
+    and joint angles of the segments in ``model`` (``skeleton.positions_and_angles``)."""
     import skeleton
 
     if not est.segments:
@@ -369,7 +369,7 @@ def frames(est: Estimates, model, steps: list[CalibrationStep], rate_hz: float =
     q_segment = {s: q_segment_all[:, k] for k, s in enumerate(names)}
     status = {s: STATUS_NAMES[code[:, k]] for k, s in enumerate(names)}
     in_model = {s: q for s, q in q_segment.items() if s in model}
-    positions, joints = skeleton.kinematics(model, in_model)
+    positions, joints = skeleton.positions_and_angles(model, in_model)
     return FrameSeries(grid, q_sensor, q_segment, {s: positions[s] for s in in_model}, status, joints,
                        rate_hz, model)
 

@@ -8,12 +8,12 @@ This package imports ``estimators`` (quaternion maths) only: it must never impor
 from skeleton.calibration import Calibration, CalibrationError, calibrate, pose_orientation
 from skeleton.export import write_bvh, write_csv, write_sto
 from skeleton.kinematics import (JOINTS, Joint, JointAngleSeries, distal_positions, forward_kinematics, joint_angles,
-                                 kinematics)
+                                 positions_and_angles)
 from skeleton.model import PRESETS, BodyModel, BodyModelError, Segment, load_model, load_preset, model_from_dict
 
 __all__ = [
     "BodyModel", "BodyModelError", "Segment", "PRESETS", "load_model", "load_preset", "model_from_dict",
     "Calibration", "CalibrationError", "calibrate", "pose_orientation",
-    "JOINTS", "Joint", "JointAngleSeries", "forward_kinematics", "distal_positions", "joint_angles", "kinematics",
+    "JOINTS", "Joint", "JointAngleSeries", "forward_kinematics", "distal_positions", "joint_angles", "positions_and_angles",
     "write_bvh", "write_csv", "write_sto",
 ]

@@ -173,9 +173,9 @@ def forward_kinematics(model: BodyModel, q_segments: dict[str, np.ndarray],
     return {n: pos[..., i, :] for i, n in enumerate(plan.order)}
 
 
-def kinematics(model: BodyModel, q_segments: dict[str, np.ndarray],
-               root_position: np.ndarray | tuple[float, float, float] | None = None, *,
-               unwrap: bool = True) -> tuple[dict[str, np.ndarray], dict[str, JointAngleSeries]]:
+def positions_and_angles(model: BodyModel, q_segments: dict[str, np.ndarray],
+                         root_position: np.ndarray | tuple[float, float, float] | None = None, *,
+                         unwrap: bool = True) -> tuple[dict[str, np.ndarray], dict[str, JointAngleSeries]]:
     """:func:`forward_kinematics` and :func:`joint_angles` of the same orientations at once
     (one normalised orientation table for both): ``(positions, angles)``, the same numbers."""
     plan = plan_for(model)

@@ -226,14 +226,14 @@ def test_batched_kinematics_equal_a_per_segment_computation_to_1e_12(case):
         assert np.isnan(fk["foot_r"][1]).all() and not np.isnan(fk["foot_r"][0]).any()
 
 
-def test_kinematics_gives_the_positions_and_angles_of_the_two_functions():
-    from skeleton import kinematics
+def test_positions_and_angles_gives_the_numbers_of_the_two_functions():
+    from skeleton import positions_and_angles
 
     m = load_preset("full_body", H)
     rng = np.random.default_rng(5)
     q = {s: quat.normalize(rng.normal(size=(300, 4))) for s in m.names if s != "forearm_l"}  # one missing
     q["head"][7] = 0.0  # a bad quaternion: NaN where it matters, in both
-    positions, angles = kinematics(m, q)
+    positions, angles = positions_and_angles(m, q)
     want_pos, want_angles = forward_kinematics(m, q), joint_angles(m, q)
     assert set(positions) == set(want_pos) and set(angles) == set(want_angles) and "elbow_l" not in angles
     for s in want_pos:
@@ -242,4 +242,4 @@ def test_kinematics_gives_the_positions_and_angles_of_the_two_functions():
         assert (angles[j].convention, angles[j].names) == (a.convention, a.names)
         np.testing.assert_array_equal(angles[j].degrees, a.degrees)
     root = np.zeros((300, 3))
-    np.testing.assert_array_equal(kinematics(m, q, root)[0]["shank_r"], forward_kinematics(m, q, root)["shank_r"])
+    np.testing.assert_array_equal(positions_and_angles(m, q, root)[0]["shank_r"], forward_kinematics(m, q, root)["shank_r"])
