@@ -10,7 +10,12 @@ A two-filter smoother over the project's two-stage EKF:
    magnetometer; it keeps ``q_b`` and ``P_b``;
 3. per sample the two are fused with the usual information weighting of two independent
    estimates: ``δ = log(q_b ⊗ q_f*)`` (earth-frame rotation vector),
-   ``q_s = exp(P_f (P_f + P_b)⁻¹ δ) ⊗ q_f``.
+   ``q_s = exp(P_f (P_f + P_b)⁻¹ δ) ⊗ q_f``;
+4. the fused state is reported with the same output timing as the causal filter (parameter
+   ``output_lead``): carried forward ``output_lead`` sample periods along the bias-corrected rate,
+   ``q_s ⊗ exp((ω − b_f)·lead·Δt)`` (b_f: the forward pass's bias).  The passes lag in opposite
+   directions, so their fusion is centred on the sample; the lead is the timing of what a
+   sample describes, not a lag correction (docs/accuracy.md: on BROAD, total 1.89° → 1.73°).
 
 Many recordings are smoothed together, one bank instance each (recordings of different lengths
 are padded with invalid samples, which the filter skips).  Acausal by nature: it needs the
@@ -50,23 +55,26 @@ def _stack(recordings, reverse: bool = False):
     return G, A, Mg, lengths
 
 
-def run_bank(bank: FilterBank, G, A, Mg, keep_cov: bool = False, states: bool = False):
-    """Step every instance through (L, M, 3) arrays; returns q (L,M,4) and, if asked, P_θθ (L,M,3,3).
+def run_bank(bank: FilterBank, G, A, Mg, keep_cov: bool = False, states: bool = False, keep_bias: bool = False):
+    """Step every instance through (L, M, 3) arrays; returns q (L,M,4), P_θθ (L,M,3,3) if
+    ``keep_cov`` (else None) and, with ``keep_bias``, the gyro bias (L,M,3) as a third value.
 
     ``q`` is what ``step`` reports (carried forward by ``output_lead``), or with ``states`` the
-    filter states themselves — the smoother fuses states: its forward and backward passes lag in
-    opposite directions, so their fusion needs no lead.
+    filter states themselves — the smoother fuses states and applies the lead once, after fusion.
     """
     L, M = G.shape[:2]
     idx = np.arange(M)
     q_out = np.empty((L, M, 4))
     p_out = np.empty((L, M, 3, 3)) if keep_cov else None
+    b_out = np.empty((L, M, 3)) if keep_bias else None
     for i in range(L):
         reported = bank.step(idx, G[i], A[i], Mg[i])
         q_out[i] = bank.q if states else reported
         if keep_cov:
             p_out[i] = bank.P[:, :3, :3]
-    return q_out, p_out
+        if keep_bias:
+            b_out[i] = bank.bias
+    return (q_out, p_out, b_out) if keep_bias else (q_out, p_out)
 
 
 def smooth_many(recordings, rate_hz: float, **params) -> list[np.ndarray]:
@@ -76,7 +84,7 @@ def smooth_many(recordings, rate_hz: float, **params) -> list[np.ndarray]:
     G, A, Mg, lengths = _stack(recordings)
     M = len(recordings)
     forward = FilterBank(rate_hz, M, **params)
-    q_f, p_f = run_bank(forward, G, A, Mg, keep_cov=True, states=True)
+    q_f, p_f, b_f = run_bank(forward, G, A, Mg, keep_cov=True, states=True, keep_bias=True)
 
     backward = FilterBank(rate_hz, M, **params)
     # start the backward pass from the forward filter's end state: same orientation; the bias
@@ -101,7 +109,12 @@ def smooth_many(recordings, rate_hz: float, **params) -> list[np.ndarray]:
         # W δ = P_f (P_f + P_b)⁻¹ δ
         y = np.linalg.solve(pf + pb + 1e-15 * np.eye(3), delta[..., None])[..., 0]
         correction = np.einsum("nij,nj->ni", pf, y)
-        out.append(quat.normalize(quat.multiply(quat.exp_map(correction), qf)))
+        fused = quat.normalize(quat.multiply(quat.exp_map(correction), qf))
+        # output timing as the causal filter's (module docstring, step 4); skipped samples: none
+        lead = float(np.asarray(forward._param("output_lead", np.array([j])), dtype=float).reshape(-1)[0]) / rate_hz
+        rate = G[:n, j] - b_f[:n, j]
+        rate = np.where(np.isfinite(rate).all(axis=1, keepdims=True), rate, 0.0)
+        out.append(quat.normalize(quat.multiply(fused, quat.exp_map(rate * lead))))
     return out
 
 

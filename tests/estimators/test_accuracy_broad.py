@@ -16,6 +16,11 @@ TRIALS = {
     "02_undisturbed_slow_rotation_B": 1.34,
     "33_disturbed_attached_magnet_2cm": 1.65,
 }
+OFFLINE = {
+    # trial: (total, inclination) RMSE of two-stage-ekf-offline, measured 2026-12-13 (docs/accuracy.md)
+    "02_undisturbed_slow_rotation_B": (0.96, 0.29),
+    "33_disturbed_attached_magnet_2cm": (1.85, 0.38),
+}
 
 DIR = broad.default_broad_dir()
 pytestmark = pytest.mark.skipif(
@@ -55,3 +60,14 @@ def test_metric_is_zero_for_the_reference_itself(trials):
     t = trials["02_undisturbed_slow_rotation_B"]
     q = np.where(np.isfinite(t.quat_ref), t.quat_ref, [1.0, 0, 0, 0])
     assert broad.rmse(q, t)["total"] < 1e-6
+
+
+@pytest.mark.parametrize("name", list(OFFLINE))
+def test_offline_smoother_stays_at_its_measured_figures_and_beats_the_causal_inclination(name, trials, ours):
+    t = trials[name]
+    q = estimators.estimate(t.gyr, t.acc, t.mag, t.rate_hz, method="two-stage-ekf-offline")
+    err, causal = broad.rmse(q, t), broad.rmse(ours[name], t)
+    total, inclination = OFFLINE[name]
+    assert err["total"] <= total * 1.10 and err["inclination"] <= inclination * 1.10, err
+    # seeing the future helps tilt everywhere; heading only where no magnet disturbs the end
+    assert err["inclination"] < causal["inclination"], (err, causal)
