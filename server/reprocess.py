@@ -382,7 +382,7 @@ FRAMES_PER_BLOCK = 500   # frames encoded per call of the batch writer (about 11
 OUTPUT_ZSTD_LEVEL = 1    # level 3 (the recorder's) costs ~2x the time for ~5 % fewer bytes here
 # level 1 with a 1 MB window, a smaller hash table and 7-byte minimum matches: on these fixed-width
 # JSON rows ~15 % faster than plain level 1 for the same ratio (docs/sessions.md, "Performance")
-OUTPUT_ZSTD_PARAMS = {"window_log": 20, "hash_log": 12, "min_match": 7}
+OUTPUT_ZSTD_PARAMS = {"window_log": 20, "hash_log": 10, "min_match": 7}
 COMPRESS_IN_THREAD = True  # output chunks compressed by a worker thread while the next block is formatted
 
 

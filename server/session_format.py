@@ -139,6 +139,19 @@ FRAME_TRANSFORMS_SCHEMA = {
     "required": ["transforms"],
 }
 
+SEGMENT_STATUS_SCHEMA = {
+    "title": "bodycap.SegmentStatus",
+    "description": "every segment's status from this frame on (written when one changes)",
+    "type": "object",
+    "properties": {
+        "timestamp": _TIME,
+        "seq": {"type": "integer", "description": "the first frame with these statuses"},
+        "segments": {"type": "object", "additionalProperties": {
+            "type": "string", "enum": ["ok", "stale", "uncalibrated", "missing"]}},
+    },
+    "required": ["timestamp", "seq", "segments"],
+}
+
 JOINTS_SCHEMA = {
     "title": "bodycap.JointAngles",
     "type": "object",
@@ -175,6 +188,7 @@ SCHEMAS: dict[str, dict] = {
     "foxglove.PoseInFrame": POSE_IN_FRAME_SCHEMA,
     "foxglove.FrameTransforms": FRAME_TRANSFORMS_SCHEMA,
     "bodycap.JointAngles": JOINTS_SCHEMA,
+    "bodycap.SegmentStatus": SEGMENT_STATUS_SCHEMA,
     "bodycap.Event": EVENT_SCHEMA,
 }
 
@@ -436,7 +450,9 @@ def int_fields(v: Any, width: int | None = None) -> np.ndarray:
 def string_fields(values: Any) -> np.ndarray:
     """``(n, width)`` uint8: each string as a JSON string, space-padded to the longest."""
     arr = np.asarray(values)
-    if arr.dtype.kind == "U":  # numpy strings: the distinct ones by np.unique, no Python per value
+    if arr.dtype.kind == "U" and arr.size and (arr == arr.flat[0]).all():  # one string (the usual status)
+        distinct, index = [arr.flat[0]], np.zeros(arr.size, dtype=np.intp)
+    elif arr.dtype.kind == "U":  # numpy strings: the distinct ones by np.unique, no Python per value
         distinct, index = np.unique(arr.ravel(), return_inverse=True)
         distinct = distinct.tolist()
     else:
@@ -579,6 +595,7 @@ class SessionWriter:
         self.last_ns = self.start_ns
         self._parents: dict[str, str | None] = body_parents(self.config)
         self._joint_conventions: dict[str, str] = {}  # of /joints, when written by write_frame_series
+        self._status_last: tuple[list[str], list[str]] | None = None  # write_frame_series' last statuses
         self._file = open(self.path, "xb", buffering=256 * 1024)
         try:
             self._writer = LeanWriter(self._file, chunk_size=chunk_size, zstd_level=zstd_level,
@@ -753,20 +770,20 @@ class SessionWriter:
 
     def write_frame_series(self, time_s: Any, seq: Any, segments: Mapping[str, tuple[Any, Any, Any]],
                            joints: list[tuple[str, str, list[str], Any]]) -> None:
-        """Skeleton frames of many instants in the offline layout: ``/pose``, ``/skeleton``, ``/joints`` blocks.
+        """Skeleton frames of many instants in the offline layout: ``/skeleton`` and ``/joints``
+        blocks, ``/status`` when a segment's status changes.
 
         ``time_s`` (T,) server time; ``seq`` (T,) frame numbers; ``segments``: name →
         ``(orientation (T,4) w,x,y,z, position (T,3), status (T,) str)``; ``joints``:
-        ``[(name, convention, angle names, degrees (T,k))]``.  The documents are those of
-        :meth:`write_frame` (``/pose`` with suit, seq, time, segments; ``/skeleton`` as
-        :func:`frame_transforms`; ``/joints`` as ``bodycap.JointAngles``) with three differences
-        (docs/sessions.md, "Files written offline"): numbers are fixed-point text
-        (:func:`compact_fields`; ``time`` exact, non-finite ``null``); ``/pose`` holds
-        ``"joints":{}``, the angles being in ``/joints`` only (the ``/pose`` channel's metadata
-        ``joints`` says so; ``sessions.load_session`` puts them back into its frames); a
-        ``/joints`` joint holds ``names`` and ``degrees``, its convention being in the channel's
-        metadata ``conventions`` (JSON, joint → convention), written out in the message only for
-        a joint whose convention differs from the channel's.
+        ``[(name, convention, angle names, degrees (T,k))]``.  What :meth:`write_frame` writes
+        of the same frames, laid out for files written offline (docs/sessions.md, "Files written
+        offline"): no ``/pose`` (its segments are those of ``/skeleton``, its angles those of
+        ``/joints``; ``sessions.load_session`` rebuilds the frames); ``/status``
+        (``bodycap.SegmentStatus``) holds every segment's status from a frame on, written at the
+        first frame and whenever one changes; numbers are fixed-point text
+        (:func:`compact_fields`, non-finite ``null``); a ``/joints`` joint holds ``names`` and
+        ``degrees``, its convention being in the channel's metadata ``conventions`` (JSON, joint
+        → convention), written in the message only for a joint whose convention differs.
         """
         time_s = np.asarray(time_s, dtype=np.float64).ravel()
         T = len(time_s)
@@ -778,16 +795,12 @@ class SessionWriter:
         q = {s: np.asarray(segments[s][0], dtype=np.float64).reshape(T, 4) for s in names}
         p = {s: np.asarray(segments[s][1], dtype=np.float64).reshape(T, 3) for s in names}
         tfs = transforms_series(names, q, p, self._parents)
-        # one fixed-point group for quaternion components and metres, one for degrees
-        unit = np.concatenate([q[s] for s in names] + [p[s] for s in names]
-                              + [np.concatenate([d, r[:, 1:], r[:, :1]], axis=1) for _, _, d, r in tfs], axis=1)
+        # one fixed-point group for the transforms (metres, quaternion components), one for degrees
+        unit = np.concatenate([np.concatenate([d, r[:, 1:], r[:, :1]], axis=1) for _, _, d, r in tfs], axis=1)
         U = compact_fields(unit, UNIT_DECIMALS)
         W = U.shape[1]
         U = U.reshape(T, unit.shape[1], W)
-        n_seg = len(names)
-        q_cols = {s: [U[:, 4 * k + i] for i in range(4)] for k, s in enumerate(names)}
-        p_cols = {s: [U[:, 4 * n_seg + 3 * k + i] for i in range(3)] for k, s in enumerate(names)}
-        tf_cols = [[U[:, 7 * n_seg + 7 * k + i] for i in range(7)] for k in range(len(tfs))]
+        tf_cols = [[U[:, 7 * k + i] for i in range(7)] for k in range(len(tfs))]
         degs = [np.asarray(d, dtype=np.float64).reshape(T, -1) for _, _, _, d in joints]
         deg_cols: list[list[np.ndarray]] = [[] for _ in degs]
         WA = FIXED_WIDTH
@@ -803,19 +816,17 @@ class SessionWriter:
         sec, nsec = _stamp_fields(t_ns)
         seq_f = int_fields(seq)
 
-        # /pose: the frame without its joint angles (they are in /joints)
-        parts: list[bytes | int] = [b'{"suit":' + json.dumps(self.suit).encode() + b',"seq":', seq_f.shape[1],
-                                    b',"time":', FLOAT_WIDTH, b',"segments":{']
-        values = [seq_f, float_fields(time_s)]
-        for k, s in enumerate(names):
-            status = string_fields(segments[s][2])
-            parts += [(b"," if k else b"") + json.dumps(s).encode() + b':{"orientation":[', W, b",", W, b",", W,
-                      b",", W, b'],"position":[', W, b",", W, b",", W, b'],"status":', status.shape[1], b"}"]
-            values += q_cols[s] + p_cols[s] + [status]
-        parts.append(b'},"joints":{}}')
-        cid = self._channels.get("/pose") or self._channel("/pose", "bodycap.SkeletonFrame",
-                                                           {"suit": self.suit, "joints": "/joints"})
-        self._block(cid, RowTemplate(parts), values, t_ns, seq)
+        # /status: the frames where a segment's status changes (and the first one)
+        status = np.stack([np.asarray(segments[s][2]).astype(str) for s in names], axis=1)
+        changed = np.ones(T, dtype=bool)
+        changed[1:] = (status[1:] != status[:-1]).any(axis=1)
+        if self._status_last is not None and self._status_last[0] == names:
+            changed[0] = self._status_last[1] != status[0].tolist()
+        cid = self._channel("/status", "bodycap.SegmentStatus", {"suit": self.suit})
+        for k in np.flatnonzero(changed).tolist():
+            self._add(cid, int(t_ns[k]), dumps({"timestamp": stamp(int(t_ns[k])), "seq": int(seq[k]),
+                                                "segments": dict(zip(names, status[k].tolist()))}), int(seq[k]))
+        self._status_last = (names, status[-1].tolist())
 
         # /skeleton
         parts = [b'{"transforms":[']

@@ -713,11 +713,9 @@ def load_session(path: Path, *, frames: bool = True, orientations: bool = True, 
     events: list[dict] = []
     ors: dict[str, list] = {}
     kept: list | None = [] if keep_raw else None
-    joint_msgs: dict[int, bytes] = {}
-    channels: dict[str, dict[str, str]] = {}
-    topics = {"/events"} | ({"/pose", "/joints"} if frames else set())
+    topics = {"/events"} | ({"/pose"} if frames else set())
     prefixes = ("/raw/",) + (("/orientation/",) if orientations else ()) + (("/imu/",) if keep_raw and keep_imu else ())
-    for topic, msg in iter_messages(path, topics, prefixes, metadata=metadata, result=result, channels=channels):
+    for topic, msg in iter_messages(path, topics, prefixes, metadata=metadata, result=result):
         if topic.startswith("/raw/"):
             times, payloads = raw.setdefault(topic[5:], ([], []))
             times.append(msg.log_time)
@@ -728,8 +726,6 @@ def load_session(path: Path, *, frames: bool = True, orientations: bool = True, 
             kept.append((topic, msg))  # only asked for with keep_raw and keep_imu
         elif topic == "/pose":
             frame_list.append(json.loads(msg.data))
-        elif topic == "/joints":
-            joint_msgs[msg.sequence] = msg.data  # parsed only for frames without joints (offline files)
         elif topic == "/events":
             ev = json.loads(msg.data)
             ev["log_time_ns"] = msg.log_time
@@ -738,8 +734,8 @@ def load_session(path: Path, *, frames: bool = True, orientations: bool = True, 
             m = json.loads(msg.data)
             o = m["pose"]["orientation"]
             ors.setdefault(topic[13:], []).append((msg.log_time / 1e9, o["w"], o["x"], o["y"], o["z"]))
-    if joint_msgs:
-        _joints_into_frames(frame_list, joint_msgs, channels.get("/joints", {}))
+    if frames and (not frame_list or not all(f.get("joints") for f in frame_list)):
+        frame_list = _offline_frames(path, frame_list, metadata)
     segments = {seg: _segment(wire.decode_batches(payloads), times) for seg, (times, payloads) in raw.items()}
     orient = {}
     for seg, rows in ors.items():
@@ -748,6 +744,95 @@ def load_session(path: Path, *, frames: bool = True, orientations: bool = True, 
     return SessionData(path=path, metadata=metadata, segments=segments, frames=frame_list,
                        events=events, orientations=orient, complete=result.complete,
                        read_error=result.error, raw_messages=kept)
+
+
+def _offline_frames(path: Path, frames: list[dict], metadata: Mapping[str, Mapping[str, str]]) -> list[dict]:
+    """The frames of a file whose ``/pose`` frames lack joint angles or that has no ``/pose``
+    (files written offline, docs/sessions.md "Files written offline"): rebuilt from
+    ``/skeleton`` and ``/status`` when there is no ``/pose``, joint angles from ``/joints``.
+    A second read of the file, for those channels only."""
+    joint_msgs: dict[int, bytes] = {}
+    skeleton: list[tuple[int, int, bytes]] = []
+    status: list[tuple[int, bytes]] = []
+    channels: dict[str, dict[str, str]] = {}
+    topics = {"/joints"} | (set() if frames else {"/skeleton", "/status"})
+    for topic, msg in iter_messages(path, topics, channels=channels):
+        if topic == "/joints":
+            joint_msgs[msg.sequence] = msg.data
+        elif topic == "/skeleton":
+            skeleton.append((msg.sequence, msg.log_time, msg.data))
+        else:
+            status.append((msg.sequence, msg.data))
+    if not frames and skeleton:
+        suit = metadata.get(fmt.META_SESSION, {}).get("suit") or path.stem.rsplit("_", 1)[0]
+        frames = _frames_from_skeleton(suit, skeleton, status)
+    if joint_msgs:
+        _joints_into_frames(frames, joint_msgs, channels.get("/joints", {}))
+    return frames
+
+
+def _frames_from_skeleton(suit: str, skeleton: list[tuple[int, int, bytes]], status: list[tuple[int, bytes]]) -> list[dict]:
+    """Frames (the ``/pose`` documents, without joints) from ``/skeleton`` transforms — each
+    segment's world orientation and position composed down its parents' chain — and the
+    statuses of ``/status`` (a segment without one: ``uncalibrated``)."""
+    from estimators import quaternion as quat
+
+    skeleton.sort(key=lambda m: m[0])
+    status_seq = sorted((seq, json.loads(data).get("segments") or {}) for seq, data in status)
+    frames: list[dict] = []
+    # consecutive frames with the same transform tree are composed together
+    k = 0
+    while k < len(skeleton):
+        docs = []
+        tree = None
+        while k < len(skeleton):
+            tf = json.loads(skeleton[k][2]).get("transforms") or []
+            key = tuple((t["parent_frame_id"], t["child_frame_id"]) for t in tf)
+            if tree is not None and key != tree:
+                break
+            tree = key
+            docs.append((skeleton[k][0], skeleton[k][1], tf))
+            k += 1
+        n, names = len(docs), [c for _, c in tree]
+        rot = np.array([[[_num(t["rotation"][a]) for a in "wxyz"] for t in tf] for _, _, tf in docs]).reshape(n, len(names), 4)
+        tr = np.array([[[_num(t["translation"][a]) for a in "xyz"] for t in tf] for _, _, tf in docs]).reshape(n, len(names), 3)
+        q, pos = np.empty_like(rot), np.empty_like(tr)
+        done: dict[str, int] = {}
+        parents = {c: p for p, c in tree}
+        while len(done) < len(names):  # parents before children
+            progress = False
+            for i, name in enumerate(names):
+                if name in done:
+                    continue
+                parent = parents[name]
+                if parent not in parents:  # hangs from the world frame
+                    q[:, i], pos[:, i] = rot[:, i], tr[:, i]
+                elif parent in done:
+                    j = done[parent]
+                    q[:, i] = quat.multiply(q[:, j], rot[:, i])
+                    pos[:, i] = pos[:, j] + quat.rotate(q[:, j], tr[:, i])
+                else:
+                    continue
+                done[name] = i
+                progress = True
+            if not progress:  # a cycle: cannot happen in files written here
+                raise ValueError("the /skeleton transforms do not form a tree")
+        q_list, p_list = q.tolist(), pos.tolist()
+        at = np.searchsorted([s for s, _ in status_seq], [d[0] for d in docs], side="right") - 1
+        for f, (seq, log_ns, _) in enumerate(docs):
+            st = status_seq[at[f]][1] if at[f] >= 0 else {}
+            frames.append({"suit": suit, "seq": seq, "time": log_ns / 1e9, "segments": {
+                name: {"orientation": _nulls(q_list[f][i]), "position": _nulls(p_list[f][i]),
+                       "status": st.get(name, "uncalibrated")} for i, name in enumerate(names)}, "joints": {}})
+    return frames
+
+
+def _num(v) -> float:
+    return float("nan") if v is None else float(v)
+
+
+def _nulls(values: list[float]) -> list:
+    return [v if v == v else None for v in values]
 
 
 def _joints_into_frames(frames: list[dict], joint_msgs: Mapping[int, bytes], channel_meta: Mapping[str, str]) -> None:

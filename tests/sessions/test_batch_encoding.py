@@ -3,9 +3,10 @@
 The block writers (``SessionWriter.write_orientation_series`` / ``write_frame_series``, used by
 ``bodycap reprocess``) must produce the documents of the per-frame path the live recorder uses,
 with the offline layout's differences only (docs/sessions.md, "Files written offline"): numbers
-as fixed-point text within its stated error, joint angles in ``/joints`` only, conventions in
-that channel's metadata — and ``sessions.load_session`` must give the same frames from both, in
-files the ``mcap`` package reads fully.
+as fixed-point text within its stated error, no ``/pose`` (``/skeleton`` and ``/joints`` hold
+its content, ``/status`` the statuses), conventions in the ``/joints`` channel metadata — and
+``sessions.load_session`` must give the same frames from both, in files the ``mcap`` package
+reads fully.
 """
 
 from __future__ import annotations
@@ -113,33 +114,33 @@ def test_block_writer_gives_the_documents_of_the_per_frame_writer(tmp_path):
     b.write_orientation_series(t_ns, q_sensor)
     b.write_frame_series(t_s, np.arange(T), {s: (q_seg[s], pos[s], status[s]) for s in names}, joints)
     b.close()
-    assert b.messages == a.messages
-
     ma, mb = messages(tmp_path / "a.mcap"), messages(tmp_path / "b.mcap")
-    assert set(ma) == set(mb) and "/skeleton" in ma and "/orientation/loose" in ma
-    for topic in ma:
+    assert set(ma) - {"/pose"} == set(mb) - {"/status"} and "/skeleton" in ma and "/orientation/loose" in ma
+    for topic in set(ma) - {"/pose"}:
         assert [s for s, _ in ma[topic]] == [s for s, _ in mb[topic]], topic  # same schemas
         ra, rb = ma[topic], mb[topic]
         assert [(m.log_time, m.publish_time, m.sequence) for _, m in ra] == \
                [(m.log_time, m.publish_time, m.sequence) for _, m in rb], topic
         da = [json.loads(m.data) for _, m in ra]
         db = [json.loads(m.data) for _, m in rb]
-        if topic == "/pose":  # the angles are in /joints only
-            assert all(d["joints"] == {} for d in db)
-            da = [{**d, "joints": {}} for d in da]
         if topic == "/joints":  # the conventions are in the channel metadata only
             da = [{**d, "joints": {j: {k: v for k, v in a.items() if k != "convention"}
                                    for j, a in d["joints"].items()}} for d in da]
-        _assert_close(da, db, topic)
+        _assert_close(da, db, topic, 5e-10)
+    # /status: every segment's status from a frame on, written when one changes
+    changes = [json.loads(m.data) for _, m in mb["/status"]]
+    at = np.searchsorted([c["seq"] for c in changes], np.arange(T), side="right") - 1
+    assert [changes[i]["segments"] for i in at] == [{s: status[s][k] for s in names} for k in range(T)]
+    assert len(changes) == 1 + sum(any(status[s][k] != status[s][k - 1] for s in names) for k in range(1, T))
     with open(tmp_path / "b.mcap", "rb") as f:
         chans = {c.topic: c for c in make_reader(f).get_summary().channels.values()}
     assert json.loads(chans["/joints"].metadata["conventions"]) == {j: c for j, c, _, _ in joints}
-    assert chans["/pose"].metadata["joints"] == "/joints"
-    # read back: the same frames, joint angles and conventions included
+    # read back: the same frames (segments composed from /skeleton), joint angles and conventions included
     fa = sessions.load_session(tmp_path / "a.mcap", orientations=False).frames
     fb = sessions.load_session(tmp_path / "b.mcap", orientations=False).frames
-    assert len(fa) == T and fb[3]["joints"]["knee_l"]["convention"] == 'knee "convention"'
-    _assert_close(fa, fb, "frames")
+    assert len(fa) == len(fb) == T and fb[3]["joints"]["knee_l"]["convention"] == 'knee "convention"'
+    assert fb[5]["segments"]["loose"]["position"] == [None, None, None]
+    _assert_close(fa, fb, "frames", 1e-8, time=1e-6)
     tf = json.loads(mb["/skeleton"][0][1].data)["transforms"]
     assert {t["child_frame_id"]: t["parent_frame_id"] for t in tf} == \
            {"pelvis": "world", "thigh_l": "pelvis", "shank_l": "thigh_l", "loose": "world"}
@@ -148,20 +149,20 @@ def test_block_writer_gives_the_documents_of_the_per_frame_writer(tmp_path):
     assert summary.statistics.message_count == b.messages and summary.statistics.chunk_count > 3
 
 
-def _assert_close(a, b, where: str, key: str = "") -> None:
-    """Equal documents but for the offline fixed-point numbers: quaternion components and metres
-    within 5e-10, degrees within 5e-8, ``time`` exact."""
+def _assert_close(a, b, where: str, bound: float, key: str = "", **bounds: float) -> None:
+    """Equal documents but for the offline fixed-point numbers: within ``bound`` (``degrees``
+    within 5e-8, other keys as given in ``bounds``)."""
     if isinstance(a, dict):
         assert isinstance(b, dict) and list(a) == list(b), (where, key)
         for k in a:
-            _assert_close(a[k], b[k], where, k if key != "degrees" else key)
+            _assert_close(a[k], b[k], where, bound, k if key != "degrees" else key, **bounds)
     elif isinstance(a, list):
         assert isinstance(b, list) and len(a) == len(b), (where, key)
         for x, y in zip(a, b):
-            _assert_close(x, y, where, key)
+            _assert_close(x, y, where, bound, key, **bounds)
     elif isinstance(a, float) and not isinstance(b, bool) and isinstance(b, (int, float)):
-        bound = 0.0 if key == "time" else 5e-8 if key == "degrees" else 5e-10
-        assert abs(a - b) <= bound * (1 + 1e-6), (where, key, a, b)
+        limit = 5e-8 if key == "degrees" else bounds.get(key, bound)
+        assert abs(a - b) <= limit * (1 + 1e-6), (where, key, a, b)
     else:
         assert a == b, (where, key, a, b)
 

@@ -57,19 +57,17 @@ def test_reprocess_writes_a_new_session_with_frames_and_the_raw_payloads_bit_for
     assert len(raw_topics) == 15
     for t in raw_topics:
         assert [m.data for _, m in new[t]] == [m.data for _, m in src[t]]
-    frames = [json.loads(m.data) for _, m in new["/pose"]]
-    assert 790 <= len(frames) <= 810
-    late = frames[-1]
-    assert all(s["status"] == "ok" for s in late["segments"].values())
-    assert {n for n, _ in new["/skeleton"]} == {"foxglove.FrameTransforms"}
-    # offline files hold the joint angles in /joints only, the conventions in its channel metadata
-    assert all(f["joints"] == {} for f in frames)
+    # offline files: no /pose; /skeleton, /joints (conventions in its channel metadata), /status
+    assert "/pose" not in new and {n for n, _ in new["/skeleton"]} == {"foxglove.FrameTransforms"}
+    assert 790 <= len(new["/skeleton"]) <= 810 and len(new["/joints"]) == len(new["/skeleton"])
+    status = [json.loads(m.data)["segments"] for _, m in new["/status"]]
+    assert all(s == "ok" for s in status[-1].values()) and len(status) < 10
     joints = [json.loads(m.data) for _, m in new["/joints"]]
-    assert len(joints) == len(frames)
     assert 40 < max(j["joints"]["knee_l"]["degrees"][0] for j in joints[400:]) < 90  # walking knee flexion
-    merged = sessions.load_session(out, orientations=False).frames  # readers put them back into the frames
-    assert [f["joints"]["knee_l"]["degrees"] for f in merged] == [j["joints"]["knee_l"]["degrees"] for j in joints]
-    assert merged[-1]["joints"]["knee_l"]["convention"] and merged[-1]["joints"]["knee_l"]["names"][0] == "flexion"
+    frames = sessions.load_session(out, orientations=False).frames  # readers rebuild the frames
+    assert len(frames) == len(joints) and all(s["status"] == "ok" for s in frames[-1]["segments"].values())
+    assert [f["joints"]["knee_l"]["degrees"] for f in frames] == [j["joints"]["knee_l"]["degrees"] for j in joints]
+    assert frames[-1]["joints"]["knee_l"]["convention"] and frames[-1]["joints"]["knee_l"]["names"][0] == "flexion"
     with open(out, "rb") as f:
         meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
     assert json.loads(meta["bodycap.config"]["estimator"]) == {"method": "two-stage-ekf", "params": {}}
@@ -82,7 +80,7 @@ def test_reprocess_with_another_method_and_parameters(session_file, tmp_path):
     b = reprocess.run(session_file, tmp_path / "b.mcap", params={"acc_noise": 0.1}, calibration="recorded")
     assert a.method == "two-stage-ekf-offline" and a.frames > 190
     assert b.params == {"acc_noise": 0.1}
-    frame = json.loads(messages(tmp_path / "a.mcap")["/pose"][-1][1].data)
+    frame = sessions.load_session(tmp_path / "a.mcap", orientations=False).frames[-1]
     assert all(s["status"] == "uncalibrated" for s in frame["segments"].values())
 
 
@@ -155,6 +153,6 @@ def test_export_uses_recorded_frames_when_the_file_has_them(session_file, tmp_pa
     assert _cli("export", str(tmp_path / "copy.mcap"), "--format", "csv") == 0
     assert "frames from recorded frames" in capsys.readouterr().out
     rows = list(csv.reader(open(tmp_path / "copy.csv")))
-    assert rows[0][0] == "time_s" and len(rows) - 1 == len(messages(re_file)["/pose"])
+    assert rows[0][0] == "time_s" and len(rows) - 1 == len(messages(re_file)["/skeleton"])
     values = np.array(rows[1:], dtype=float)
     assert np.all(np.isfinite(values))

@@ -55,7 +55,7 @@ def test_a_recorded_file_is_read_through_its_indexes_with_the_scans_result(recor
 def test_a_reprocessed_file_reads_alike_and_keeps_its_channel_metadata(recorded, tmp_path):
     out = tmp_path / "re.mcap"
     reprocess.run(recorded, out)
-    indexed, scanned = _both(out, {"/pose", "/joints", "/events"}, ("/raw/", "/orientation/"))
+    indexed, scanned = _both(out, {"/skeleton", "/status", "/joints", "/events"}, ("/raw/", "/orientation/"))
     assert indexed == scanned
     assert "intrinsic" in json.loads(indexed[2]["/joints"]["conventions"])["elbow_r"]
 
