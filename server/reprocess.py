@@ -339,16 +339,17 @@ def frames(est: Estimates, model, steps: list[CalibrationStep], rate_hz: float =
     code = np.full((n, S), _UNCALIBRATED, dtype=np.intp)
     for k, s in enumerate(names):
         ts, qs = est.t[s], est.q[s]
+        after = np.searchsorted(ts, grid)
         # the samples around each frame time, as resample_quats takes them (held at the ends)
         if len(ts) == 1:
             q0[:, k] = q1[:, k] = qs[0]
         else:
-            i = np.clip(np.searchsorted(ts, grid), 1, len(ts) - 1)
+            i = np.clip(after, 1, len(ts) - 1)
             ta, tb = ts[i - 1], ts[i]
             u[:, k] = np.clip((grid - ta) / np.where(tb > ta, tb - ta, 1.0), 0.0, 1.0)
             q0[:, k], q1[:, k] = qs[i - 1], qs[i]
         # freshness: nearest sample within STALE_AFTER_S, none yet → missing
-        i = np.clip(np.searchsorted(ts, grid), 0, len(ts) - 1)
+        i = np.clip(after, 0, len(ts) - 1)
         prev = np.clip(i - 1, 0, len(ts) - 1)
         gap = np.minimum(np.abs(ts[i] - grid), np.abs(grid - ts[prev]))
         code[gap > STALE_AFTER_S, k] = _STALE
@@ -357,14 +358,16 @@ def frames(est: Estimates, model, steps: list[CalibrationStep], rate_hz: float =
     q_segment_all = q_sensor_all.copy()
     for k_step, step in enumerate(steps):
         until = steps[k_step + 1].time_s if k_step + 1 < len(steps) else np.inf
-        sel = (grid >= step.time_s) & (grid < until)
-        if not sel.any():
+        rows = slice(int(np.searchsorted(grid, step.time_s)), int(np.searchsorted(grid, until)))  # grid ascends
+        cols = [k for k, s in enumerate(names) if s in step.calibration.segments]
+        if rows.start >= rows.stop or not cols:
             continue
-        for k, s in enumerate(names):
-            if s in step.calibration.segments:
-                q_segment_all[sel, k] = step.calibration.apply(s, q_sensor_all[sel, k])
-                fresh = sel & (code[:, k] == _UNCALIBRATED)
-                code[fresh, k] = _OK
+        cols = slice(None) if len(cols) == S else np.asarray(cols)
+        q_segment_all[rows, cols] = step.calibration.apply_stacked(
+            [names[k] for k in np.arange(S)[cols]], q_sensor_all[rows, cols])
+        part = code[rows, cols]
+        part[part == _UNCALIBRATED] = _OK
+        code[rows, cols] = part
     q_sensor = {s: q_sensor_all[:, k] for k, s in enumerate(names)}
     q_segment = {s: q_segment_all[:, k] for k, s in enumerate(names)}
     status = {s: STATUS_NAMES[code[:, k]] for k, s in enumerate(names)}
@@ -378,7 +381,7 @@ def frames(est: Estimates, model, steps: list[CalibrationStep], rate_hz: float =
 # Output
 # ------------------------------------------------------------------------------------------
 
-FRAMES_PER_BLOCK = 500   # frames encoded per call of the batch writer (about 11 MB of text)
+FRAMES_PER_BLOCK = 1000  # frames encoded per call of the batch writer (about 10 MB of text)
 OUTPUT_ZSTD_LEVEL = 1    # level 3 (the recorder's) costs ~2x the time for ~5 % fewer bytes here
 # level 1 with a 1 MB window, a smaller hash table and 7-byte minimum matches: on these fixed-width
 # JSON rows ~15 % faster than plain level 1 for the same ratio (docs/sessions.md, "Performance")

@@ -501,19 +501,21 @@ def transforms_series(names: list[str], q: Mapping[str, np.ndarray], p: Mapping[
                       parents: Mapping[str, str | None], world: str = "world"):
     """:func:`frame_transforms` of many frames: ``[(parent, child, (T,3) translation, (T,4) wxyz)]``.
 
-    The same arithmetic as the per-frame function (elementwise, same order), so the same numbers.
+    The same arithmetic as the per-frame function (elementwise, same order), so the same numbers;
+    every segment with a parent in one go.
     """
-    out = []
-    for name in names:
-        qs, ps = np.asarray(q[name], float), np.asarray(p[name], float)
-        parent = parents.get(name)
-        if parent is not None and parent in q:
-            pq, pp = np.asarray(q[parent], float).T, np.asarray(p[parent], float).T
-            d = np.stack(_qrot_inv(pq, (ps[:, 0] - pp[0], ps[:, 1] - pp[1], ps[:, 2] - pp[2])), axis=1)
-            r = np.stack(_qmul((pq[0], -pq[1], -pq[2], -pq[3]), qs.T), axis=1)
-            out.append((parent, name, d, r))
-        else:
-            out.append((world, name, ps, qs))
+    inner = [k for k, n in enumerate(names) if parents.get(n) is not None and parents.get(n) in q]
+    out = [(world, n, np.asarray(p[n], float), np.asarray(q[n], float)) for n in names]
+    if inner:
+        qs = np.stack([np.asarray(q[names[k]], float) for k in inner], axis=-1)      # (T, 4, m)
+        ps = np.stack([np.asarray(p[names[k]], float) for k in inner], axis=-1)      # (T, 3, m)
+        pq = np.stack([np.asarray(q[parents[names[k]]], float) for k in inner], axis=-1)
+        pp = np.stack([np.asarray(p[parents[names[k]]], float) for k in inner], axis=-1)
+        pq_t = (pq[:, 0], pq[:, 1], pq[:, 2], pq[:, 3])
+        d = np.stack(_qrot_inv(pq_t, (ps[:, 0] - pp[:, 0], ps[:, 1] - pp[:, 1], ps[:, 2] - pp[:, 2])), axis=1)
+        r = np.stack(_qmul((pq_t[0], -pq_t[1], -pq_t[2], -pq_t[3]), (qs[:, 0], qs[:, 1], qs[:, 2], qs[:, 3])), axis=1)
+        for i, k in enumerate(inner):
+            out[k] = (parents[names[k]], names[k], d[:, :, i], r[:, :, i])
     return out
 
 

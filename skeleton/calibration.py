@@ -124,6 +124,21 @@ class Calibration:
         """:meth:`apply` for every calibrated segment present in ``sensor_quats``."""
         return {s: self.apply(s, q, frame) for s, q in sensor_quats.items() if s in self.mounts}
 
+    def apply_stacked(self, segments: list[str], q_sensor: np.ndarray,
+                      frame: Literal["heading", "earth"] = "heading") -> np.ndarray:
+        """:meth:`apply` of many segments at once: ``q_sensor`` ``(..., S, 4)`` with column ``k``
+        the sensor orientations of ``segments[k]`` (every one calibrated) → the same numbers."""
+        missing = [s for s in segments if s not in self.mounts]
+        if missing:
+            raise CalibrationError(f"segments {', '.join(missing)} are not calibrated (calibrated: {', '.join(sorted(self.mounts))})")
+        mounts = np.stack([np.asarray(self.mounts[s], dtype=float) for s in segments]) if segments else np.zeros((0, 4))
+        q = quat.multiply(np.asarray(q_sensor, dtype=float), mounts)
+        if frame == "heading":
+            q = quat.multiply(quat.conjugate(self.q_heading), q)
+        elif frame != "earth":
+            raise ValueError(f"frame must be 'heading' or 'earth', got {frame!r}")
+        return unit_or_nan(q)
+
     def heading_reset(self, sensor_quats: dict[str, np.ndarray]) -> "Calibration":
         """A calibration with the same mounts whose heading is the current forward direction
         (x axis) of the heading segment, from a short window of its sensor orientations."""

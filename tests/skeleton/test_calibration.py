@@ -170,6 +170,20 @@ def test_apply_refuses_an_uncalibrated_segment(model, walk):
         cal.apply("wing", quat.identity())
 
 
+def test_apply_stacked_gives_the_numbers_of_apply_segment_by_segment(model, walk):
+    quats, gyr = _window(walk, 0.5, 2.5)
+    cal = calibrate(model, "n-pose", quats, gyr)
+    names = ["thigh_l", "pelvis", "hand_r"]
+    stacked = np.stack([walk[s].q_sensor for s in names], axis=1)  # (T, 3, 4)
+    stacked[4, 1] = 0.0  # a bad quaternion: NaN in both
+    for frame in ("heading", "earth"):
+        got = cal.apply_stacked(names, stacked, frame)
+        for k, s in enumerate(names):
+            np.testing.assert_array_equal(got[:, k], cal.apply(s, stacked[:, k], frame))
+    with pytest.raises(CalibrationError, match="wing"):
+        cal.apply_stacked(["pelvis", "wing"], stacked[:, :2])
+
+
 @pytest.mark.parametrize("motion", ["walk", "squat", "arm-swing"])
 def test_with_true_sensor_orientations_calibrated_joint_angles_are_exact(model, motion):
     rec = simulate_suit(model, motion, 8.0, rate_hz=RATE, seed=12, n_pose_s=3.0)
