@@ -17,6 +17,7 @@ __all__ = [
     "identity",
     "multiply",
     "conjugate",
+    "norm",
     "normalize",
     "rotate",
     "to_matrix",
@@ -63,10 +64,16 @@ def conjugate(q: np.ndarray) -> np.ndarray:
     return q * np.array([1.0, -1.0, -1.0, -1.0])
 
 
+def norm(v: np.ndarray) -> np.ndarray:
+    """Euclidean norm over the last axis (``np.linalg.norm(v, axis=-1)``, faster for short rows)."""
+    v = np.asarray(v, dtype=float)
+    return np.sqrt(np.einsum("...i,...i->...", v, v))
+
+
 def normalize(q: np.ndarray) -> np.ndarray:
     """Scale to unit norm; a zero (or non-finite) quaternion becomes the identity."""
     q = np.asarray(q, dtype=float)
-    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    n = norm(q)[..., None]
     bad = ~np.isfinite(n) | (n < 1e-12)
     out = q / np.where(bad, 1.0, n)
     if np.any(bad):
@@ -222,7 +229,7 @@ def slerp(q0: np.ndarray, q1: np.ndarray, t: np.ndarray) -> np.ndarray:
     t = np.asarray(t, dtype=float)
     dot = np.einsum("...i,...i->...", q0, q1)
     q1 = np.where((dot < 0.0)[..., None], -q1, q1)
-    theta = 2.0 * np.arctan2(np.linalg.norm(q1 - q0, axis=-1), np.linalg.norm(q1 + q0, axis=-1))
+    theta = 2.0 * np.arctan2(norm(q1 - q0), norm(q1 + q0))
     small = theta < 1e-8
     sin_theta = np.where(small, 1.0, np.sin(theta))
     w0 = np.where(small, 1.0 - t, np.sin((1.0 - t) * theta) / sin_theta)

@@ -66,7 +66,7 @@ def unit_or_nan(q: np.ndarray) -> np.ndarray:
     """Scale quaternions to unit norm; a zero or non-finite one becomes NaN (never a silent
     identity), so bad input stays visible downstream."""
     q = np.asarray(q, dtype=float)
-    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    n = quat.norm(q)[..., None]
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where((n > 1e-12) & np.isfinite(n), q / n, np.nan)
 
