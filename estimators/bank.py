@@ -136,6 +136,19 @@ def kernel_status() -> tuple[bool, str]:
 _ptr = native.address
 
 
+_STEP_AT: dict[int, object] = {}
+
+
+def _step_at(lib):
+    """``bodycap_bank_step_args`` taking the struct's address as a plain integer (cached)."""
+    fn = _STEP_AT.get(id(lib))
+    if fn is None:
+        fn = lib._FuncPtr(("bodycap_bank_step_args", lib))
+        fn.restype, fn.argtypes = ctypes.c_int, [ctypes.c_void_p]
+        _STEP_AT[id(lib)] = fn
+    return fn
+
+
 class _StepArgs(ctypes.Structure):
     """Mirror of ``bodycap_step_args`` in _kernel.c (every field 8 bytes)."""
 
@@ -281,7 +294,11 @@ class FilterBank:
         return out
 
     def _step_series_c(self, idx, gyr, acc, mag, dt, out) -> bool:
-        """The compiled step on each row; False (nothing changed) when numpy's semantics apply."""
+        """The compiled step on each row; False (nothing changed) when numpy's semantics apply.
+
+        Each row gets its own copy of the kernel's argument struct (a (T, fields) int64 table:
+        the cache's struct with the data pointers moved to that row), so a row costs one call.
+        """
         T, k = gyr.shape[:2]
         prepared = self._c_prepare(k)
         if prepared is None:
@@ -291,23 +308,20 @@ class FilterBank:
         np.copyto(iv, idx, casting="unsafe")
         args.k = k
         args.dt_default = args.dt_init = 1.0 / self.rate_hz
-        step, ref = self._lib.bodycap_bank_step_args, cache["ref"]
-        g0, a0, q0 = _ptr(gyr), _ptr(acc), _ptr(out)
-        m0 = None if mag is None else _ptr(mag)
-        d0 = None if dt is None else _ptr(dt)
-        vec, quat_row = 24 * k, 32 * k
-        try:
-            for j in range(T):
-                args.gyr, args.acc, args.q_out = g0 + j * vec, a0 + j * vec, q0 + j * quat_row
-                args.mag = None if m0 is None else m0 + j * vec
-                args.dt = None if d0 is None else d0 + j * 8 * k
-                if step(ref) != 0:  # an index out of range or listed twice: the same on every row
-                    if j:
-                        raise RuntimeError("the compiled step refused a row after accepting the first")
-                    return False
-        finally:  # step() hands its data through the cache's own buffers
-            bufs = cache["bufs"]
-            args.gyr, args.acc, args.q_out = _ptr(bufs[1]), _ptr(bufs[2]), _ptr(bufs[5])
+        table = np.empty((T, ctypes.sizeof(_StepArgs) // 8), dtype=np.int64)
+        table[:] = np.frombuffer(bytes(args), dtype=np.int64)
+        rows = np.arange(T, dtype=np.int64)
+        for name, data, row_bytes in (("gyr", gyr, 24 * k), ("acc", acc, 24 * k), ("mag", mag, 24 * k),
+                                      ("dt", dt, 8 * k), ("q_out", out, 32 * k)):
+            col = getattr(_StepArgs, name).offset // 8
+            table[:, col] = 0 if data is None else _ptr(data) + rows * row_bytes
+        step = _step_at(self._lib)
+        base, size = _ptr(table), table.strides[0]
+        for j in range(T):
+            if step(base + j * size) != 0:  # an index out of range or listed twice: the same on every row
+                if j:
+                    raise RuntimeError("the compiled step refused a row after accepting the first")
+                return False
         return True
 
     def __getstate__(self):
