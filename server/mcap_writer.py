@@ -183,7 +183,7 @@ class LeanWriter:
             offsets = (starts[i:j] - starts[i] + len(chunk)).astype(np.uint64)
             chunk += b"".join(parts)
             c, lg = cids[i:j], log[i:j]
-            for cid in np.unique(c).tolist():
+            for cid in np.flatnonzero(np.bincount(c)).tolist():  # (np.unique imports numpy.ma: 12 ms)
                 sel = c == cid
                 idx = np.empty((int(sel.sum()), 2), "<u8")
                 idx[:, 0], idx[:, 1] = lg[sel], offsets[sel]

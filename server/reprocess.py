@@ -130,11 +130,20 @@ def _dt(t_us: np.ndarray, rate_hz: float) -> np.ndarray:
     return dt
 
 
+def _median(v: np.ndarray) -> float:
+    """Median of a non-empty array without NaN (``np.median`` imports ``numpy.ma`` on first use:
+    14 ms of a reprocessing's 0.3 s)."""
+    v = np.asarray(v, dtype=np.float64).ravel()
+    h = len(v) // 2
+    part = np.partition(v, [h - 1, h] if len(v) % 2 == 0 else [h])
+    return float(part[h]) if len(v) % 2 else 0.5 * (float(part[h - 1]) + float(part[h]))
+
+
 def nominal_rate(segs: dict[str, sessions.SegmentData]) -> float:
-    diffs = [np.median(np.diff(s.t_us)) for s in segs.values() if len(s.t_us) > 2]
+    diffs = [_median(np.diff(s.t_us)) for s in segs.values() if len(s.t_us) > 2]
     if not diffs:
         return 100.0
-    return float(1e6 / np.median(diffs))
+    return float(1e6 / _median(np.array(diffs)))
 
 
 def estimate(data: sessions.SessionData, method: str = "two-stage-ekf", params: dict | None = None, *,
@@ -396,8 +405,9 @@ def write_session(out: Path, data: sessions.SessionData, series: FrameSeries, ex
     orientations, frames and joints, encoded a block of frames at a time
     (``SessionWriter.write_orientation_series`` / ``write_frame_series``).
 
-    ``raw_messages``: the ``(topic, message)`` to copy, as ``sessions.load_session(...,
-    keep_raw=True)`` keeps them; without it they are read from ``data.path`` again."""
+    ``raw_messages``: the ``(topic, message)`` to copy (``/raw``, and ``/imu`` with ``copy_imu``),
+    as ``sessions.load_session(..., keep_raw=True[, keep_imu=True])`` keeps them; without it they
+    are read from ``data.path`` again."""
     meta = data.metadata.get(fmt.META_SESSION, {})
     start_ns = int(meta.get("start_time_ns", int(series.t[0] * 1e9)))
     labels = data.metadata.get(fmt.META_LABELS, {})
@@ -409,9 +419,8 @@ def write_session(out: Path, data: sessions.SessionData, series: FrameSeries, ex
     try:
         if copy_raw:
             wanted = ("/raw/", "/imu/") if copy_imu else ("/raw/",)
-            source = sessions.iter_messages(data.path, prefixes=wanted) if raw_messages is None else \
-                ((t, m) for t, m in raw_messages if t.startswith(wanted))
-            writer.copy_messages(source)
+            writer.copy_messages(sessions.iter_messages(data.path, prefixes=wanted) if raw_messages is None
+                                 else raw_messages)
         for ev in data.events:
             if ev.get("kind") not in ("session_start", "session_stop"):
                 writer.write_event(ev["kind"], ev.get("data") or {}, ev["log_time_ns"])

@@ -397,21 +397,19 @@ def fixed_fields(x: Any, decimals: int = UNIT_DECIMALS) -> np.ndarray | None:
     if n and a.max() >= 1e10:   # 10 digits in all: 1 + 9 or 3 + 7
         return None
     m = a.astype(np.int64)
+    # [sign, units, '.', first decimal] [4 decimals] [4 decimals], or
+    # [sign and up to 3 digits] ['.', 3 decimals] [4 decimals]: three 4-byte words from tables
+    unit = decimals == UNIT_DECIMALS
+    split = 10 ** (decimals - 1) if unit else 10 ** decimals
+    head = m // split
+    rest = (m - head * split).astype(np.uint32)   # < 10**8: 32-bit divisions are the fast ones
+    hi = rest // 10000
+    rest -= hi * 10000
+    head += (x < 0) * (100 if unit else 1000)
     out = np.empty((n, 3), "<u4")
-    neg = x < 0
-    if decimals == UNIT_DECIMALS:   # [sign, units, '.', first decimal] [4 decimals] [4 decimals]
-        head, rest = np.divmod(m, 10 ** 8)
-        head += neg * 100
-        hi, lo = np.divmod(rest, 10 ** 4)
-        out[:, 0] = _HEAD[head]
-        out[:, 1] = _DIG4[hi]
-    else:                           # [sign and up to 3 digits] ['.', 3 decimals] [4 decimals]
-        head, rest = np.divmod(m, 10 ** 7)
-        head += neg * 1000
-        hi, lo = np.divmod(rest, 10 ** 4)
-        out[:, 0] = _SINT[head]
-        out[:, 1] = _DOT3[hi]
-    out[:, 2] = _DIG4[lo]
+    np.take(_HEAD if unit else _SINT, head, out=out[:, 0], mode="clip")
+    np.take(_DIG4 if unit else _DOT3, hi, out=out[:, 1], mode="clip")
+    np.take(_DIG4, rest, out=out[:, 2], mode="clip")
     if not all_finite:
         out[~finite] = _NULL_FIXED
     return out.view(np.uint8)
