@@ -871,11 +871,13 @@ class SessionWriter:
             return
         topics, msgs = zip(*messages)
         cids = {t: self._copy_channel(t) for t in dict.fromkeys(topics)}
-        log = np.maximum(np.fromiter((m.log_time for m in msgs), dtype=np.int64, count=len(msgs)), 0)
-        pub = np.fromiter((m.publish_time for m in msgs), dtype=np.uint64, count=len(msgs))
-        seq = np.fromiter((m.sequence for m in msgs), dtype=np.int64, count=len(msgs))
+        names = ("log_time", "publish_time", "sequence", "data")
+        fields = dict(zip(names, zip(*msgs))) if getattr(msgs[0], "_fields", None) == names else \
+            {name: [getattr(m, name) for m in msgs] for name in names}  # sessions.Msg, else e.g. mcap Message
+        log = np.maximum(np.array(fields["log_time"], dtype=np.int64), 0)
         self._writer.add_messages(np.fromiter(map(cids.__getitem__, topics), dtype=np.int64, count=len(topics)),
-                                  log, pub, seq, [m.data for m in msgs])
+                                  log, np.array(fields["publish_time"], dtype=np.uint64),
+                                  np.array(fields["sequence"], dtype=np.int64), list(fields["data"]))
         self.messages += len(msgs)
         self.raw_samples += sum(1 for t in topics if t[1] == "i")
         self.last_ns = max(self.last_ns, int(log.max()))

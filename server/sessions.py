@@ -715,11 +715,14 @@ def load_session(path: Path, *, frames: bool = True, orientations: bool = True, 
     kept: list | None = [] if keep_raw else None
     topics = {"/events"} | ({"/pose"} if frames else set())
     prefixes = ("/raw/",) + (("/orientation/",) if orientations else ()) + (("/imu/",) if keep_raw and keep_imu else ())
+    raw_of: dict[str, tuple[list, list]] = {}  # topic → its segment's (times, payloads)
     for topic, msg in iter_messages(path, topics, prefixes, metadata=metadata, result=result):
-        if topic.startswith("/raw/"):
-            times, payloads = raw.setdefault(topic[5:], ([], []))
-            times.append(msg.log_time)
-            payloads.append(msg.data)
+        lists = raw_of.get(topic)
+        if lists is None and topic.startswith("/raw/"):
+            lists = raw_of[topic] = raw.setdefault(topic[5:], ([], []))
+        if lists is not None:
+            lists[0].append(msg.log_time)
+            lists[1].append(msg.data)
             if kept is not None:
                 kept.append((topic, msg))
         elif topic.startswith("/imu/"):

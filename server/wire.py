@@ -266,6 +266,19 @@ def _payload_dtype(count: int, has_mag: bool) -> np.dtype:
                      "itemsize": HEADER_SIZE + count * sample.itemsize + CRC_SIZE})
 
 
+def _one_shape(payloads: list) -> bytes | None:
+    """The payloads joined when all are ``bytes`` of one length (at least a header and CRC) with
+    one header prefix (magic, version, flags, count), else None."""
+    if not payloads or set(map(type, payloads)) != {bytes}:
+        return None
+    size = len(payloads[0])
+    if size < HEADER_SIZE + CRC_SIZE or set(map(len, payloads)) != {size}:
+        return None
+    joined = b"".join(payloads)
+    heads = np.frombuffer(joined, dtype=np.uint8).reshape(len(payloads), size)[:, :8]
+    return joined if bool((heads == heads[0]).all()) else None
+
+
 def decode_batches(payloads) -> DecodedBatches:
     """:func:`decode_batch` over many payloads at once, the result concatenated.
 
@@ -280,11 +293,15 @@ def decode_batches(payloads) -> DecodedBatches:
     P = len(payloads)
     groups: dict[tuple, list[int]] = {}
     slow: list[int] = []
-    for i, p in enumerate(payloads):
-        if type(p) is bytes and len(p) >= HEADER_SIZE + CRC_SIZE:
-            groups.setdefault((len(p), p[:8]), []).append(i)
-        else:
-            slow.append(i)
+    joined_all = _one_shape(payloads)  # the usual case: one length and header prefix, no per-payload loop
+    if joined_all is not None:
+        groups[(len(payloads[0]), payloads[0][:8])] = list(range(P))
+    else:
+        for i, p in enumerate(payloads):
+            if type(p) is bytes and len(p) >= HEADER_SIZE + CRC_SIZE:
+                groups.setdefault((len(p), p[:8]), []).append(i)
+            else:
+                slow.append(i)
     fast: list[tuple[np.ndarray, np.ndarray]] = []  # (payload indices, records)
     for (size, head), idx in groups.items():
         magic, version, flags, count = struct.unpack("<4sBBH", head)
@@ -294,7 +311,7 @@ def decode_batches(payloads) -> DecodedBatches:
                 or size != HEADER_SIZE + count * itemsize + CRC_SIZE):
             slow += idx
             continue
-        joined = b"".join([payloads[i] for i in idx])
+        joined = joined_all if joined_all is not None else b"".join([payloads[i] for i in idx])
         rec = np.frombuffer(joined, dtype=_payload_dtype(count, has_mag), count=len(idx))
         crc_ok = np.fromiter((zlib.crc32(payloads[i][:-CRC_SIZE]) for i in idx), np.uint32, len(idx)) == rec["crc"]
         samples = rec["samples"]
