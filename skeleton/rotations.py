@@ -84,7 +84,14 @@ def unwrap_time(angles: np.ndarray) -> np.ndarray:
             if ok.sum() > 1:
                 flat[ok, c] = np.unwrap(flat[ok, c])
         return out
-    return np.unwrap(angles, axis=0)
+    flat = angles.reshape(angles.shape[0], -1)
+    jumps = np.flatnonzero((np.abs(np.diff(flat, axis=0)) >= np.pi).any(axis=0))
+    if len(jumps) == flat.shape[1]:
+        return np.unwrap(angles, axis=0)
+    out = angles.copy()  # np.unwrap leaves a column without a step of π or more as it is
+    if len(jumps):
+        out.reshape(flat.shape)[:, jumps] = np.unwrap(flat[:, jumps], axis=0)
+    return out
 
 
 def yaw_of_direction(v: np.ndarray) -> np.ndarray:

@@ -243,3 +243,15 @@ def test_positions_and_angles_gives_the_numbers_of_the_two_functions():
         np.testing.assert_array_equal(angles[j].degrees, a.degrees)
     root = np.zeros((300, 3))
     np.testing.assert_array_equal(positions_and_angles(m, q, root)[0]["shank_r"], forward_kinematics(m, q, root)["shank_r"])
+
+
+def test_unwrap_time_equals_numpy_unwrap_when_only_some_columns_jump():
+    from skeleton.rotations import unwrap_time
+
+    rng = np.random.default_rng(9)
+    smooth = np.cumsum(rng.normal(0, 0.01, (400, 5, 3)), axis=0)
+    wrapped = (np.cumsum(rng.normal(0, 0.6, (400, 5, 3)), axis=0) + np.pi) % (2 * np.pi) - np.pi
+    mixed = smooth.copy()
+    mixed[:, 2, 0], mixed[:, 4, 2] = wrapped[:, 2, 0], wrapped[:, 4, 2]
+    for angles in (smooth, wrapped, mixed):
+        np.testing.assert_array_equal(unwrap_time(angles), np.unwrap(angles, axis=0))
