@@ -186,13 +186,17 @@ def _bank_estimate(segs, rate, params, progress):
     order = np.argsort(-lengths, kind="stable")  # longest first: the active set is a prefix
     steps = int(lengths.max()) if len(lengths) else 0
     # (step, instance, 3) stacks in that order, so each step reads contiguous views
-    G = np.zeros((steps, len(names), 3))
-    A = np.zeros((steps, len(names), 3))
-    M = np.full((steps, len(names), 3), np.nan)
-    D = np.full((steps, len(names)), 1.0 / rate)
-    for col, i in enumerate(order):
-        seg, n = segs[names[i]], lengths[i]
-        G[:n, col], A[:n, col], M[:n, col], D[:n, col] = seg.gyr, seg.acc, seg.mag, _dt(seg.t_us, rate)
+    ordered = [segs[names[i]] for i in order]
+    if (lengths == steps).all():  # the usual case: no padding needed
+        G, A, M = (np.stack([getattr(seg, f) for seg in ordered], axis=1) for f in ("gyr", "acc", "mag"))
+        D = np.stack([_dt(seg.t_us, rate) for seg in ordered], axis=1)
+    else:
+        G = np.zeros((steps, len(names), 3))
+        A = np.zeros((steps, len(names), 3))
+        M = np.full((steps, len(names), 3), np.nan)
+        D = np.full((steps, len(names)), 1.0 / rate)
+        for col, (seg, n) in enumerate(zip(ordered, lengths[order])):
+            G[:n, col], A[:n, col], M[:n, col], D[:n, col] = seg.gyr, seg.acc, seg.mag, _dt(seg.t_us, rate)
     bank = estimators.FilterBank(rate, len(names), **params)
     Q = np.empty((steps, len(names), 4))
     inst = order.astype(np.intp)
@@ -395,7 +399,7 @@ FRAMES_PER_BLOCK = 1000  # frames encoded per call of the batch writer (about 10
 OUTPUT_ZSTD_LEVEL = 1    # level 3 (the recorder's) costs ~2x the time for ~5 % fewer bytes here
 # level 1 with a 1 MB window, a smaller hash table and 7-byte minimum matches: on these fixed-width
 # JSON rows ~15 % faster than plain level 1 for the same ratio (docs/sessions.md, "Performance")
-OUTPUT_ZSTD_PARAMS = {"window_log": 20, "hash_log": 10, "min_match": 7}
+OUTPUT_ZSTD_PARAMS = {"window_log": 20, "hash_log": 10, "min_match": 7, "target_length": 2}
 COMPRESS_IN_THREAD = True  # output chunks compressed by a worker thread while the next block is formatted
 
 

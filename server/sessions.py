@@ -247,7 +247,7 @@ def _scan_messages(path: Path, want, metadata: dict | None, result: ScanResult |
 _STATS_HEAD = struct.Struct("<QHIIIIQQ")
 _CHUNK_INDEX_HEAD = struct.Struct("<QQQQI")
 _MSG_INDEX_HEAD = struct.Struct("<BQHI")
-_PAIRS: dict[int, struct.Struct] = {}
+_CID_OFFSET = np.dtype([("cid", "<u2"), ("off", "<u8")])
 
 
 @dataclass
@@ -255,7 +255,7 @@ class _IndexedPlan:
     buf: Any                                  # the file, memory-mapped
     topics: dict[int, str]                    # wanted channel id → topic
     channel_meta: dict[str, dict[str, str]]   # wanted topic → channel metadata
-    chunks: list[tuple[int, list[int]]]       # (chunk offset, message index offsets of wanted channels)
+    chunks: list[tuple[int, list[int]]]       # (chunk offset, offsets of the wanted messages in it, in order)
     metadata: list[int]                       # offsets of the metadata records, in file order
     keep: Any = None                          # the open file behind ``buf``
 
@@ -304,7 +304,7 @@ def _read_plan(buf, want) -> _IndexedPlan | None:
         return None
     topics: dict[int, str] = {}
     channel_meta: dict[str, dict[str, str]] = {}
-    chunks: list[tuple[int, dict[int, int]]] = []
+    chunks: list[tuple[int, np.ndarray]] = []  # (chunk offset, its (channel id, message index offset) pairs)
     metadata: list[int] = []
     counts: dict[int, int] | None = None
     n_chunks = n_meta = -1
@@ -321,9 +321,8 @@ def _read_plan(buf, want) -> _IndexedPlan | None:
                 channel_meta[topic] = _channel_metadata(memoryview(buf), body + 8 + tl)
         elif op == 0x08:  # chunk index: ..., chunk offset, ..., message index offsets (channel id → offset)
             _, _, chunk_offset, _, map_len = _CHUNK_INDEX_HEAD.unpack_from(buf, body)
-            pairs = np.frombuffer(buf, dtype=np.dtype([("cid", "<u2"), ("off", "<u8")]), count=map_len // 10,
-                                  offset=body + _CHUNK_INDEX_HEAD.size)
-            chunks.append((chunk_offset, dict(zip(pairs["cid"].tolist(), pairs["off"].tolist()))))
+            chunks.append((chunk_offset, np.frombuffer(buf, dtype=_CID_OFFSET, count=map_len // 10,
+                                                       offset=body + _CHUNK_INDEX_HEAD.size)))
         elif op == 0x0D:  # metadata index: offset, length, name
             metadata.append(int.from_bytes(buf[body:body + 8], "little"))
         elif op == 0x0B:  # statistics
@@ -335,22 +334,43 @@ def _read_plan(buf, want) -> _IndexedPlan | None:
         pos = body + length
     if counts is None or n_chunks != len(chunks) or n_meta != len(metadata):
         return None
-    chunks.sort()
+    chunks.sort(key=lambda c: c[0])
     metadata.sort()
-    found = dict.fromkeys(topics, 0)
-    plan_chunks = []
-    for chunk_offset, offsets in chunks:
-        mine = [offsets[cid] for cid in topics if cid in offsets]
-        for off in mine:
-            op, _, cid, records = _MSG_INDEX_HEAD.unpack_from(buf, off)
-            if op != 0x07 or cid not in topics:
-                return None
-            found[cid] += records // 16
-        if mine:
-            plan_chunks.append((chunk_offset, mine))
-    if any(counts.get(cid, 0) != n for cid, n in found.items()):
-        return None  # e.g. messages outside chunks, or a writer that indexes only some channels
+    plan_chunks: list[tuple[int, list[int]]] = []
+    wanted = np.array(sorted(topics), dtype=np.uint16)
+    if chunks and len(wanted):
+        # every wanted channel's message index record, with its chunk's number
+        pairs = np.concatenate([c[1] for c in chunks])
+        rec_chunk = np.repeat(np.arange(len(chunks)), [len(c[1]) for c in chunks])
+        mine = np.isin(pairs["cid"], wanted)
+        rec_off, rec_chunk, rec_cid = pairs["off"][mine].astype(np.int64), rec_chunk[mine], pairs["cid"][mine]
+        u8 = np.frombuffer(buf, dtype=np.uint8)
+        if len(rec_off) and (rec_off.max() + _MSG_INDEX_HEAD.size > size
+                             or (u8[rec_off] != 0x07).any() or (_gather(u8, rec_off + 9, "<u2") != rec_cid).any()):
+            return None
+        n = _gather(u8, rec_off + 11, "<u4").astype(np.int64) // 16  # (log time, offset) pairs per record
+        found = np.bincount(rec_cid, weights=n, minlength=int(wanted.max()) + 1)
+        if any(counts.get(int(cid), 0) != int(found[cid]) for cid in wanted):
+            return None  # e.g. messages outside chunks, or a writer that indexes only some channels
+        first = np.cumsum(n) - n
+        entry = np.arange(int(n.sum())) - np.repeat(first, n)
+        at = _gather(u8, np.repeat(rec_off + _MSG_INDEX_HEAD.size + 8, n) + 16 * entry, "<u8").astype(np.int64)
+        in_chunk = np.repeat(rec_chunk, n)
+        order = np.lexsort((at, in_chunk))   # by chunk, then by place in it (= file order)
+        at, in_chunk = at[order], in_chunk[order]
+        bounds = np.searchsorted(in_chunk, np.arange(len(chunks) + 1))
+        at_list = at.tolist()
+        plan_chunks = [(chunks[k][0], at_list[bounds[k]:bounds[k + 1]]) for k in range(len(chunks))
+                       if bounds[k + 1] > bounds[k]]
+    elif any(counts.get(cid, 0) for cid in topics):
+        return None
     return _IndexedPlan(buf, topics, channel_meta, plan_chunks, metadata)
+
+
+def _gather(u8: np.ndarray, at: np.ndarray, dtype: str) -> np.ndarray:
+    """The little-endian values of ``dtype`` starting at byte offsets ``at`` of ``u8``."""
+    width = np.dtype(dtype).itemsize
+    return np.ascontiguousarray(u8[at[:, None] + np.arange(width)]).view(dtype).reshape(len(at))
 
 
 def _iter_indexed(plan: _IndexedPlan, metadata: dict | None, result: ScanResult | None,
@@ -368,7 +388,7 @@ def _iter_indexed(plan: _IndexedPlan, metadata: dict | None, result: ScanResult 
             channels.update(plan.channel_meta)
         topics = plan.topics
         unzstd = zstandard.ZstdDecompressor()
-        for chunk_offset, index_offsets in plan.chunks:
+        for chunk_offset, offsets in plan.chunks:
             _, length = _TOP_HEAD.unpack_from(buf, chunk_offset)
             body = chunk_offset + 9
             uncompressed = int.from_bytes(buf[body + 16:body + 24], "little")
@@ -380,14 +400,8 @@ def _iter_indexed(plan: _IndexedPlan, metadata: dict | None, result: ScanResult 
                     data = unzstd.decompress(compressed, max_output_size=uncompressed)
             else:
                 data = _chunk_bytes(_RawChunk(compression, buf[start:body + length], uncompressed))
-            at: list[int] = []
-            for off in index_offsets:  # (log time, offset) pairs; a chunk holds few of one raw channel
-                n = _MSG_INDEX_HEAD.unpack_from(buf, off)[3] // 16
-                pairs = _PAIRS.get(n) or _PAIRS.setdefault(n, struct.Struct(f"<{2 * n}Q"))
-                at += pairs.unpack_from(buf, off + _MSG_INDEX_HEAD.size)[1::2]
-            at.sort()
             view = memoryview(data)
-            for pos in at:
+            for pos in offsets:
                 _, length, cid, seq, log_time, publish_time = _MSG_FULL.unpack_from(data, pos)
                 yield topics[cid], Msg(log_time, publish_time, seq, bytes(view[pos + 31:pos + 9 + length]))
         if result is not None:
