@@ -397,8 +397,11 @@ def frames(est: Estimates, model, steps: list[CalibrationStep], rate_hz: float =
 
 FRAMES_PER_BLOCK = 1000  # frames encoded per call of the batch writer (about 10 MB of text)
 OUTPUT_ZSTD_LEVEL = 1    # level 3 (the recorder's) costs ~2x the time for ~5 % fewer bytes here
-# level 1 with a 1 MB window, a smaller hash table and 7-byte minimum matches: on these fixed-width
-# JSON rows ~15 % faster than plain level 1 for the same ratio (docs/sessions.md, "Performance")
+# zstd's fast strategy with a 1 MB window, a 2**10 hash table, 7-byte minimum matches and
+# acceleration 2 (target_length; zstd then stores literals without Huffman coding): on these
+# fixed-width JSON rows 0.045 s instead of 0.068 s a minute for 13.8 instead of 9.8 MB of frame
+# chunks — still far smaller than before the fixed-point format (docs/sessions.md, "Performance");
+# without target_length the same parameters give the smaller file
 OUTPUT_ZSTD_PARAMS = {"window_log": 20, "hash_log": 10, "min_match": 7, "target_length": 2}
 COMPRESS_IN_THREAD = True  # output chunks compressed by a worker thread while the next block is formatted
 
