@@ -485,7 +485,10 @@ class RowTemplate:
             raise ValueError(f"{len(values)} values for {len(self.slots)} placeholders")
         out[:] = self.row
         for (off, w), v in zip(self.slots, values):
-            out[:, off:off + w] = v
+            if v.strides[-1] == 1 and out.strides[-1] == 1:  # one w-byte item per row: faster than w bytes
+                out[:, off:off + w].view(f"V{w}")[:, 0] = v.view(f"V{w}")[:, 0]
+            else:
+                out[:, off:off + w] = v
         return out
 
 
@@ -495,26 +498,28 @@ def _stamp_fields(t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return int_fields(sec), int_fields(nsec, 9)
 
 
-def transforms_series(names: list[str], q: Mapping[str, np.ndarray], p: Mapping[str, np.ndarray],
-                      parents: Mapping[str, str | None], world: str = "world"):
-    """:func:`frame_transforms` of many frames: ``[(parent, child, (T,3) translation, (T,4) wxyz)]``.
+def transforms_series(names: list[str], q: np.ndarray, p: np.ndarray, parents: Mapping[str, str | None],
+                      world: str = "world") -> tuple[list[str], np.ndarray, np.ndarray]:
+    """:func:`frame_transforms` of many frames: ``q`` (T,S,4) w,x,y,z and ``p`` (T,S,3) of the
+    segments ``names`` → ``(parent of each, translation (T,S,3), rotation (T,S,4) w,x,y,z)``.
 
     The same arithmetic as the per-frame function (elementwise, same order), so the same numbers;
     every segment with a parent in one go.
     """
-    inner = [k for k, n in enumerate(names) if parents.get(n) is not None and parents.get(n) in q]
-    out = [(world, n, np.asarray(p[n], float), np.asarray(q[n], float)) for n in names]
+    col = {n: k for k, n in enumerate(names)}
+    inner = [k for k, n in enumerate(names) if parents.get(n) is not None and parents.get(n) in col]
+    parent_ids = [world] * len(names)
+    d, r = p.copy(), q.copy()
     if inner:
-        qs = np.stack([np.asarray(q[names[k]], float) for k in inner], axis=-1)      # (T, 4, m)
-        ps = np.stack([np.asarray(p[names[k]], float) for k in inner], axis=-1)      # (T, 3, m)
-        pq = np.stack([np.asarray(q[parents[names[k]]], float) for k in inner], axis=-1)
-        pp = np.stack([np.asarray(p[parents[names[k]]], float) for k in inner], axis=-1)
-        pq_t = (pq[:, 0], pq[:, 1], pq[:, 2], pq[:, 3])
-        d = np.stack(_qrot_inv(pq_t, (ps[:, 0] - pp[:, 0], ps[:, 1] - pp[:, 1], ps[:, 2] - pp[:, 2])), axis=1)
-        r = np.stack(_qmul((pq_t[0], -pq_t[1], -pq_t[2], -pq_t[3]), (qs[:, 0], qs[:, 1], qs[:, 2], qs[:, 3])), axis=1)
-        for i, k in enumerate(inner):
-            out[k] = (parents[names[k]], names[k], d[:, :, i], r[:, :, i])
-    return out
+        up = [col[parents[names[k]]] for k in inner]
+        pq = tuple(q[:, up, i] for i in range(4))
+        pp, ps, qs = p[:, up], p[:, inner], q[:, inner]
+        d[:, inner] = np.stack(_qrot_inv(pq, (ps[..., 0] - pp[..., 0], ps[..., 1] - pp[..., 1],
+                                              ps[..., 2] - pp[..., 2])), axis=-1)
+        r[:, inner] = np.stack(_qmul((pq[0], -pq[1], -pq[2], -pq[3]), tuple(qs[..., i] for i in range(4))), axis=-1)
+        for k in inner:
+            parent_ids[k] = parents[names[k]]
+    return parent_ids, d, r
 
 
 _PARENT_CACHE: dict[tuple[str, float], dict[str, str | None]] = {}
@@ -792,15 +797,14 @@ class SessionWriter:
         t_ns = np.maximum(np.rint(time_s * 1e9).astype(np.int64), 0)
         seq = np.asarray(seq, dtype=np.int64).ravel()
         names = list(segments)
-        q = {s: np.asarray(segments[s][0], dtype=np.float64).reshape(T, 4) for s in names}
-        p = {s: np.asarray(segments[s][1], dtype=np.float64).reshape(T, 3) for s in names}
-        tfs = transforms_series(names, q, p, self._parents)
+        q = np.stack([np.asarray(segments[s][0], dtype=np.float64).reshape(T, 4) for s in names], axis=1)
+        p = np.stack([np.asarray(segments[s][1], dtype=np.float64).reshape(T, 3) for s in names], axis=1)
+        tf_parents, d, r = transforms_series(names, q, p, self._parents)
         # one fixed-point group for the transforms (metres, quaternion components), one for degrees
-        unit = np.concatenate([np.concatenate([d, r[:, 1:], r[:, :1]], axis=1) for _, _, d, r in tfs], axis=1)
-        U = compact_fields(unit, UNIT_DECIMALS)
+        U = compact_fields(np.concatenate([d, r[..., 1:], r[..., :1]], axis=2), UNIT_DECIMALS)
         W = U.shape[1]
-        U = U.reshape(T, unit.shape[1], W)
-        tf_cols = [[U[:, 7 * k + i] for i in range(7)] for k in range(len(tfs))]
+        U = U.reshape(T, len(names) * 7, W)
+        tf_cols = [[U[:, 7 * k + i] for i in range(7)] for k in range(len(names))]
         degs = [np.asarray(d, dtype=np.float64).reshape(T, -1) for _, _, _, d in joints]
         deg_cols: list[list[np.ndarray]] = [[] for _ in degs]
         WA = FIXED_WIDTH
@@ -831,7 +835,7 @@ class SessionWriter:
         # /skeleton
         parts = [b'{"transforms":[']
         values = []
-        for k, ((parent, child, _, _), tc) in enumerate(zip(tfs, tf_cols)):
+        for k, (parent, child, tc) in enumerate(zip(tf_parents, names, tf_cols)):
             parts += [(b"," if k else b"") + b'{"timestamp":{"sec":', sec.shape[1], b',"nsec":', 9,
                       b'},"parent_frame_id":' + json.dumps(parent).encode() + b',"child_frame_id":'
                       + json.dumps(child).encode() + b',"translation":{"x":', W, b',"y":', W, b',"z":', W,
