@@ -349,26 +349,30 @@ def frames(est: Estimates, model, steps: list[CalibrationStep], rate_hz: float =
     grid = t0 + np.arange(n) / rate_hz
     names = list(est.segments)
     S = len(names)
-    q0, q1, u = np.empty((n, S, 4)), np.empty((n, S, 4)), np.zeros((n, S))
-    code = np.full((n, S), _UNCALIBRATED, dtype=np.intp)
+    # every segment's samples in one (S, longest) table, padded with its last one
+    size = np.array([len(est.t[s]) for s in names])
+    ts_all, qs_all = np.empty((S, size.max())), np.empty((S, size.max(), 4))
     for k, s in enumerate(names):
-        ts, qs = est.t[s], est.q[s]
-        after = np.searchsorted(ts, grid)
-        # the samples around each frame time, as resample_quats takes them (held at the ends)
-        if len(ts) == 1:
-            q0[:, k] = q1[:, k] = qs[0]
-        else:
-            i = np.clip(after, 1, len(ts) - 1)
-            ta, tb = ts[i - 1], ts[i]
-            u[:, k] = np.clip((grid - ta) / np.where(tb > ta, tb - ta, 1.0), 0.0, 1.0)
-            q0[:, k], q1[:, k] = qs[i - 1], qs[i]
-        # freshness: nearest sample within STALE_AFTER_S, none yet → missing
-        i = np.clip(after, 0, len(ts) - 1)
-        prev = np.clip(i - 1, 0, len(ts) - 1)
-        gap = np.minimum(np.abs(ts[i] - grid), np.abs(grid - ts[prev]))
-        code[gap > STALE_AFTER_S, k] = _STALE
-        code[grid < ts[0] - STALE_AFTER_S, k] = _MISSING
-    q_sensor_all = quat.slerp(q0, q1, u)
+        ts_all[k, :size[k]], qs_all[k, :size[k]] = est.t[s], est.q[s]
+        ts_all[k, size[k]:], qs_all[k, size[k]:] = est.t[s][-1], est.q[s][-1]
+    after = np.stack([np.searchsorted(est.t[s], grid) for s in names], axis=1)   # (n, S)
+    seg = np.arange(S)
+    last = size - 1
+    # the samples around each frame time, as resample_quats takes them (held at the ends)
+    i1 = np.clip(after, 1, np.maximum(last, 1))
+    i0 = np.where(size > 1, i1 - 1, 0)
+    i1 = np.where(size > 1, i1, 0)
+    ta, tb = ts_all[seg, i0], ts_all[seg, i1]
+    g = grid[:, None]
+    u = np.clip((g - ta) / np.where(tb > ta, tb - ta, 1.0), 0.0, 1.0)
+    u[:, size == 1] = 0.0
+    q_sensor_all = quat.slerp(qs_all[seg, i0], qs_all[seg, i1], u)
+    # freshness: nearest sample within STALE_AFTER_S, none yet → missing
+    i = np.minimum(after, last)
+    gap = np.minimum(np.abs(ts_all[seg, i] - g), np.abs(g - ts_all[seg, np.clip(i - 1, 0, None)]))
+    code = np.full((n, S), _UNCALIBRATED, dtype=np.intp)
+    code[gap > STALE_AFTER_S] = _STALE
+    code[g < ts_all[:, 0] - STALE_AFTER_S] = _MISSING
     q_segment_all = q_sensor_all.copy()
     for k_step, step in enumerate(steps):
         until = steps[k_step + 1].time_s if k_step + 1 < len(steps) else np.inf
