@@ -127,17 +127,30 @@ class Calibration:
     def apply_stacked(self, segments: list[str], q_sensor: np.ndarray,
                       frame: Literal["heading", "earth"] = "heading") -> np.ndarray:
         """:meth:`apply` of many segments at once: ``q_sensor`` ``(..., S, 4)`` with column ``k``
-        the sensor orientations of ``segments[k]`` (every one calibrated) → the same numbers."""
+        the sensor orientations of ``segments[k]`` (every one calibrated) → ``(..., S, 4)``, the
+        numbers of :meth:`apply` to rounding (1e-15).
+
+        ``q ↦ h* ⊗ q ⊗ m`` is linear in ``q``: one 4×4 matrix per segment (:meth:`apply`'s
+        product on the basis quaternions) applied to every row, then normalised as there.
+        """
         missing = [s for s in segments if s not in self.mounts]
         if missing:
             raise CalibrationError(f"segments {', '.join(missing)} are not calibrated (calibrated: {', '.join(sorted(self.mounts))})")
-        mounts = np.stack([np.asarray(self.mounts[s], dtype=float) for s in segments]) if segments else np.zeros((0, 4))
-        q = quat.multiply(np.asarray(q_sensor, dtype=float), mounts)
-        if frame == "heading":
-            q = quat.multiply(quat.conjugate(self.q_heading), q)
-        elif frame != "earth":
+        if frame not in ("heading", "earth"):
             raise ValueError(f"frame must be 'heading' or 'earth', got {frame!r}")
-        return unit_or_nan(q)
+        q = np.asarray(q_sensor, dtype=float)
+        basis = np.eye(4)
+        maps = []
+        for s in segments:  # column j of a map: the product of the basis quaternion e_j
+            cols = quat.multiply(basis, self.mounts[s])
+            if frame == "heading":
+                cols = quat.multiply(quat.conjugate(self.q_heading), cols)
+            maps.append(cols.T)
+        m = np.stack(maps) if maps else np.zeros((0, 4, 4))   # (S, 4, 4)
+        out = np.empty(np.broadcast_shapes(q.shape, (len(segments), 4)))
+        for i in range(4):
+            out[..., i] = (m[:, i, 0] * q[..., 0] + m[:, i, 1] * q[..., 1]) + (m[:, i, 2] * q[..., 2] + m[:, i, 3] * q[..., 3])
+        return unit_or_nan(out)
 
     def heading_reset(self, sensor_quats: dict[str, np.ndarray]) -> "Calibration":
         """A calibration with the same mounts whose heading is the current forward direction

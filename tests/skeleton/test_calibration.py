@@ -170,7 +170,7 @@ def test_apply_refuses_an_uncalibrated_segment(model, walk):
         cal.apply("wing", quat.identity())
 
 
-def test_apply_stacked_gives_the_numbers_of_apply_segment_by_segment(model, walk):
+def test_apply_stacked_gives_the_numbers_of_apply_segment_by_segment_to_rounding(model, walk):
     quats, gyr = _window(walk, 0.5, 2.5)
     cal = calibrate(model, "n-pose", quats, gyr)
     names = ["thigh_l", "pelvis", "hand_r"]
@@ -179,7 +179,9 @@ def test_apply_stacked_gives_the_numbers_of_apply_segment_by_segment(model, walk
     for frame in ("heading", "earth"):
         got = cal.apply_stacked(names, stacked, frame)
         for k, s in enumerate(names):
-            np.testing.assert_array_equal(got[:, k], cal.apply(s, stacked[:, k], frame))
+            want = cal.apply(s, stacked[:, k], frame)
+            assert np.array_equal(np.isnan(got[:, k]), np.isnan(want)) and np.isnan(want[4]).all() == (k == 1)
+            np.testing.assert_allclose(got[:, k], want, rtol=0, atol=1e-15)
     with pytest.raises(CalibrationError, match="wing"):
         cal.apply_stacked(["pelvis", "wing"], stacked[:, :2])
 
