@@ -231,9 +231,14 @@ def slerp(q0: np.ndarray, q1: np.ndarray, t: np.ndarray) -> np.ndarray:
     q1 = np.where((dot < 0.0)[..., None], -q1, q1)
     theta = 2.0 * np.arctan2(norm(q1 - q0), norm(q1 + q0))
     small = theta < 1e-8
-    sin_theta = np.where(small, 1.0, np.sin(theta))
-    w0 = np.where(small, 1.0 - t, np.sin((1.0 - t) * theta) / sin_theta)
-    w1 = np.where(small, t, np.sin(t * theta) / sin_theta)
+    if small.any():
+        sin_theta = np.where(small, 1.0, np.sin(theta))
+        w0 = np.where(small, 1.0 - t, np.sin((1.0 - t) * theta) / sin_theta)
+        w1 = np.where(small, t, np.sin(t * theta) / sin_theta)
+    else:
+        sin_theta = np.sin(theta)
+        w0 = np.sin((1.0 - t) * theta) / sin_theta
+        w1 = np.sin(t * theta) / sin_theta
     return normalize(w0[..., None] * q0 + w1[..., None] * q1)
 
 
