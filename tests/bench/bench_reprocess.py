@@ -7,11 +7,13 @@ then times each phase of ``server.reprocess.run`` in this one process (one core)
 raw payloads (``sessions.load_session(keep_raw=True)``: one pass that also keeps the ``/raw``
 messages for the copy, payloads decoded together by ``wire.decode_batches``), estimation (one
 ``estimators.FilterBank`` of 15 instances, stepped sample after sample), calibration +
-kinematics, writing the output session (frames encoded a block at a time, zstd level
-``reprocess.OUTPUT_ZSTD_LEVEL``, chunks compressed in a worker thread unless ``--no-thread``).
-Besides wall time it prints the CPU time of the whole run (all threads): the one-core figure.  Beside it, the peers: the bare
-FilterBank stepping the same arrays (the estimation floor of this design) and ``vqf.offlineVQF``
-(C++) over the same samples, one segment after another.  Prints figures only; asserts nothing.
+kinematics, writing the output session (the offline layout of docs/sessions.md: frames encoded a
+block at a time as fixed-point JSON, zstd level ``reprocess.OUTPUT_ZSTD_LEVEL`` with
+``reprocess.OUTPUT_ZSTD_PARAMS``, chunks compressed in a worker thread unless ``--no-thread``).
+Besides wall time it prints the CPU time of the whole run (all threads): the one-core figure.
+Beside it, the peers: the bare FilterBank stepping the same arrays (``step`` per sample, and
+``step_series``: the estimation floor of this design) and ``vqf.offlineVQF`` (C++) over the same
+samples, one segment after another.  Prints figures only; asserts nothing.
 """
 
 from __future__ import annotations
@@ -56,15 +58,15 @@ def main() -> None:
         cpu = time.process_time() - cpu
         dur = report.duration_s
         print(f"output: {report.frames} frames, {out.stat().st_size / 1e6:.1f} MB "
-              f"(zstd level {reprocess.OUTPUT_ZSTD_LEVEL}, "
+              f"(zstd level {reprocess.OUTPUT_ZSTD_LEVEL} {reprocess.OUTPUT_ZSTD_PARAMS or ''}, "
               f"{'worker thread' if reprocess.COMPRESS_IN_THREAD else 'no thread'})")
         compute = report.seconds["read"] + report.seconds["estimate"] + report.seconds["calibrate+kinematics"]
         print(f"\n{'phase':24s} {'seconds':>8s} {'x real time':>12s}")
         for phase, sec in report.seconds.items():
-            print(f"{phase:24s} {sec:8.2f} {dur / sec:12.0f}")
-        print(f"{'compute (no output)':24s} {compute:8.2f} {dur / compute:12.0f}")
-        print(f"{'end to end':24s} {sum(report.seconds.values()):8.2f} {report.realtime_factor:12.0f}")
-        print(f"{'end to end, CPU time':24s} {cpu:8.2f} {dur / cpu:12.0f}   (one core: all threads' CPU)")
+            print(f"{phase:24s} {sec:8.3f} {dur / sec:12.0f}")
+        print(f"{'compute (no output)':24s} {compute:8.3f} {dur / compute:12.0f}")
+        print(f"{'end to end':24s} {sum(report.seconds.values()):8.3f} {report.realtime_factor:12.0f}")
+        print(f"{'end to end, CPU time':24s} {cpu:8.3f} {dur / cpu:12.0f}   (one core: all threads' CPU)")
         print(f"{'target':24s} {'':8s} {200:12d}")
 
         # peers on the same samples
@@ -83,8 +85,14 @@ def main() -> None:
         for j in range(n):
             bank.step(idx, gyr[j], acc[j], mag[j], dt)
         bank_s = time.perf_counter() - t
+        bank = estimators.FilterBank(100.0, len(segs))
+        t = time.perf_counter()
+        bank.step_series(idx, gyr, acc, mag, np.full((n, len(segs)), 0.01))
+        series_s = time.perf_counter() - t
         print(f"\n{'peer':24s} {'seconds':>8s} {'x real time':>12s} {'us/sample':>10s}")
-        print(f"{'FilterBank.step alone':24s} {bank_s:8.2f} {n / 100 / bank_s:12.0f} {bank_s / (n * len(segs)) * 1e6:10.1f}")
+        print(f"{'FilterBank.step alone':24s} {bank_s:8.3f} {n / 100 / bank_s:12.0f} {bank_s / (n * len(segs)) * 1e6:10.1f}")
+        print(f"{'FilterBank.step_series':24s} {series_s:8.3f} {n / 100 / series_s:12.0f} "
+              f"{series_s / (n * len(segs)) * 1e6:10.1f}")
         try:
             from vqf import offlineVQF
 
@@ -93,7 +101,7 @@ def main() -> None:
                 offlineVQF(np.ascontiguousarray(s.gyr[:n]), np.ascontiguousarray(s.acc[:n]),
                            np.ascontiguousarray(s.mag[:n]), 0.01)
             v = time.perf_counter() - t
-            print(f"{'vqf.offlineVQF (C++)':24s} {v:8.2f} {n / 100 / v:12.0f} {v / (n * len(segs)) * 1e6:10.1f}")
+            print(f"{'vqf.offlineVQF (C++)':24s} {v:8.3f} {n / 100 / v:12.0f} {v / (n * len(segs)) * 1e6:10.1f}")
         except ImportError:
             print("vqf not installed: peer skipped")
         for note in report.notes:
