@@ -4,15 +4,17 @@ From the raw samples of a session file (the exact wire bytes), with any estimato
 parameters: per segment sensor orientations (``estimators``), a calibration (recomputed from the
 recorded calibration events' windows, or the recorded calibration, or none), then segment
 orientations, joint positions and joint angles on a regular frame grid (``skeleton``).  The
-result is a new session file of the same layout (raw channels copied verbatim), so replay,
-analyze and export work on it.
+result is a new session file in the offline layout (docs/sessions.md, "Files written offline":
+raw channels copied verbatim, no ``/pose``, ``/status`` on changes, fixed-point numbers), so
+replay, analyze and export work on it.
 
 Speed: the causal ``two-stage-ekf`` runs in one ``estimators.FilterBank`` holding every segment,
 stepped sample after sample with the node-clock ``dt`` as the live server steps it (the same
 parameters give the live orientations again, see tests/sessions); other methods run per segment through
 ``estimators.estimate``.  The input is read once (``sessions.load_session(keep_raw=True)``: decoded
 samples and the ``/raw`` messages to copy), and the output is written a block of frames at a time through
-the session writer's batch encoder.
+the session writer's batch encoder.  Frames are computed on stacked (frames, segments) arrays; the
+garbage collector is paused while :func:`run` works (docs/sessions.md, "Performance").
 
 This module reads files and writes a new one; it never modifies its input, never talks to zenoh
 and never imports the API.
@@ -413,9 +415,9 @@ COMPRESS_IN_THREAD = True  # output chunks compressed by a worker thread while t
 def write_session(out: Path, data: sessions.SessionData, series: FrameSeries, extra_config: dict, *,
                   copy_raw: bool = True, copy_imu: bool = False, raw_messages: list | None = None,
                   progress: Callable[[float], None] | None = None) -> None:
-    """A new session file: ``/raw`` copied verbatim (and ``/imu`` with ``copy_imu``), new
-    orientations, frames and joints, encoded a block of frames at a time
-    (``SessionWriter.write_orientation_series`` / ``write_frame_series``).
+    """A new session file in the offline layout: ``/raw`` copied verbatim (and ``/imu`` with
+    ``copy_imu``), new orientations, transforms, joint angles and statuses, encoded a block of
+    frames at a time (``SessionWriter.write_orientation_series`` / ``write_frame_series``).
 
     ``raw_messages``: the ``(topic, message)`` to copy (``/raw``, and ``/imu`` with ``copy_imu``),
     as ``sessions.load_session(..., keep_raw=True[, keep_imu=True])`` keeps them; without it they
@@ -550,7 +552,8 @@ def _run(src, out, method, params, calibration, frame_rate_hz, body, height_m, c
 def segment_series(data: sessions.SessionData, preset: str | None = None):
     """``(t (T,), {segment: (T,4)}, model, source)`` of a session's segment orientations.
 
-    From its recorded ``/pose`` frames when it has some, else by reprocessing its raw samples.
+    From its recorded frames when it has some (``/pose``, or rebuilt from ``/skeleton`` in files
+    written offline: ``sessions.load_session``), else by reprocessing its raw samples.
     """
     segments = sorted({s for f in data.frames for s in f.get("segments", {})}) or sorted(data.segments)
     model = session_model(data.config, segments, preset)

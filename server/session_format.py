@@ -12,6 +12,9 @@ Channels (all JSON unless said otherwise; see docs/sessions.md):
 - ``/skeleton`` (``foxglove.FrameTransforms``): world→root→… transforms of every frame.
 - ``/pose`` (``bodycap.SkeletonFrame``): the skeleton frame JSON exactly as published.
 - ``/joints`` (``bodycap.JointAngles``), ``/events`` (``bodycap.Event``).
+- Files written offline (reprocess, the block writers below) have no ``/pose`` but ``/status``
+  (``bodycap.SegmentStatus``, on changes), keep joint conventions in the ``/joints`` channel
+  metadata and write fixed-point numbers (docs/sessions.md, "Files written offline").
 - Metadata ``bodycap.session``, ``bodycap.labels``, ``bodycap.config``: written at the start and
   written again whenever they change (coalesced to one record per flush); the LAST record of a
   name is the valid one.
@@ -364,8 +367,8 @@ def float_fields(x: Any) -> np.ndarray:
     return out.view(np.uint8)
 
 
-# Numbers of the frame channels written offline (docs/sessions.md, "Numbers in files written
-# offline"): fixed-point text of FIXED_WIDTH bytes, a sign (space or ``-``) in front,
+# Numbers of the frame channels written offline (docs/sessions.md, "Files written offline"):
+# fixed-point text of FIXED_WIDTH bytes, a sign (space or ``-``) in front,
 #   ``UNIT_DECIMALS`` (9) decimals, ``±d.ddddddddd``, for |x| < 10: quaternion components, positions
 #     and translations in metres (error ≤ 5e-10, the float64 product x·10⁹ aside);
 #   ``ANGLE_DECIMALS`` (7) decimals, ``±ddd.ddddddd`` (integer part right-aligned, padded with
