@@ -23,8 +23,9 @@ Channels (all JSON unless said otherwise; see docs/sessions.md):
 thread (``server.recorder``) writes message by message, offline reprocessing writes blocks of
 frames at once (``write_orientation_series`` / ``write_frame_series``: fixed-width JSON rows built
 with numpy, see "Batch encoding").  The block writers give the per-frame documents in the offline
-layout: fixed-point numbers, joint angles in ``/joints`` only, conventions in its channel metadata
-(docs/sessions.md, "Files written offline"); ``sessions.load_session`` reads both alike.  This
+layout: fixed-point numbers, no ``/pose`` (``/status`` for the statuses), conventions in the
+``/joints`` channel metadata (docs/sessions.md, "Files written offline");
+``sessions.load_session`` reads both alike.  This
 module must never touch zenoh, the API or the filters.
 """
 
@@ -808,18 +809,18 @@ class SessionWriter:
         W = U.shape[1]
         U = U.reshape(T, len(names) * 7, W)
         tf_cols = [[U[:, 7 * k + i] for i in range(7)] for k in range(len(names))]
-        degs = [np.asarray(d, dtype=np.float64).reshape(T, -1) for _, _, _, d in joints]
+        degs = [np.asarray(deg, dtype=np.float64).reshape(T, -1) for _, _, _, deg in joints]
         deg_cols: list[list[np.ndarray]] = [[] for _ in degs]
         WA = FIXED_WIDTH
-        if degs and sum(d.shape[1] for d in degs):
+        if degs and sum(deg.shape[1] for deg in degs):
             A = np.concatenate(degs, axis=1)
             AF = compact_fields(A, ANGLE_DECIMALS)
             WA = AF.shape[1]
             AF = AF.reshape(T, A.shape[1], WA)
             start = 0
-            for i, d in enumerate(degs):
-                deg_cols[i] = [AF[:, start + c] for c in range(d.shape[1])]
-                start += d.shape[1]
+            for i, joint_deg in enumerate(degs):
+                deg_cols[i] = [AF[:, start + c] for c in range(joint_deg.shape[1])]
+                start += joint_deg.shape[1]
         sec, nsec = _stamp_fields(t_ns)
         seq_f = int_fields(seq)
 
