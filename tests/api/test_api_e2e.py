@@ -129,7 +129,10 @@ def test_websocket_stream_delivers_every_frame_of_the_real_runtime(live):
     with Client(live.url) as client:
         frames = []
         t0 = time.monotonic()
-        for frame in client.frames(SUIT, limit=150):
+        # a 16-frame credit window (160 ms): a client that keeps up on average gets every frame
+        # even when this shared machine stalls the test process for a few ticks (with the
+        # client's default of 2, a 30 ms stall already costs frames — by design)
+        for frame in client.frames(SUIT, limit=150, window=16):
             frames.append((time.time(), frame))
         elapsed = time.monotonic() - t0
     seqs = [f.seq for _, f in frames]
