@@ -108,6 +108,27 @@ class SegmentHistory:
         self.last_t = float(self._t[self._end - 1])
         self.last_q = self._q[self._end - 1]
 
+    def append_one(self, t: float, q: np.ndarray, gyr: np.ndarray) -> None:
+        """:meth:`append` of one output (``t`` a float, ``q`` (4,), ``gyr`` (3,)), without arrays."""
+        end = self._end
+        if end > self._start and t < self.last_t:
+            t = self.last_t  # keep time non-decreasing even if the clock estimate stepped back
+        if end + 1 > 2 * self.capacity:
+            keep = min(end - self._start, self.capacity - 1)
+            src = slice(end - keep, end)
+            self._t[:keep] = self._t[src]
+            self._q[:keep] = self._q[src]
+            self._g[:keep] = self._g[src]
+            self._start, end = 0, keep
+        self._t[end] = t
+        self._q[end] = q
+        self._g[end] = gyr
+        self._end = end = end + 1
+        if end - self._start > self.capacity:
+            self._start = end - self.capacity
+        self.last_t = float(t)
+        self.last_q = self._q[end - 1]
+
     def bracket(self, t: float) -> tuple[np.ndarray, np.ndarray, float]:
         """``(q0, q1, u)`` with the orientation at ``t`` = slerp(q0, q1, u); held at the ends."""
         if t >= self.last_t:  # the common live case (never while empty: last_t is +inf then)

@@ -266,7 +266,9 @@ class Runtime:
 
     def process(self, items: list) -> None:
         """Fuse a list of queued items (liveliness events and sample batches), in order."""
-        pending: list[tuple[SampleItem, _Suit, _Segment, np.ndarray, np.ndarray, int]] = []
+        # per batch: (item, suit, segment, dt, server times, rank of its first sample, n); a
+        # one-sample batch — the usual live message — carries dt and time as floats
+        pending: list[tuple] = []
         ranks: dict[int, int] = {}
         for item in items:
             if isinstance(item, LivelinessItem):
@@ -275,10 +277,11 @@ class Runtime:
             with self._lock:
                 suit = self._suit_state(item.suit)
                 seg = self._segment_state(suit, item.segment)
-            batch = item.batch
-            t_us = batch.t_us
+            t_us = item.batch.t_us
+            n = len(t_us)
+            first = int(t_us[0])
             reset = item.restarted or seg.aligner is None
-            if not reset and seg.last_t_us is not None and (t_us[0] - seg.last_t_us) * 1e-6 > RESET_GAP_S:
+            if not reset and seg.last_t_us is not None and (first - seg.last_t_us) * 1e-6 > RESET_GAP_S:
                 reset = True
             if reset:
                 if seg.index in ranks:  # samples of the old stream still pending: fuse them first
@@ -288,36 +291,42 @@ class Runtime:
                 seg.aligner = ClockAligner()
                 seg.last_t_us = None
             prev = seg.last_t_us
-            n = len(t_us)
-            first = int(t_us[0])
             last = int(t_us[-1]) if n > 1 else first
-            dt = np.empty(n)
-            dt[0] = 1.0 / NOMINAL_RATE_HZ if prev is None else (first - prev) * 1e-6
-            if n > 1:
-                dt[1:] = (t_us[1:] - t_us[:-1]) * 1e-6
             seg.last_t_us = last
             seg.aligner.observe(last, item.recv_time)
             s0 = seg.aligner.to_server(first)
-            # within one batch the node clock's drift (ppm) is far below a microsecond
-            times = s0 + (t_us - first) * 1e-6 if n > 1 else np.array([s0])
             # no sample was taken after it arrived: a clock estimate still settling (e.g. after a
             # stall at start-up) must not push samples into the future, where frames would show
             # older data as "now"
-            np.minimum(times, item.recv_time, out=times)
+            if n == 1:
+                dt = 1.0 / NOMINAL_RATE_HZ if prev is None else (first - prev) * 1e-6
+                times = min(s0, item.recv_time)
+            else:
+                dt = np.empty(n)
+                dt[0] = 1.0 / NOMINAL_RATE_HZ if prev is None else (first - prev) * 1e-6
+                dt[1:] = (t_us[1:] - t_us[:-1]) * 1e-6
+                # within one batch the node clock's drift (ppm) is far below a microsecond
+                times = s0 + (t_us - first) * 1e-6
+                np.minimum(times, item.recv_time, out=times)
             base = ranks.get(seg.index, 0)
-            ranks[seg.index] = base + len(t_us)
-            pending.append((item, suit, seg, dt, times, base))
+            ranks[seg.index] = base + n
+            pending.append((item, suit, seg, dt, times, base, n))
         if pending:
             self._step(pending, ranks)
 
     def _step(self, pending: list, ranks: dict[int, int]) -> None:
-        inst = np.concatenate([np.full(len(p[0].batch), p[2].index, dtype=np.intp) for p in pending])
-        rank = np.concatenate([p[5] + np.arange(len(p[0].batch)) for p in pending])
+        if len(pending) == sum(p[6] for p in pending):  # one sample per batch: arrays straight from floats
+            inst = np.array([p[2].index for p in pending], dtype=np.intp)
+            rank = np.array([p[5] for p in pending], dtype=np.intp)
+            dt = np.array([p[3] for p in pending], dtype=np.float64)
+        else:
+            inst = np.concatenate([np.full(p[6], p[2].index, dtype=np.intp) for p in pending])
+            rank = np.concatenate([p[5] + np.arange(p[6]) for p in pending])
+            dt = np.concatenate([np.atleast_1d(p[3]) for p in pending])
         gyr = np.concatenate([p[0].batch.gyr for p in pending])
         acc = np.concatenate([p[0].batch.acc for p in pending])
         mag = np.concatenate([p[0].batch.mag if p[0].batch.mag is not None
-                              else np.full((len(p[0].batch), 3), np.nan) for p in pending])
-        dt = np.concatenate([p[3] for p in pending])
+                              else np.full((p[6], 3), np.nan) for p in pending])
         t0 = time.perf_counter()
         out = np.empty((len(inst), 4))
         if max(ranks.values()) <= 1:
@@ -336,13 +345,15 @@ class Runtime:
         self.samples_fused += len(inst)
         now = time.monotonic()
         start = 0
+        stale_after = self.config.stale_after_s
         with self._lock:
-            for item, suit, seg, _dt, times, _base in pending:
-                n = len(item.batch)
-                q = out[start:start + n]
-                seg.history.append(times, q, item.batch.gyr)
+            for item, suit, seg, _dt, times, _base, n in pending:
+                if n == 1:
+                    seg.history.append_one(times, out[start], item.batch.gyr[0])
+                else:
+                    seg.history.append(times, out[start:start + n], item.batch.gyr)
                 start += n
-                if seg.last_recv is None or seg.first_recv is None or now - seg.last_recv > self.config.stale_after_s:
+                if seg.last_recv is None or seg.first_recv is None or now - seg.last_recv > stale_after:
                     seg.first_recv = now
                 seg.last_recv = now
                 if seg.alive is False and item.recv_time > seg.left_at + LEFT_GRACE_S:
@@ -356,10 +367,10 @@ class Runtime:
                 self._count_latency(lat)
         if self.recorder is not None:
             start = 0
-            for item, suit, seg, _dt, times, _base in pending:
-                n = len(item.batch)
+            for item, suit, seg, _dt, times, _base, n in pending:
                 self.recorder.raw(item.suit, item.segment, item.payload, item.batch, int(item.recv_time * 1e9))
-                self.recorder.orientations(item.suit, float(times[-1]), {item.segment: out[start + n - 1].copy()})
+                newest = times if n == 1 else float(times[-1])
+                self.recorder.orientations(item.suit, newest, {item.segment: out[start + n - 1].copy()})
                 start += n
 
     def _count_latency(self, ms: float) -> None:

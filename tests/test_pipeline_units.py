@@ -81,6 +81,24 @@ def test_segment_history_slerps_between_outputs_and_holds_at_both_ends():
     assert len(h) == 8 and h.latest_time == 22.0 and np.all(np.diff(h.times) >= 0)
 
 
+def test_append_one_keeps_the_history_of_append_through_wrap_around_and_a_clock_step_back():
+    rng = np.random.default_rng(2)
+    one, many = SegmentHistory(capacity=8), SegmentHistory(capacity=8)
+    t = np.cumsum(rng.uniform(0.005, 0.015, 60))
+    t[30] = t[29] - 0.02  # the clock estimate stepped back: clamped to the newest time
+    q = qt.normalize(rng.normal(size=(60, 4)))
+    g = rng.normal(size=(60, 3))
+    for i in range(60):
+        one.append_one(float(t[i]), q[i], g[i])
+        many.append(t[i:i + 1], q[i:i + 1], g[i:i + 1])
+        assert len(one) == len(many) and one.last_t == many.last_t
+        np.testing.assert_array_equal(one.times, many.times)
+        np.testing.assert_array_equal(one.quats, many.quats)
+        np.testing.assert_array_equal(one.gyros, many.gyros)
+        np.testing.assert_array_equal(one.last_q, many.last_q)
+    assert len(one) == 8 and np.all(np.diff(one.times) >= 0)
+
+
 def test_mount_map_matrices_apply_a_calibration_exactly_like_calibration_apply():
     model = skeleton.load_preset("full_body")
     chunks = simulate_suit(model, "still", 2.5, seed=5)
