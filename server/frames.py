@@ -372,8 +372,6 @@ class FrameAssembler:
         # frame order (self.names) ↔ the kinematics' order (model.order)
         self._to_kin = np.array([self.col[n] for n in self.kinematics.order], dtype=np.intp)
         self._from_kin = np.array([self.kinematics.col[n] for n in self.names], dtype=np.intp)
-        # segments without data inherit their parent's orientation: (column, parent column or -1)
-        self._inherit = [(j, self.col[self.parent[n]] if self.parent[n] else -1) for j, n in enumerate(self.names)]
         self._joints = self.kinematics.joints
         self._jnames = [j.name for j in self._joints]
         self._widths = [len(j.names) for j in self._joints]
@@ -399,12 +397,10 @@ class FrameAssembler:
             q_all[k, cols] = q
             have[k, cols] = True
             complete = complete and len(cols) == len(names)
-        if not complete:
-            for j, parent in self._inherit:  # parents come before their children (see __init__)
-                missing = ~have[:, j]
-                if missing.any():
-                    q_all[missing, j] = q_all[missing, parent] if parent >= 0 else qt.identity()
-        q_kin = unit_or_nan(q_all[:, self._to_kin])
+        q_kin = q_all[:, self._to_kin]
+        if not complete:  # segments without data inherit their parent's orientation
+            q_all = self.kinematics.fill_missing(q_kin, have[:, self._to_kin])[:, self._from_kin]
+        q_kin = unit_or_nan(q_kin)
         root = suits[0].root_position
         positions = self.kinematics.positions(q_kin, root)[:, self._from_kin]
         deg = self.kinematics.angles(q_kin)  # (n, J, 3), joints in self._jnames order

@@ -127,33 +127,7 @@ def joint_angles(model: BodyModel, q_segments: dict[str, np.ndarray], *, unwrap:
     :meth:`KinematicsPlan.angles`).
     """
     plan = plan_for(model)
-    chosen = [n for n, j in enumerate(plan.joints) if j.parent in q_segments and j.child in q_segments]
-    if not chosen:
-        return {}
-    shapes = [np.shape(v)[:-1] for k, v in q_segments.items() if k in model]
-    table = _orientations(model, q_segments, np.broadcast_shapes(*shapes), plan.order)
-    deg = plan.angles(table, np.asarray(chosen, dtype=np.intp), unwrap=unwrap)
-    return {plan.joints[n].name: JointAngleSeries(convention=plan.joints[n].convention, names=list(plan.joints[n].names),
-                                                  degrees=deg[..., i, :])
-            for i, n in enumerate(chosen)}
-
-
-def _orientations(model: BodyModel, q_segments: dict[str, np.ndarray], lead: tuple[int, ...],
-                  order: tuple[str, ...]) -> np.ndarray:
-    """``(..., S, 4)`` orientations in ``order``; a missing segment takes its parent's (the
-    root: identity)."""
-    known = [n for n in order if n in q_segments]
-    source: dict[str, int] = {}
-    for name in order:  # index into [known..., identity]
-        parent = model.segment(name).parent
-        source[name] = known.index(name) if name in q_segments else (source[parent] if parent else len(known))
-    rows = [np.asarray(q_segments[n], dtype=float) for n in known]
-    if any(r.shape != lead + (4,) for r in rows):
-        rows = [np.broadcast_to(r, lead + (4,)) for r in rows]
-    rows.append(quat.identity(lead))
-    table = np.stack(rows, axis=-2)
-    table[..., :len(known), :] = unit_or_nan(table[..., :len(known), :])
-    return table[..., [source[n] for n in order], :]
+    return _angle_series(plan, q_segments, lambda: _orientations(plan, q_segments, _lead(model, q_segments)), unwrap)
 
 
 def forward_kinematics(model: BodyModel, q_segments: dict[str, np.ndarray],
@@ -165,12 +139,7 @@ def forward_kinematics(model: BodyModel, q_segments: dict[str, np.ndarray],
     their leading axes, so a whole recording ``(T, 4)`` per segment gives ``(T, 3)`` positions.
     A zero or non-finite quaternion makes the positions that depend on it NaN.
     """
-    plan = plan_for(model)
-    root = np.asarray(plan.default_root if root_position is None else root_position, dtype=float)
-    shapes = [np.shape(v)[:-1] for k, v in q_segments.items() if k in model]
-    lead = np.broadcast_shapes(*shapes, root.shape[:-1])
-    pos = plan.positions(_orientations(model, q_segments, lead, plan.order), root)
-    return {n: pos[..., i, :] for i, n in enumerate(plan.order)}
+    return _positions(plan_for(model), model, q_segments, root_position)[1]
 
 
 def positions_and_angles(model: BodyModel, q_segments: dict[str, np.ndarray],
@@ -179,21 +148,50 @@ def positions_and_angles(model: BodyModel, q_segments: dict[str, np.ndarray],
     """:func:`forward_kinematics` and :func:`joint_angles` of the same orientations at once
     (one normalised orientation table for both): ``(positions, angles)``, the same numbers."""
     plan = plan_for(model)
+    table, positions = _positions(plan, model, q_segments, root_position)
+    lead = _lead(model, q_segments)
+
+    def angle_table():  # the root position may have widened the positions' table
+        return table if table.shape[:-2] == lead else _orientations(plan, q_segments, lead)
+    return positions, _angle_series(plan, q_segments, angle_table, unwrap)
+
+
+def _lead(model: BodyModel, q_segments: dict[str, np.ndarray], *extra: tuple[int, ...]) -> tuple[int, ...]:
+    """The broadcast leading shape of the model's orientations in ``q_segments`` (and ``extra``)."""
+    return np.broadcast_shapes(*[np.shape(v)[:-1] for k, v in q_segments.items() if k in model], *extra)
+
+
+def _orientations(plan: KinematicsPlan, q_segments: dict[str, np.ndarray], lead: tuple[int, ...]) -> np.ndarray:
+    """``(*lead, S, 4)`` unit orientations in ``plan.order``; a missing segment takes its parent's
+    (the root: identity), through :meth:`KinematicsPlan.fill_missing`."""
+    known = [i for i, n in enumerate(plan.order) if n in q_segments]
+    table = np.empty(tuple(lead) + (len(plan.order), 4))
+    for i in known:
+        table[..., i, :] = np.asarray(q_segments[plan.order[i]], dtype=float)
+    table[..., known, :] = unit_or_nan(table[..., known, :])
+    have = np.zeros(len(plan.order), dtype=bool)
+    have[known] = True
+    return plan.fill_missing(table, have)
+
+
+def _positions(plan: KinematicsPlan, model: BodyModel, q_segments: dict[str, np.ndarray], root_position):
+    """``(orientation table, {segment: position})`` of the dict front ends."""
     root = np.asarray(plan.default_root if root_position is None else root_position, dtype=float)
-    shapes = [np.shape(v)[:-1] for k, v in q_segments.items() if k in model]
-    lead = np.broadcast_shapes(*shapes, root.shape[:-1])
-    table = _orientations(model, q_segments, lead, plan.order)
+    table = _orientations(plan, q_segments, _lead(model, q_segments, root.shape[:-1]))
     pos = plan.positions(table, root)
-    positions = {n: pos[..., i, :] for i, n in enumerate(plan.order)}
+    return table, {n: pos[..., i, :] for i, n in enumerate(plan.order)}
+
+
+def _angle_series(plan: KinematicsPlan, q_segments: dict[str, np.ndarray], table, unwrap: bool) -> dict[str, JointAngleSeries]:
+    """The :class:`JointAngleSeries` of every joint whose two segments are in ``q_segments``;
+    ``table()`` gives the orientation table (built only when some joint is there)."""
     chosen = [n for n, j in enumerate(plan.joints) if j.parent in q_segments and j.child in q_segments]
     if not chosen:
-        return positions, {}
-    if table.shape[:-2] != np.broadcast_shapes(*shapes):  # the root position widened the table
-        table = _orientations(model, q_segments, np.broadcast_shapes(*shapes), plan.order)
-    deg = plan.angles(table, np.asarray(chosen, dtype=np.intp), unwrap=unwrap)
-    return positions, {plan.joints[n].name: JointAngleSeries(convention=plan.joints[n].convention,
-                                                             names=list(plan.joints[n].names), degrees=deg[..., i, :])
-                       for i, n in enumerate(chosen)}
+        return {}
+    deg = plan.angles(table(), np.asarray(chosen, dtype=np.intp), unwrap=unwrap)
+    return {plan.joints[n].name: JointAngleSeries(convention=plan.joints[n].convention, names=list(plan.joints[n].names),
+                                                  degrees=deg[..., i, :])
+            for i, n in enumerate(chosen)}
 
 
 class KinematicsPlan:
@@ -230,13 +228,23 @@ class KinematicsPlan:
         self._groups: dict[tuple[int, ...], list[tuple[str, np.ndarray]]] = {}
         # the compiled kernel's tables (skeleton/_kinematics.c); backend "numpy" forces the reference
         self.backend = "auto"
-        self._parents_c = np.array([-1] + [col[model.segment(n).parent] for n in rest], dtype=np.int64)
+        self._parents_c = np.concatenate([[-1], self.parent_cols]).astype(np.int64)  # per segment, -1: root
         self._offsets_c = np.ascontiguousarray(np.vstack([np.zeros((1, 3)), self.offsets]))
         self._joints_c = (self.joint_parent.astype(np.int64), self.joint_child.astype(np.int64),
                           np.array([["xyz".index(c) for c in j.sequence] for j in self.joints],
                                    dtype=np.int64).reshape(-1, 3),
                           np.ascontiguousarray(self.signs))
         self._tables_c = (address(self._parents_c), address(self._offsets_c), *map(address, self._joints_c))
+
+    def fill_missing(self, q: np.ndarray, have: np.ndarray) -> np.ndarray:
+        """In place: rows of ``q`` ``(..., S, 4)`` where ``have`` (broadcast to ``(..., S)``) is
+        False take their parent's orientation, the root's the identity (parents come first in
+        :attr:`order`, so an inherited orientation is inherited on); returns ``q``."""
+        missing = ~np.broadcast_to(have, q.shape[:-1])
+        for s in np.flatnonzero(missing.reshape(-1, q.shape[-2]).any(axis=0)):
+            rows = missing[..., s]
+            q[..., s, :][rows] = q[..., self._parents_c[s], :][rows] if s else quat.identity()
+        return q
 
     def positions(self, q: np.ndarray, root_position=None) -> np.ndarray:
         """Proximal-joint positions ``(..., S, 3)`` of unit orientations ``q`` ``(..., S, 4)``."""

@@ -110,8 +110,9 @@ def query_status(session: zenoh.Session, key: str, timeout: float = 3.0) -> list
 
 
 def wait_until(predicate, timeout: float, interval: float = 0.05):
-    deadline = time.time() + timeout
-    while time.time() < deadline:
+    """The first truthy ``predicate()`` within ``timeout`` s (polled every ``interval``), else its last value."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
         value = predicate()
         if value:
             return value

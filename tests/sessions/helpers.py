@@ -10,6 +10,7 @@ import numpy as np
 from mcap.reader import make_reader
 
 from server import wire
+from tests.pipeline_helpers import wait_until
 
 SEGMENTS15 = ["pelvis", "torso", "head", "upper_arm_l", "upper_arm_r", "forearm_l", "forearm_r",
               "hand_l", "hand_r", "thigh_l", "thigh_r", "shank_l", "shank_r", "foot_l", "foot_r"]
@@ -52,13 +53,7 @@ def decoded(path: Path, topic: str) -> list[dict]:
 
 
 def wait_for(predicate, timeout_s: float = 10.0, interval_s: float = 0.02):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(interval_s)
-    return predicate()
+    return wait_until(predicate, timeout_s, interval_s)
 
 
 def simulated_session(directory: Path, *, suit: str = "sim", preset: str = "full_body",
