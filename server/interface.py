@@ -1,7 +1,7 @@
 """The narrow interface through which the HTTP layer (``api/``) reads and steers the runtime.
 
 ``api`` sees the running server only through :class:`RuntimeView`; it never reaches into
-filters, zenoh sessions or the recorder.  The runtime (``server.runtime``) implements it.  This
+filters, zenoh sessions or the recorder.  The runtime (``server.live.runtime``) implements it.  This
 module holds only the protocol and its error types: it must never import zenoh, the filter
 bank or ``api``.
 
@@ -55,7 +55,7 @@ class RuntimeView(Protocol):
 
 
 # --- Sessions (recording) -------------------------------------------------------------------
-# The recorder (``server.recorder.Recorder``) implements :class:`SessionStore`; the API serves it
+# The recorder (``server.session.recorder.Recorder``) implements :class:`SessionStore`; the API serves it
 # through ``api.sessions.sessions_router(store)``.  Session ids are the MCAP file's stem,
 # ``<suit>_<UTC start, YYYYmmddTHHMMSSZ>[-n]``; every method validates ids itself (no path
 # traversal) and raises :class:`UnknownSession` for an id that is not a session.
@@ -131,12 +131,19 @@ class SessionStore(Protocol):
     def session_path(self, session_id: str) -> Path:
         """The MCAP file of a session (inside the sessions directory); raises UnknownSession."""
 
+    def recording_status(self) -> dict:
+        """Recorder health: recording or not, error, queue depth, drops (for status/metrics)."""
+
+
+class SessionService(SessionStore, Protocol):
+    """A :class:`SessionStore` with the analyses and exports of its sessions (what the API serves).
+
+    ``server.offline.service.RecordedSessions`` implements it over the recorder.
+    """
+
     def session_analysis(self, session_id: str) -> dict:
         """Analytics summary (per joint range of motion, per segment data quality)."""
 
     def session_export(self, session_id: str, fmt: str) -> Path:
         """A file of the session in ``fmt`` (bvh, csv, sto), made on demand and cached; raises
         UnknownSession, or ValueError (unknown format, nothing to export)."""
-
-    def recording_status(self) -> dict:
-        """Recorder health: recording or not, error, queue depth, drops (for status/metrics)."""

@@ -13,10 +13,11 @@ from typing import Literal
 
 from pydantic import BaseModel, Field
 
+from server.protocol.keys import NAME_MAX_LEN, NAME_PATTERN  # noqa: F401  (the one name rule)
+from skeleton.model import MAX_HEIGHT_M, MIN_HEIGHT_M  # noqa: F401  (the one subject-height range)
+
 SegmentStatusName = Literal["ok", "stale", "uncalibrated", "missing"]
 CalibrationPose = Literal["n-pose", "t-pose", "heading-reset"]
-
-NAME_PATTERN = r"^[a-z0-9_-]+$"
 
 
 class SegmentPose(BaseModel):

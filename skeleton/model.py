@@ -30,8 +30,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 PRESET_DIR = Path(__file__).resolve().parent / "presets"
 PRESETS = ("full_body", "lower_body", "upper_body", "arm")
 NAME_RE = r"^[a-z0-9_]+$"
-MIN_HEIGHT_M = 0.3
-MAX_HEIGHT_M = 3.0
+MIN_HEIGHT_M = 0.5  # subject heights a body model is scaled to (the API and the runtime use these)
+MAX_HEIGHT_M = 2.5
 
 Vec3 = tuple[float, float, float]
 

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import zenoh
 
-from server.zenoh_config import build_config
+from server.protocol.zenoh_config import build_config
 
 REPO = Path(__file__).resolve().parents[1]
 

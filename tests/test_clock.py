@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from server.clock import ClockAligner
+from server.live.clock import ClockAligner
 
 SERVER0 = 1_765_000_000.0  # a time.time() of today's order: float64 precision matters
 

@@ -26,7 +26,7 @@ import pytest
 import zenoh
 
 from server.cli import build_parser
-from server.zenoh_config import build_config
+from server.protocol.zenoh_config import build_config
 
 REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy"

@@ -47,7 +47,7 @@ def test_only_the_command_modules_of_server_import_api():
 
 
 def test_api_reads_the_server_only_through_its_narrow_interface():
-    allowed = {"server.interface", "server.schemas", "server.keys"}
+    allowed = {"server.interface", "server.schemas", "server.protocol.keys"}
     bad = [
         f"{f.relative_to(ROOT)} imports {name}"
         for f in _modules("api")

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from pipeline_helpers import FrameCollector, client_session, free_port, query_status, spawn, stop, wait_until
-from server import wire
+from server.protocol import wire
 from server.schemas import SegmentOrientation, SkeletonFrame, SuitStatus
 
 SUIT = "t1"

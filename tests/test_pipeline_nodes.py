@@ -16,8 +16,8 @@ import pytest
 import zenoh
 
 from pipeline_helpers import free_port, spawn, stop, wait_until
-from server import wire
-from server.zenoh_config import build_config
+from server.protocol import wire
+from server.protocol.zenoh_config import build_config
 
 
 class Listener:

@@ -11,10 +11,10 @@ import pytest
 import estimators
 import skeleton
 from estimators import quaternion as qt
-from server import wire
-from server.frames import MountMap, SegmentHistory
-from server.ingest import Ingest, SampleItem, WorkQueue
-from server.runtime import Runtime, RuntimeConfig
+from server.protocol import wire
+from server.live.frames import MountMap, SegmentHistory
+from server.live.ingest import Ingest, SampleItem, WorkQueue
+from server.live.runtime import Runtime, RuntimeConfig
 from server.schemas import SkeletonFrame
 from skeleton.simulate import simulate_suit
 
@@ -136,7 +136,7 @@ def test_frames_mark_never_seen_segments_missing_and_give_them_their_parents_ori
 def test_zenoh_config_defaults_server_listens_nodes_connect_no_multicast_and_files_are_overridable(tmp_path):
     import json as _json
 
-    from server.zenoh_config import DEFAULT_ENDPOINT, build_config
+    from server.protocol.zenoh_config import DEFAULT_ENDPOINT, build_config
 
     server = build_config("server")
     assert _json.loads(server.get_json("listen/endpoints")) == [DEFAULT_ENDPOINT]
@@ -175,7 +175,7 @@ def test_rotation_table_readings_are_those_of_a_rigid_sensor_on_the_turning_tabl
 def _assembler_inputs(model, rng):
     """Suits covering the encoder's cases: full and partial, calibrated or not, stale segments,
     values small enough to print with an exponent (``1e-06``), a negative zero."""
-    from server.frames import SuitInput
+    from server.live.frames import SuitInput
 
     names = [s.name for s in model.segments]
     chunks = simulate_suit(model, "still", 2.5, seed=5)
@@ -201,7 +201,7 @@ def _assembler_inputs(model, rng):
 def test_templated_frame_json_has_the_keys_order_and_values_of_the_pydantic_encoding_and_validates():
     import json as _json
 
-    from server.frames import FrameAssembler, LazySkeletonFrame
+    from server.live.frames import FrameAssembler, LazySkeletonFrame
 
     model = skeleton.load_preset("full_body")
     fast = FrameAssembler(model)
@@ -245,7 +245,7 @@ def test_frame_positions_and_joint_angles_are_the_skeleton_functions_of_the_publ
     called per suit on dicts — full, partial, calibrated and single-segment suits."""
     import json as _json
 
-    from server.frames import ANGLE_DECIMALS, POS_DECIMALS, FrameAssembler
+    from server.live.frames import ANGLE_DECIMALS, POS_DECIMALS, FrameAssembler
 
     model = _reordered_full_body() if reordered else skeleton.load_preset("full_body")
     if reordered:
@@ -280,7 +280,7 @@ def _key_paths(doc, prefix=()):
 
 
 def test_lazy_frame_routes_by_suit_seq_time_without_parsing_and_parses_to_the_validated_frame_on_use():
-    from server.frames import FrameAssembler
+    from server.live.frames import FrameAssembler
 
     model = skeleton.load_preset("full_body")
     asm = FrameAssembler(model)
@@ -299,7 +299,7 @@ def test_lazy_frame_routes_by_suit_seq_time_without_parsing_and_parses_to_the_va
 def test_frames_with_non_finite_values_fall_back_to_pydantic_and_stay_valid_json():
     import json as _json
 
-    from server.frames import FrameAssembler, SuitInput
+    from server.live.frames import FrameAssembler, SuitInput
 
     model = skeleton.load_preset("full_body")
     asm = FrameAssembler(model)

@@ -18,7 +18,7 @@ from clients.node.serial_source import (
     open_serial,
     read_chunks,
 )
-from server.wire import decode_batch, encode_batch
+from server.protocol.wire import decode_batch, encode_batch
 
 
 def line(t, mag=True, g=(0.01, -0.02, 0.03), a=(0.0, 0.1, 9.81), m=(20.0, 1.0, -40.0)):

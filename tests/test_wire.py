@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from server.wire import (
+from server.protocol.wire import (
     HEADER_SIZE,
     MAX_SAMPLES,
     REASONS,
@@ -213,7 +213,7 @@ def test_nothing_dropped_means_kept_is_none():
 
 
 def test_sample_dtypes_name_every_field_of_the_layout():
-    from server.wire import DTYPE_MAG, DTYPE_NO_MAG
+    from server.protocol.wire import DTYPE_MAG, DTYPE_NO_MAG
 
     assert (DTYPE_MAG.itemsize, DTYPE_NO_MAG.itemsize) == (44, 32) and "mag" not in DTYPE_NO_MAG.names
     payload = encode_batch(*make(2))

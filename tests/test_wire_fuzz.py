@@ -14,7 +14,7 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from server.wire import MAX_SAMPLES, REASONS, Batch, StreamChecker, WireError, decode_batch, encode_batch
+from server.protocol.wire import MAX_SAMPLES, REASONS, Batch, StreamChecker, WireError, decode_batch, encode_batch
 
 FUZZ = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 

@@ -24,7 +24,7 @@ from api.deps import ERR_SUIT, Hub, SuitName, View
 from api.errors import ApiError, unknown_suit
 from api.streaming import MAX_WINDOW, find_transport, shrink_send_buffer
 from server.interface import UnknownSuit
-from server.keys import NAME_RE
+from server.protocol.keys import NAME_RE
 
 router = APIRouter(tags=["streams"])
 

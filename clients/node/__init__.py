@@ -6,6 +6,6 @@ one segment, :mod:`clients.node.replay`) and ``serial`` (CSV lines from a serial
 :class:`clients.node.publisher.NodePublisher`: one zenoh publisher (congestion control BLOCK:
 dropping raw samples is loss) and one liveliness token per segment.
 
-A node may use the server's wire codec (``server.wire``), key names (``server.keys``) and zenoh
+A node may use the server's wire codec (``server.protocol.wire``), key names (``server.protocol.keys``) and zenoh
 configuration builder; it must never import the runtime, the filters or ``api``.
 """

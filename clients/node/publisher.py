@@ -16,7 +16,8 @@ import random
 import numpy as np
 import zenoh
 
-from server import keys, wire
+from server.protocol import keys
+from server.protocol import wire
 
 
 class NodeClock:

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 MAX_LINE = 512  # bytes; a longer line is noise (or a missing newline) and is dropped whole
-MAX_BATCH = 1024  # server.wire.MAX_SAMPLES
+MAX_BATCH = 1024  # server.protocol.wire.MAX_SAMPLES
 LINE_REASONS = (
     "too_long", "encoding", "field_count", "bad_time", "bad_number", "non_finite", "partial_mag",
     "time_backwards", "truncated_line",

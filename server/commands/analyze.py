@@ -1,7 +1,7 @@
 """``bodycap analyze FILE [-o DIR]``: an HTML report (plots embedded) plus CSV of a session.
 
 Per joint range of motion, mean/peak angles and angular velocity; per segment data quality
-(drops, gaps, magnetic disturbance flags).  See server/analyze.py for the definitions.
+(drops, gaps, magnetic disturbance flags).  See server/offline/analyze.py for the definitions.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from server import analyze
+    from server.offline import analyze
 
     if not args.file.is_file():
         print(f"bodycap analyze: {args.file} is not a file", file=sys.stderr)

@@ -21,7 +21,7 @@ import sys
 import time
 from pathlib import Path
 
-from server import zenoh_config
+from server.protocol import zenoh_config
 from server.commands.serve import add_server_arguments, install_stop_signals, run_server
 
 DEMO_SUIT = "demo"

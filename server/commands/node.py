@@ -11,7 +11,8 @@ import argparse
 import sys
 import threading
 
-from server import keys, zenoh_config
+from server.protocol import keys
+from server.protocol import zenoh_config
 
 
 def register(subparsers) -> None:

@@ -10,7 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from server import zenoh_config
+from server.protocol import zenoh_config
 
 
 def register(subparsers) -> None:
@@ -29,9 +29,9 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     import zenoh
 
-    from server import replay
+    from server.offline import replay
     from server.commands.serve import install_stop_signals
-    from server.progress import Progress
+    from server.offline.progress import Progress
 
     if not args.file.is_file():
         print(f"bodycap replay: {args.file} is not a file", file=sys.stderr)

@@ -32,8 +32,8 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from server import reprocess
-    from server.progress import Progress
+    from server.offline import reprocess
+    from server.offline.progress import Progress
 
     if not args.file.is_file():
         print(f"bodycap reprocess: {args.file} is not a file", file=sys.stderr)

@@ -1,7 +1,7 @@
 """``bodycap serve``: the server process — zenoh runtime, HTTP API, session recorder.
 
 This is part of the composition root (loaded by ``server.cli``): it may import ``api``.  It
-wires :class:`server.runtime.Runtime` to a zenoh session, the recorder and the FastAPI app,
+wires :class:`server.live.runtime.Runtime` to a zenoh session, the recorder and the FastAPI app,
 runs until SIGINT/SIGTERM and then stops everything in reverse order, always closing the zenoh
 session (an open session with callback subscribers hangs interpreter exit).
 
@@ -20,7 +20,8 @@ import time
 from collections.abc import Callable
 from contextlib import ExitStack
 
-from server import keys, zenoh_config
+from server.protocol import keys
+from server.protocol import zenoh_config
 
 log = logging.getLogger("bodycap.serve")
 
@@ -139,7 +140,7 @@ def run_server(args: argparse.Namespace, *, demo: bool = False,
     """
     import zenoh
 
-    from server.runtime import Runtime, RuntimeConfig
+    from server.live.runtime import Runtime, RuntimeConfig
 
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -160,12 +161,14 @@ def run_server(args: argparse.Namespace, *, demo: bool = False,
     # not wait behind each other, or behind the API, for whole milliseconds
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     with ExitStack() as stack:
-        recorder = None
+        recorder = sessions = None
         if not args.no_record:
-            from server.recorder import Recorder
+            from server.offline.service import RecordedSessions
+            from server.session.recorder import Recorder
 
             recorder = Recorder(args.sessions)
             stack.callback(recorder.close)
+            sessions = RecordedSessions(recorder, recorder.sessions_dir)
         try:
             session = zenoh.open(conf)
         except Exception as err:
@@ -181,7 +184,7 @@ def run_server(args: argparse.Namespace, *, demo: bool = False,
             import api
 
             app = api.create_app(
-                runtime, sessions=recorder, demo=demo,
+                runtime, sessions=sessions, demo=demo,
                 admin_token=os.environ.get("BODYCAP_ADMIN_TOKEN") or None,
                 read_token=None if demo else (os.environ.get("BODYCAP_READ_TOKEN") or None),
                 cors_origins=tuple(getattr(args, "cors_origin", ()) or ()),

@@ -34,7 +34,7 @@ def register(subparsers) -> None:
 
 
 def run_list(args: argparse.Namespace) -> int:
-    from server import sessions
+    from server.session import store as sessions
 
     directory = Path(args.sessions)
     if not directory.is_dir():
@@ -57,7 +57,7 @@ def run_list(args: argparse.Namespace) -> int:
 
 
 def run_recover(args: argparse.Namespace) -> int:
-    from server import sessions
+    from server.session import store as sessions
 
     if not args.file.is_file():
         print(f"error: {args.file} is not a file", file=sys.stderr)

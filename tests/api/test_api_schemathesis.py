@@ -26,11 +26,12 @@ READ = "schemathesis-read-token"
 def test_no_input_makes_the_api_fail_or_break_its_schema(tmp_path):
     from hypothesis import given
 
-    from server.recorder import Recorder
+    from server.offline.service import RecordedSessions
+    from server.session.recorder import Recorder
 
     view = SyntheticView(rate_hz=50).start()
     recorder = Recorder(tmp_path / "sessions")
-    server = HttpServer(create_app(view, sessions=recorder, admin_token=ADMIN, read_token=READ),
+    server = HttpServer(create_app(view, sessions=RecordedSessions(recorder, recorder.sessions_dir), admin_token=ADMIN, read_token=READ),
                         "127.0.0.1", 0).start()
     failures = []
     tested = []

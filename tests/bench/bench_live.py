@@ -45,7 +45,7 @@ sys.path.insert(0, str(REPO / "tests"))
 import zenoh  # noqa: E402
 
 from pipeline_helpers import free_port, spawn, stop  # noqa: E402
-from server.zenoh_config import build_config  # noqa: E402
+from server.protocol.zenoh_config import build_config  # noqa: E402
 
 SEGMENTS = ["pelvis", "torso", "head", "upper_arm_l", "upper_arm_r", "forearm_l", "forearm_r", "hand_l",
             "hand_r", "thigh_l", "thigh_r", "shank_l", "shank_r", "foot_l", "foot_r"]
@@ -86,9 +86,9 @@ class Server:
 # ------------------------------------------------------------------------------------------------
 def bench_components() -> None:
     import skeleton
-    from server import wire
-    from server.ingest import SampleItem
-    from server.runtime import Runtime, RuntimeConfig
+    from server.protocol import wire
+    from server.live.ingest import SampleItem
+    from server.live.runtime import Runtime, RuntimeConfig
     from skeleton.simulate import simulate_suit
 
     print("components (in-process, no zenoh; CPU time of this process, robust to a busy machine)")

@@ -22,8 +22,8 @@ sys.path.insert(0, str(REPO))
 
 
 def run(batch: int, seconds: float) -> tuple[float, float, float, int]:
-    from server import wire
-    from server.recorder import Recorder
+    from server.protocol import wire
+    from server.session.recorder import Recorder
     from tests.sessions.helpers import SEGMENTS15, make_payload
 
     base = [wire.decode_batch(make_payload(i, 0, batch)) for i in range(15)]

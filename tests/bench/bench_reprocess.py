@@ -3,7 +3,7 @@
 Run: ``.venv/bin/python tests/bench/bench_reprocess.py [--seconds 60] [--zstd-level N] [--no-thread]``.
 
 Records a simulated full-body suit (15 segments × 100 Hz, walking) through the real Recorder,
-then times each phase of ``server.reprocess.run`` in this one process (one core): reading the
+then times each phase of ``server.offline.reprocess.run`` in this one process (one core): reading the
 raw payloads (``sessions.load_session(keep_raw=True)``: one pass that also keeps the ``/raw``
 messages for the copy, payloads decoded together by ``wire.decode_batches``), estimation (one
 ``estimators.FilterBank`` of 15 instances, stepped sample after sample), calibration +
@@ -39,7 +39,8 @@ def main() -> None:
 
     import numpy as np
 
-    from server import reprocess, sessions
+    from server.offline import reprocess
+    from server.session import store as sessions
     from tests.sessions.helpers import simulated_session
 
     if args.zstd_level is not None:

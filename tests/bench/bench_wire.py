@@ -17,7 +17,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from server.wire import HEADER, decode_batch, encode_batch  # noqa: E402
+from server.protocol.wire import HEADER, decode_batch, encode_batch  # noqa: E402
 
 
 def naive_decode(payload: bytes):

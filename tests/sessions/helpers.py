@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 from mcap.reader import make_reader
 
-from server import wire
+from server.protocol import wire
 from tests.pipeline_helpers import wait_until
 
 SEGMENTS15 = ["pelvis", "torso", "head", "upper_arm_l", "upper_arm_r", "forearm_l", "forearm_r",
@@ -64,7 +64,7 @@ def simulated_session(directory: Path, *, suit: str = "sim", preset: str = "full
     import skeleton
     from skeleton.simulate import simulate_suit
 
-    from server.recorder import Recorder
+    from server.session.recorder import Recorder
 
     model = skeleton.load_preset(preset)
     chunks = simulate_suit(model, motion, duration_s, rate_hz=100.0, seed=seed)

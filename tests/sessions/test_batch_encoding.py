@@ -18,9 +18,10 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from server import reprocess, sessions
-from server import session_format as fmt
-from server.mcap_writer import LeanWriter, message_block
+from server.offline import reprocess
+from server.session import store as sessions
+from server.session import layout as fmt
+from server.session.mcap_writer import LeanWriter, message_block
 from tests.sessions.helpers import messages, simulated_session
 
 

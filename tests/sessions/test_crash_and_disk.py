@@ -15,8 +15,9 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from server import sessions, wire
-from server.recorder import Recorder
+from server.session import store as sessions
+from server.protocol import wire
+from server.session.recorder import Recorder
 
 from tests.sessions.helpers import SEGMENTS15, make_payload, messages, wait_for
 
@@ -24,8 +25,8 @@ REPO = Path(__file__).resolve().parents[2]
 
 CHILD = r"""
 import sys, time
-from server import wire
-from server.recorder import Recorder
+from server.protocol import wire
+from server.session.recorder import Recorder
 from tests.sessions.helpers import SEGMENTS15, make_payload
 rec = Recorder(sys.argv[1], flush_interval_s=1.0)
 seq, k, t0 = 0, 0, time.monotonic()

@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from server import sessions, session_format as fmt, wire
+from server.session import store as sessions
+from server.session import layout as fmt
+from server.protocol import wire
 from tests.sessions.helpers import simulated_session
 
 

@@ -17,7 +17,9 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from server import keys, sessions, zenoh_config
+from server.protocol import keys
+from server.session import store as sessions
+from server.protocol import zenoh_config
 
 from tests.sessions.test_replay import free_port
 
@@ -184,7 +186,7 @@ def test_replay_through_a_fresh_server_yields_the_same_fused_orientations(record
 
 
 def test_reprocessing_with_the_live_settings_gives_the_live_orientations(recorded):
-    from server import reprocess
+    from server.offline import reprocess
 
     path, *_ = recorded
     live = orientations(path)
@@ -240,7 +242,7 @@ def test_sigkilled_server_loses_at_most_about_a_second_and_the_file_recovers(tmp
 
 
 def test_analysis_of_a_live_recording_uses_its_frames(recorded):
-    from server import analyze
+    from server.offline import analyze
 
     path, *_ = recorded
     result = analyze.summary(path)

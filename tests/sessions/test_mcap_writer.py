@@ -13,7 +13,7 @@ from mcap.reader import make_reader
 from mcap.records import Chunk, MessageIndex
 from mcap.stream_reader import StreamReader
 
-from server.mcap_writer import LeanWriter
+from server.session.mcap_writer import LeanWriter
 
 
 def _write(n: int = 3000, chunk_size: int = 4096, compress_in_thread: bool = False):

@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from server import analyze, reprocess, sessions
+from server.offline import analyze
+from server.offline import reprocess
+from server.session import store as sessions
 from server.commands import analyze as analyze_cmd
 from server.commands import export as export_cmd
 from server.commands import reprocess as reprocess_cmd
@@ -109,8 +111,8 @@ def test_analyze_runs_on_a_recovered_file(recovered, tmp_path):
 
 
 def test_analysis_counts_drops_gaps_and_magnetic_disturbance(tmp_path):
-    from server import wire
-    from server.recorder import Recorder
+    from server.protocol import wire
+    from server.session.recorder import Recorder
     from tests.sessions.helpers import make_payload
 
     with Recorder(tmp_path) as rec:

@@ -13,7 +13,8 @@ import json
 import pytest
 from mcap.writer import CompressionType, IndexType, Writer
 
-from server import reprocess, sessions
+from server.offline import reprocess
+from server.session import store as sessions
 from tests.sessions.helpers import simulated_session
 
 

@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from server import sessions, wire
+from server.session import store as sessions
+from server.protocol import wire
 from server.interface import SessionBusy, SessionLabels, UnknownSession
-from server.recorder import Recorder
+from server.session.recorder import Recorder
 from server.schemas import JointAngles, SegmentPose, SkeletonFrame
 
 from tests.sessions.helpers import SEGMENTS15, decoded, feed, messages, wait_for

@@ -13,8 +13,11 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from server import keys, replay, wire, zenoh_config
-from server.recorder import Recorder
+from server.protocol import keys
+from server.offline import replay
+from server.protocol import wire
+from server.protocol import zenoh_config
+from server.session.recorder import Recorder
 
 from tests.sessions.helpers import make_payload
 

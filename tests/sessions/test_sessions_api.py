@@ -11,7 +11,8 @@ from mcap.reader import make_reader
 
 from api import HttpServer, create_app
 from server.interface import UnknownSuit
-from server.recorder import Recorder
+from server.offline.service import RecordedSessions
+from server.session.recorder import Recorder
 
 from tests.sessions.helpers import feed, wait_for
 
@@ -49,7 +50,7 @@ class IdleRuntime:
 @pytest.fixture
 def served(tmp_path):
     rec = Recorder(tmp_path / "sessions", idle_timeout_s=60, flush_interval_s=0.1)
-    app = create_app(IdleRuntime(), sessions=rec, admin_token="admin-secret")
+    app = create_app(IdleRuntime(), sessions=RecordedSessions(rec, rec.sessions_dir), admin_token="admin-secret")
     server = HttpServer(app, "127.0.0.1", 0).start()
     try:
         with httpx.Client(base_url=f"{server.url}/api/v1", timeout=10) as client:

@@ -7,7 +7,7 @@ import json
 
 from server.commands import sessions as sessions_cmd
 from server.interface import SessionLabels
-from server.recorder import Recorder
+from server.session.recorder import Recorder
 
 from tests.sessions.helpers import feed, wait_for
 

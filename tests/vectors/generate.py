@@ -1,7 +1,7 @@
 """Writes the golden wire-format vectors (NAME.json + NAME.bin) in this folder.
 
 The committed files are the truth; this script only documents how they were made.  It builds
-the bytes with a plain ``struct.pack`` reference writer, independent of ``server.wire``'s numpy
+the bytes with a plain ``struct.pack`` reference writer, independent of ``server.protocol.wire``'s numpy
 encoder, and refuses to write anything if the two disagree.  Run from the repository root:
 ``.venv/bin/python tests/vectors/generate.py``.  It must never overwrite a vector silently with
 different bytes: pass ``--force`` to do that on purpose (a wire-format change).
@@ -25,7 +25,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parents[1]))
 
-from server.wire import encode_batch  # noqa: E402
+from server.protocol.wire import encode_batch  # noqa: E402
 
 F32_MAX = float(np.finfo(np.float32).max)
 F32_TINY = float(np.finfo(np.float32).tiny)  # smallest normal
@@ -138,7 +138,7 @@ def main(force: bool) -> int:
         ref = reference_bytes(v["clock_id"], v["seq"], v["t_us"], f32["gyr"], f32["acc"], f32["mag"])
         got = encode_batch(v["clock_id"], v["seq"], v["t_us"], v["gyr"], v["acc"], v["mag"])
         if ref != got:
-            raise SystemExit(f"{v['name']}: server.wire.encode_batch disagrees with the reference writer")
+            raise SystemExit(f"{v['name']}: server.protocol.wire.encode_batch disagrees with the reference writer")
         doc = dict(
             name=v["name"], description=v["description"], clock_id=v["clock_id"], seq=v["seq"],
             t_us=v["t_us"], gyr=rows(f32["gyr"]), acc=rows(f32["acc"]), mag=rows(f32["mag"]),

@@ -22,7 +22,7 @@ import math
 
 import zenoh
 
-from server import keys
+from server.protocol import keys
 
 log = logging.getLogger(__name__)
 

@@ -1,6 +1,6 @@
 """Reading the sessions directory: list, inspect, relabel, recover and load session files.
 
-Works on files the recorder (``server.recorder``) finished, on files still being written and on
+Works on files the recorder (``server.session.recorder``) finished, on files still being written and on
 files a crash left without a summary ("truncated").  Reading never modifies a file in place:
 ``relabel`` and ``recover`` write a complete new file and only then replace or place it.
 This module must never talk to zenoh or import the API.
@@ -23,7 +23,7 @@ from mcap.records import Attachment, Channel, Chunk, Footer, Header, Message, Me
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from server import session_format as fmt
+from server.session import layout as fmt
 from server.interface import SessionInfo, SessionLabels, UnknownSession
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -717,7 +717,7 @@ def load_session(path: Path, *, frames: bool = True, orientations: bool = True, 
     ``keep_imu``), in file order, in ``raw_messages``: reprocessing copies them into its output
     from this one pass instead of reading the file again.
     """
-    from server import wire
+    from server.protocol import wire
 
     path = Path(path)
     result = ScanResult()

@@ -2,12 +2,12 @@
 
 :class:`Runtime` implements :class:`server.interface.RuntimeView`.  Threads:
 
-- zenoh callback threads run :class:`server.ingest.Ingest` (decode, validate, enqueue only);
+- zenoh callback threads run :class:`server.live.ingest.Ingest` (decode, validate, enqueue only);
 - one **filter worker** drains the queue and steps one ``estimators.FilterBank`` holding every
   segment of every suit: samples of many segments go into one ``bank.step`` call (each
   instance at most once per call), node timestamps are mapped to server time by a
-  ``server.clock.ClockAligner`` per node, and the outputs land in a
-  :class:`server.frames.SegmentHistory` per segment;
+  ``server.live.clock.ClockAligner`` per node, and the outputs land in a
+  :class:`server.live.frames.SegmentHistory` per segment;
 - one **frame thread** ticks at ``frame_rate_hz``: per segment the orientation at the frame time
   (slerp between filter outputs), calibration applied, kinematics and joint angles batched over
   suits sharing a body model, one JSON encoding per frame shared by zenoh, the recorder and
@@ -37,9 +37,9 @@ import numpy as np
 
 import estimators
 import skeleton
-from server.clock import ClockAligner
-from server.frames import FrameAssembler, LazySkeletonFrame, MountMap, SegmentHistory, SuitInput, slerp_many
-from server.ingest import Ingest, LivelinessItem, SampleItem, WorkQueue
+from server.live.clock import ClockAligner
+from server.live.frames import FrameAssembler, LazySkeletonFrame, MountMap, SegmentHistory, SuitInput, slerp_many
+from server.live.ingest import Ingest, LivelinessItem, SampleItem, WorkQueue
 from server.interface import CalibrationRefused, FrameListener, UnknownSuit
 from server.schemas import (
     CalibrationPose,
@@ -157,7 +157,7 @@ class Runtime:
     def start(self) -> Runtime:
         """Declare the zenoh entities (when a session was given) and start both threads."""
         if self.session is not None:
-            from server.publish import Publishers
+            from server.live.publish import Publishers
 
             self.publishers = Publishers(self.session, self, suits=self.config.suits)
             self.ingest.declare(self.session)

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from server import sessions
+from server.session import store as sessions
 
 MAG_NORM_TOLERANCE = 0.15
 MAG_DIP_TOLERANCE_DEG = 10.0
@@ -208,7 +208,7 @@ def analyze(path: Path) -> Analysis:
         t, angles, conventions, ok = _angles_from_frames(data.frames)
         n_frames = len(data.frames)
     elif data.segments:
-        from server import reprocess
+        from server.offline import reprocess
 
         source = "reprocessed"
         notes.append("no recorded joint angles: computed by reprocessing the raw samples "

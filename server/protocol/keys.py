@@ -1,7 +1,9 @@
 """Zenoh key expressions of bodycap — the API of the system on the zenoh network.
 
 Every key the project publishes, subscribes to or queries is built here and nowhere else
-(DESIGN.md, "Zenoh key expressions").  ``<suit>`` and ``<segment>`` are ``[a-z0-9_-]+``.
+(docs/design.md, "Zenoh key expressions").  ``<suit>`` and ``<segment>`` names obey
+:data:`NAME_PATTERN` (1–64 of ``[a-z0-9_-]``): the one definition of a name, used by the wire
+side, the API's path and body validation and the session ids.
 """
 
 from __future__ import annotations
@@ -9,13 +11,17 @@ from __future__ import annotations
 import re
 
 PREFIX = "bodycap"
-NAME_RE = re.compile(r"^[a-z0-9_-]+$")
+NAME_MAX_LEN = 64
+NAME_CHARS = "a-z0-9_-"
+NAME_PATTERN = rf"^[{NAME_CHARS}]{{1,{NAME_MAX_LEN}}}$"
+NAME_RE = re.compile(NAME_PATTERN)
 
 
 def check_name(name: str, what: str = "name") -> str:
     """Return ``name`` if it is a valid suit/segment name, else raise ValueError saying why."""
     if not isinstance(name, str) or not NAME_RE.match(name):
-        raise ValueError(f"invalid {what} {name!r}: use lowercase letters, digits, '_' or '-'")
+        shown = name if not isinstance(name, str) or len(name) <= 80 else name[:80] + "…"
+        raise ValueError(f"invalid {what} {shown!r}: use 1–{NAME_MAX_LEN} lowercase letters, digits, '_' or '-'")
     return name
 
 

@@ -20,7 +20,7 @@ Channels (all JSON unless said otherwise; see docs/sessions.md):
   name is the valid one.
 
 :class:`SessionWriter` is single-threaded and raises ``OSError`` on I/O failure; the recorder's
-thread (``server.recorder``) writes message by message, offline reprocessing writes blocks of
+thread (``server.session.recorder``) writes message by message, offline reprocessing writes blocks of
 frames at once (``write_orientation_series`` / ``write_frame_series``: fixed-width JSON rows built
 with numpy, see "Batch encoding").  The block writers give the per-frame documents in the offline
 layout: fixed-point numbers, no ``/pose`` (``/status`` for the statuses), conventions in the
@@ -41,7 +41,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from server.mcap_writer import LeanWriter, message_block
+from server.session.mcap_writer import LeanWriter, message_block
 
 FORMAT_VERSION = "1"
 PROFILE = "bodycap"
@@ -973,7 +973,7 @@ def sample_seqs(batch: Any, payload: bytes | None = None) -> np.ndarray:
     seq0 = int(batch.seq)
     if not getattr(batch, "dropped", 0) or payload is None:
         return seq0 + np.arange(n, dtype=np.int64)
-    from server import wire
+    from server.protocol import wire
 
     dtype = wire.DTYPE_MAG if batch.mag is not None else wire.DTYPE_NO_MAG
     samples = np.frombuffer(payload, dtype=dtype, count=int(batch.count), offset=wire.HEADER_SIZE)

@@ -3,7 +3,7 @@
 The runtime calls :class:`Recorder` from its hot threads (zenoh callbacks, the filter worker,
 the frame thread).  Those calls only put a tuple on a queue and return: the recorder must never
 block its caller, never raise into it and never slow it.  One writer thread owns every file
-(``server.session_format.SessionWriter``), flushes each open file at least every
+(``server.session.layout.SessionWriter``), flushes each open file at least every
 ``flush_interval_s`` (a SIGKILL then loses at most about that much) and closes a suit's session
 after ``idle_timeout_s`` without raw data.
 
@@ -22,7 +22,8 @@ Session life: a session starts on a suit's first raw sample or ``start_session``
 ``stop_session`` the suit is paused: its data is not recorded until ``start_session`` or until
 it has been silent for ``idle_timeout_s`` (the next appearance starts a new session).
 
-It also implements ``server.interface.SessionStore`` for the API and the CLI.
+It also implements ``server.interface.SessionStore`` (list, label, start, stop, delete); the
+analyses and exports the API serves beside it are ``server.offline.service.RecordedSessions``.
 """
 
 from __future__ import annotations
@@ -36,9 +37,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
-from server import session_format as fmt
+from server.session import layout as fmt
 from server.interface import SessionBusy, SessionInfo, SessionLabels
-from server.keys import check_name
+from server.protocol.keys import check_name
 
 log = logging.getLogger("bodycap.recorder")
 
@@ -154,7 +155,7 @@ class Recorder:
     # SessionStore (API/CLI threads; return quickly)
     # ==========================================================================================
     def list_sessions(self) -> list[SessionInfo]:
-        from server import sessions as store
+        from server.session import store
 
         with self._lock:
             mine = {s.id: s.info() for s in self._sessions.values()
@@ -168,7 +169,7 @@ class Recorder:
             s = self._sessions.get(session_id) if isinstance(session_id, str) else None
             if s is not None and s.state in ("pending", "recording", "stopping"):
                 return s.info()
-        from server import sessions as store
+        from server.session import store
 
         info = store.read_session_info(self.session_path(session_id))
         if s is not None and s.error and info.state != "finished":
@@ -183,7 +184,7 @@ class Recorder:
                 s.labels.update({k: str(v) for k, v in given.items()})
                 self._q.put(("labels", s.id, dict(given)))
                 return s.info()
-        from server import sessions as store
+        from server.session import store
 
         path = self.session_path(session_id)
         store.relabel(path, given)
@@ -226,30 +227,9 @@ class Recorder:
             self._sessions.pop(session_id, None)
 
     def session_path(self, session_id: str) -> Path:
-        from server import sessions as store
+        from server.session import store
 
         return store.session_path(self.sessions_dir, session_id)
-
-    def session_analysis(self, session_id: str) -> dict:
-        from server import analyze
-
-        return analyze.summary(self.session_path(session_id))
-
-    def session_export(self, session_id: str, fmt: str) -> Path:
-        from server.commands.export import FORMATS, export
-
-        if fmt not in FORMATS:
-            raise ValueError(f"unknown export format {fmt!r}: choose {', '.join(FORMATS)}")
-        path = self.session_path(session_id)
-        cache = self.sessions_dir / ".exports"
-        cache.mkdir(exist_ok=True)
-        out = cache / f"{path.stem}.{fmt}"
-        if out.exists() and out.stat().st_mtime_ns >= path.stat().st_mtime_ns:
-            return out
-        tmp = cache / f".{path.stem}.{fmt}.tmp"
-        export(path, fmt, tmp)
-        os.replace(tmp, out)
-        return out
 
     def recording_status(self) -> dict:
         """Metric-friendly health (the API's /metrics prefixes each name with ``recording_``)."""

@@ -1,7 +1,7 @@
 """Zenoh ingest: raw sample batches and node liveliness in, validated work items out.
 
-The subscriber callbacks run on zenoh's threads, so they only decode (``server.wire``),
-validate (per-node ``StreamChecker``) and enqueue; the filter worker (``server.runtime``) does
+The subscriber callbacks run on zenoh's threads, so they only decode (``server.protocol.wire``),
+validate (per-node ``StreamChecker``) and enqueue; the filter worker (``server.live.runtime``) does
 everything else.  A payload that fails a check is counted per node and reason, and dropped: it
 never reaches the queue, and nothing here ever raises into zenoh.
 
@@ -23,7 +23,8 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from server import keys, wire
+from server.protocol import keys
+from server.protocol import wire
 
 log = logging.getLogger(__name__)
 

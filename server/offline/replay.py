@@ -17,7 +17,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from server import keys, session_format as fmt, sessions
+from server.protocol import keys
+from server.session import layout as fmt
+from server.session import store as sessions
 
 
 @dataclass

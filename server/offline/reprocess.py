@@ -32,7 +32,8 @@ from typing import Any, Callable
 import numpy as np
 
 from estimators import quaternion as quat
-from server import session_format as fmt, sessions
+from server.session import layout as fmt
+from server.session import store as sessions
 
 STALE_AFTER_S = 0.5
 
