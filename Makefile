@@ -12,13 +12,15 @@ $(PY):
 	$(PYTHON) -m venv $(VENV)
 
 $(STAMP): pyproject.toml setup.py estimators/_kernel.c clients/python/pyproject.toml | $(PY)
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev]'
-	$(PY) -m pip install -q -e clients/python
+	PYTHONWARNINGS=ignore $(PY) -m pip install -q --upgrade pip
+	PYTHONWARNINGS=ignore $(PY) -m pip install -q -e '.[dev]'
+	PYTHONWARNINGS=ignore $(PY) -m pip install -q -e clients/python
 	touch $@
 
-demo: $(STAMP) web
-	$(VENV)/bin/bodycap demo --broad $(BROAD)
+ARGS   ?=
+
+demo: $(STAMP) web  # options for bodycap demo: make demo ARGS="--http 127.0.0.1:38000 --zenoh-listen tcp/127.0.0.1:7448"
+	$(VENV)/bin/bodycap demo --broad $(BROAD) $(ARGS)
 
 web:  # the web viewer (three.js from npm) into clients/web/dist, served by the API at /
 	@if command -v npm >/dev/null 2>&1; then cd clients/web && { npm install --no-audit --no-fund --silent && node build.mjs \

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
 
 # (module, help) — each module defines register(subparsers) adding its own sub-parser(s)
@@ -26,8 +27,27 @@ COMMAND_MODULES: list[str] = [
 ]
 
 
+_MARKUP = re.compile(r":(?:func|class|mod|meth|data):`~?([^`]+)`|``([^`]*)``")
+
+
+def plain_text(text: str) -> str:
+    """Docstring markup (``code``, :func:`name`) as plain text for a terminal."""
+    return _MARKUP.sub(lambda m: m.group(1) or m.group(2), text)
+
+
+class PlainParser(argparse.ArgumentParser):
+    """An argument parser whose help shows docstring markup as plain text (sub-parsers too:
+    ``add_subparsers`` makes them of the parser's own class)."""
+
+    def format_help(self) -> str:
+        return plain_text(super().format_help())
+
+    def format_usage(self) -> str:
+        return plain_text(super().format_usage())
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = PlainParser(
         prog="bodycap", description="Inertial body-capture server (two-stage EKF per segment)."
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")

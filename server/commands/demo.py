@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 from server.protocol import zenoh_config
-from server.commands.serve import add_server_arguments, install_stop_signals, run_server
+from server.commands.serve import add_server_arguments, install_stop_signals, parse_http, run_server
 
 DEMO_SUIT = "demo"
 
@@ -65,6 +65,18 @@ def _broad_trial(directory: str | None, quiet: bool = False) -> Path | None:
     return trials[0] if trials else None
 
 
+def viewer_hint(http: str) -> str:
+    """Where the viewer is, from the ``--http`` value the server was started with."""
+    address = parse_http(http)
+    if address is None:
+        return "the HTTP API is off (--http off)"
+    host, port = address
+    if port == 0:
+        return "the viewer is at the HTTP API address printed above"
+    shown = f"[{host}]" if ":" in host else ("127.0.0.1" if host in ("0.0.0.0", "") else host)
+    return f"open http://{shown}:{port}"
+
+
 def main(args: argparse.Namespace) -> int:
     if _broad_trial(args.broad, quiet=True) is not None:
         args.suit_preset = [*args.suit_preset, "broad=arm"]  # one forearm sensor: show an arm
@@ -82,7 +94,7 @@ def main(args: argparse.Namespace) -> int:
                 "node", "replay", str(trial), "--suit", "broad", "--segment", "forearm_r", "--loop", *connect)))
         print(f"bodycap demo: simulated suit '{DEMO_SUIT}' started"
               + (f", replaying {trial.name} as suit 'broad'" if trial is not None else "")
-              + "; open http://127.0.0.1:8000 — Ctrl-C to stop", flush=True)
+              + f"; {viewer_hint(args.http)} — Ctrl-C to stop", flush=True)
 
     try:
         return run_server(args, demo=True, started=start_nodes, stopping=lambda: stop_children(children),
