@@ -13,7 +13,7 @@ every consumer); a listener must only hand the frame on (e.g. ``loop.call_soon_t
 
 from __future__ import annotations
 
-from typing import Callable, Protocol
+from typing import Any, Callable, Mapping, Protocol
 
 from server.schemas import CalibrationPose, CalibrationReport, SkeletonFrame, SuitStatus
 
@@ -54,9 +54,38 @@ class RuntimeView(Protocol):
         """Counters and gauges for ``/metrics``: name → value, or name → {label: value}."""
 
 
+
+class RecordingSink(Protocol):
+    """Where the live runtime hands what it records (``server.session.recorder.Recorder``).
+
+    The runtime calls these from its hot threads (zenoh callbacks, the filter worker, the
+    frame thread).  Contract for every method: it only hands the item on (e.g. puts it on a
+    queue) and returns; it never blocks on I/O or a lock held across I/O, and never raises into
+    the caller (an item it cannot take is dropped and counted by the sink itself).
+    """
+
+    def raw(self, suit: str, segment: str, payload: bytes, batch: Any, recv_time_ns: int) -> None:
+        """A decoded, accepted raw batch (``batch``), its exact wire bytes (``payload``) and the
+        server receive time in ns since the Unix epoch."""
+
+    def orientations(self, suit: str, time_s: float, orientations: Mapping[str, Any]) -> None:
+        """Fused orientations (filter output, ``[w, x, y, z]``) of some segments of a suit at
+        ``time_s`` (server time, s)."""
+
+    def frame(self, frame: SkeletonFrame, json_bytes: bytes | None = None) -> None:
+        """One skeleton frame and the JSON it was published as (``None``: the sink encodes it)."""
+
+    def event(self, suit: str, kind: str, data: Mapping[str, Any] | None = None,
+              time_ns: int | None = None) -> None:
+        """An event of a suit (``calibration``, ``node_join``, ``node_leave``, …) with JSON-able
+        ``data``, at ``time_ns`` (ns since the Unix epoch; ``None``: now)."""
+
+    def set_config(self, suit: str, config: Mapping[str, Any]) -> None:
+        """Merge ``config`` into a suit's recorded configuration (body model, calibration, …)."""
+
 # --- Sessions (recording) -------------------------------------------------------------------
 # The recorder (``server.session.recorder.Recorder``) implements :class:`SessionStore`; the API serves it
-# through ``api.sessions.sessions_router(store)``.  Session ids are the MCAP file's stem,
+# through ``api.routers.sessions``.  Session ids are the MCAP file's stem,
 # ``<suit>_<UTC start, YYYYmmddTHHMMSSZ>[-n]``; every method validates ids itself (no path
 # traversal) and raises :class:`UnknownSession` for an id that is not a session.
 

@@ -25,13 +25,14 @@ from typing import Any
 
 import numpy as np
 
-from server.session import store as sessions
+from estimators.frames import GRAVITY
+from server.session import load
+from server.session.store import FileVersionCache
 
 MAG_NORM_TOLERANCE = 0.15
 MAG_DIP_TOLERANCE_DEG = 10.0
 STATIC_ACC_TOLERANCE = 0.05  # |‖a‖ − g| / g under which the dip check applies
 GAP_FACTOR = 3.0             # an interval over 3 nominal periods is a gap
-GRAVITY = 9.81
 
 
 @dataclass
@@ -97,7 +98,7 @@ def _runs(flags: np.ndarray) -> int:
     return int(np.sum(np.diff(np.concatenate([[0], f])) == 1))
 
 
-def segment_quality(name: str, seg: sessions.SegmentData) -> tuple[SegmentQuality, tuple]:
+def segment_quality(name: str, seg: load.SegmentData) -> tuple[SegmentQuality, tuple]:
     n = len(seg.t_us)
     if n == 0:
         return SegmentQuality(name, 0, 0, 0, 0.0, 0, 0.0, 0.0, seg.bad_batches, False, 0.0, 0), (None, None, None)
@@ -197,7 +198,7 @@ def _angle_stats(t: np.ndarray, joint: str, convention: str, names: list[str], d
 def analyze(path: Path) -> Analysis:
     """Compute the analysis of a session file (complete or truncated)."""
     path = Path(path)
-    data = sessions.load_session(path, frames=True, orientations=False)
+    data = load.load_session(path, frames=True, orientations=False)
     notes: list[str] = []
     if not data.complete:
         notes.append("the file has no summary (interrupted recording): analysed up to its last complete "
@@ -209,12 +210,13 @@ def analyze(path: Path) -> Analysis:
         n_frames = len(data.frames)
     elif data.segments:
         from server.offline import reprocess
+        from server.session.body import session_model
 
         source = "reprocessed"
         notes.append("no recorded joint angles: computed by reprocessing the raw samples "
                      "(two-stage-ekf, calibration from the recorded events)")
         est = reprocess.estimate(data)
-        model = reprocess.session_model(data.config, est.segments)
+        model = session_model(data.config, est.segments)
         steps, cal_notes = reprocess.calibrate(data, est, model)
         notes += cal_notes
         series = reprocess.frames(est, model, steps, float(data.config.get("frame_rate_hz") or 100.0))
@@ -246,7 +248,7 @@ def analyze(path: Path) -> Analysis:
                     _t=t, _angles=angles, _mag=mag_series)
 
 
-_summary_cache = sessions.FileVersionCache()
+_summary_cache = FileVersionCache()
 
 
 def summary(path: Path) -> dict[str, Any]:

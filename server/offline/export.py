@@ -20,11 +20,11 @@ def export(path: Path, fmt: str, out: Path, preset: str | None = None) -> tuple[
     from skeleton import export as writers
 
     from server.offline import reprocess
-    from server.session import store as sessions
+    from server.session.load import load_session
 
     if fmt not in FORMATS:
         raise ValueError(f"unknown format {fmt!r}: choose bvh, csv or sto")
-    data = sessions.load_session(path, frames=True, orientations=False)
+    data = load_session(path, frames=True, orientations=False)
     t, q, model, source = reprocess.segment_series(data, preset)
     if len(t) < 2:
         raise ValueError(f"{path} has fewer than 2 frames to export")

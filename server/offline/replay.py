@@ -18,8 +18,8 @@ from pathlib import Path
 from typing import Callable
 
 from server.protocol import keys
-from server.session import layout as fmt
-from server.session import store as sessions
+from server.session import layout, reader
+from server.session.store import read_session_info
 
 
 @dataclass
@@ -35,8 +35,8 @@ class ReplayReport:
 
 
 def session_suit(path: Path) -> str:
-    meta = sessions.read_metadata(Path(path))
-    suit = meta.get(fmt.META_SESSION, {}).get("suit") or Path(path).stem.rsplit("_", 1)[0]
+    meta = reader.read_metadata(Path(path))
+    suit = meta.get(layout.META_SESSION, {}).get("suit") or Path(path).stem.rsplit("_", 1)[0]
     return keys.check_name(suit, "suit")
 
 
@@ -56,7 +56,7 @@ def replay(path: Path, session, *, speed: float = 1.0, suit: str | None = None,
     last_log = 0
     span_ns = _span_ns(path)
     try:
-        for topic, msg in sessions.iter_messages(path, prefixes=("/raw/",)):
+        for topic, msg in reader.iter_messages(path, prefixes=("/raw/",)):
             if stop is not None and stop.is_set():
                 report.stopped = True
                 break
@@ -98,7 +98,7 @@ def replay(path: Path, session, *, speed: float = 1.0, suit: str | None = None,
 
 def _span_ns(path: Path) -> int:
     try:
-        info = sessions.read_session_info(path)
+        info = read_session_info(path)
     except Exception:  # noqa: BLE001 — progress is optional
         return 0
     if info.end_time is None:

@@ -11,7 +11,7 @@ replay, analyze and export work on it.
 Speed: the causal ``two-stage-ekf`` runs in one ``estimators.FilterBank`` holding every segment,
 stepped sample after sample with the node-clock ``dt`` as the live server steps it (the same
 parameters give the live orientations again, see tests/sessions); other methods run per segment through
-``estimators.estimate``.  The input is read once (``sessions.load_session(keep_raw=True)``: decoded
+``estimators.estimate``.  The input is read once (``server.session.load.load_session(keep_raw=True)``: decoded
 samples and the ``/raw`` messages to copy), and the output is written a block of frames at a time through
 the session writer's batch encoder.  Frames are computed on stacked (frames, segments) arrays; the
 garbage collector is paused while :func:`run` works (docs/sessions.md, "Performance").
@@ -23,7 +23,6 @@ and never imports the API.
 from __future__ import annotations
 
 import gc
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,8 +31,11 @@ from typing import Any, Callable
 import numpy as np
 
 from estimators import quaternion as quat
-from server.session import layout as fmt
-from server.session import store as sessions
+from server.session import layout
+from server.session.body import session_model
+from server.session.load import SegmentData, SessionData, load_session
+from server.session.reader import iter_messages
+from server.session.writer import SessionWriter
 
 STALE_AFTER_S = 0.5
 
@@ -50,51 +52,15 @@ def parse_params(items: list[str] | None) -> dict[str, Any]:
         key = key.strip()
         if not sep or not key:
             raise ValueError(f"--param {item!r}: expected KEY=VALUE, e.g. --param acc_adapt=0.5")
-        try:
-            out[key] = json.loads(value)
-        except ValueError:
-            out[key] = value
+        out[key] = layout.json_or_text(value)
     return out
-
-
-# ------------------------------------------------------------------------------------------
-# Body model
-# ------------------------------------------------------------------------------------------
-
-def session_model(config: dict[str, Any], segments: list[str], preset: str | None = None,
-                  height_m: float | None = None):
-    """The body model of a session: ``preset`` if given, else the recorded one, else a preset
-    that holds every recorded segment."""
-    import skeleton
-
-    if preset:
-        return skeleton.load_preset(preset, height_m or float(config.get("height_m", 1.75)))
-    body = config.get("body")
-    if isinstance(body, dict):
-        try:
-            model = skeleton.model_from_dict(body)
-            return model.scaled(height_m) if height_m else model
-        except Exception:  # noqa: BLE001 — fall back to the preset name
-            pass
-    height = height_m or float(config.get("height_m", 1.75) or 1.75)
-    name = config.get("body_model")
-    if isinstance(name, str):
-        try:
-            return skeleton.load_preset(name, height)
-        except Exception:  # noqa: BLE001
-            pass
-    for name in ("arm", "lower_body", "upper_body", "full_body"):
-        model = skeleton.load_preset(name, height)
-        if set(segments) <= set(model.names):
-            return model
-    return skeleton.load_preset("full_body", height)
 
 
 # ------------------------------------------------------------------------------------------
 # Clock: node time → server time, one offline fit per segment
 # ------------------------------------------------------------------------------------------
 
-def server_times(seg: sessions.SegmentData, bucket_s: float = 1.0) -> np.ndarray:
+def server_times(seg: SegmentData, bucket_s: float = 1.0) -> np.ndarray:
     """Server time of each sample: lower envelope of (arrival − node time) per ``bucket_s`` of node
     time (the least-delayed arrivals), then a least-squares line through it (offset and drift)."""
     if len(seg.t_us) == 0:
@@ -143,14 +109,14 @@ def _median(v: np.ndarray) -> float:
     return float(part[h]) if len(v) % 2 else 0.5 * (float(part[h - 1]) + float(part[h]))
 
 
-def nominal_rate(segs: dict[str, sessions.SegmentData]) -> float:
+def nominal_rate(segs: dict[str, SegmentData]) -> float:
     diffs = [_median(np.diff(s.t_us)) for s in segs.values() if len(s.t_us) > 2]
     if not diffs:
         return 100.0
     return float(1e6 / _median(np.array(diffs)))
 
 
-def estimate(data: sessions.SessionData, method: str = "two-stage-ekf", params: dict | None = None, *,
+def estimate(data: SessionData, method: str = "two-stage-ekf", params: dict | None = None, *,
              progress: Callable[[float], None] | None = None) -> Estimates:
     """Sensor orientations of every segment of the session."""
     import estimators
@@ -249,11 +215,11 @@ class CalibrationStep:
     source: str            # "event window" | "recorded"
 
 
-def calibration_events(data: sessions.SessionData) -> list[dict]:
+def calibration_events(data: SessionData) -> list[dict]:
     return [e for e in data.events if e.get("kind") == "calibration"]
 
 
-def calibrate(data: sessions.SessionData, est: Estimates, model, mode: str = "auto",
+def calibrate(data: SessionData, est: Estimates, model, mode: str = "auto",
               window_s: float | None = None) -> tuple[list[CalibrationStep], list[str]]:
     """Calibrations to apply, in time order, and notes on what was done.
 
@@ -413,7 +379,7 @@ OUTPUT_ZSTD_PARAMS = {"window_log": 20, "hash_log": 10, "min_match": 7, "target_
 COMPRESS_IN_THREAD = True  # output chunks compressed by a worker thread while the next block is formatted
 
 
-def write_session(out: Path, data: sessions.SessionData, series: FrameSeries, extra_config: dict, *,
+def write_session(out: Path, data: SessionData, series: FrameSeries, extra_config: dict, *,
                   copy_raw: bool = True, copy_imu: bool = False, raw_messages: list | None = None,
                   progress: Callable[[float], None] | None = None) -> None:
     """A new session file in the offline layout: ``/raw`` copied verbatim (and ``/imu`` with
@@ -421,20 +387,20 @@ def write_session(out: Path, data: sessions.SessionData, series: FrameSeries, ex
     frames at a time (``SessionWriter.write_orientation_series`` / ``write_frame_series``).
 
     ``raw_messages``: the ``(topic, message)`` to copy (``/raw``, and ``/imu`` with ``copy_imu``),
-    as ``sessions.load_session(..., keep_raw=True[, keep_imu=True])`` keeps them; without it they
+    as ``load_session(..., keep_raw=True[, keep_imu=True])`` keeps them; without it they
     are read from ``data.path`` again."""
-    meta = data.metadata.get(fmt.META_SESSION, {})
+    meta = data.metadata.get(layout.META_SESSION, {})
     start_ns = int(meta.get("start_time_ns", int(series.t[0] * 1e9)))
-    labels = data.metadata.get(fmt.META_LABELS, {})
-    config = {**sessions.decode_meta(data.metadata.get(fmt.META_CONFIG, {})), **extra_config}
-    writer = fmt.SessionWriter(out, suit=data.suit, session_id=out.stem, start_ns=start_ns, labels=labels,
+    labels = data.metadata.get(layout.META_LABELS, {})
+    config = {**layout.decode_meta(data.metadata.get(layout.META_CONFIG, {})), **extra_config}
+    writer = SessionWriter(out, suit=data.suit, session_id=out.stem, start_ns=start_ns, labels=labels,
                                config=config, chunk_size=1024 * 1024,
                                zstd_level=OUTPUT_ZSTD_LEVEL, compress_in_thread=COMPRESS_IN_THREAD,
                                zstd_params=OUTPUT_ZSTD_PARAMS)
     try:
         if copy_raw:
             wanted = ("/raw/", "/imu/") if copy_imu else ("/raw/",)
-            writer.copy_messages(sessions.iter_messages(data.path, prefixes=wanted) if raw_messages is None
+            writer.copy_messages(iter_messages(data.path, prefixes=wanted) if raw_messages is None
                                  else raw_messages)
         for ev in data.events:
             if ev.get("kind") not in ("session_start", "session_stop"):
@@ -516,7 +482,7 @@ def _run(src, out, method, params, calibration, frame_rate_hz, body, height_m, c
     bar = progress_factory or (lambda label: None)
     seconds = {}
     t = time.perf_counter()
-    data = sessions.load_session(src, frames=False, orientations=False, keep_raw=copy_raw, keep_imu=copy_imu)
+    data = load_session(src, frames=False, orientations=False, keep_raw=copy_raw, keep_imu=copy_imu)
     raw_messages = data.raw_messages
     seconds["read"] = time.perf_counter() - t
     if not data.segments:
@@ -550,22 +516,31 @@ def _run(src, out, method, params, calibration, frame_rate_hz, body, height_m, c
 # Segment series of a session: recorded frames, else reprocessed (export, analyze)
 # ------------------------------------------------------------------------------------------
 
-def segment_series(data: sessions.SessionData, preset: str | None = None):
+def segment_series(data: SessionData, preset: str | None = None):
     """``(t (T,), {segment: (T,4)}, model, source)`` of a session's segment orientations.
 
     From its recorded frames when it has some (``/pose``, or rebuilt from ``/skeleton`` in files
-    written offline: ``sessions.load_session``), else by reprocessing its raw samples.
+    written offline: ``server.session.load.load_session``), else by reprocessing its raw samples.
     """
     segments = sorted({s for f in data.frames for s in f.get("segments", {})}) or sorted(data.segments)
     model = session_model(data.config, segments, preset)
     if data.frames:
         t = np.array([f["time"] for f in data.frames], dtype=float)
         q = {s: np.tile([1.0, 0.0, 0.0, 0.0], (len(t), 1)) for s in segments if s in model}
+        present = {s: np.zeros(len(t), dtype=bool) for s in q}
         for i, f in enumerate(data.frames):
             for s, sp in f.get("segments", {}).items():
                 if s in q:
                     q[s][i] = sp["orientation"]
-        # a segment absent from early frames holds its first known value
+                    present[s][i] = True
+        # a segment absent from some frames holds its last known value, and before its first
+        # appearance its first known value
+        for s, rows in q.items():
+            have = present[s]
+            if not have.all():
+                last = np.maximum.accumulate(np.where(have, np.arange(len(t)), -1))
+                last[last < 0] = int(np.flatnonzero(have)[0])
+                q[s] = rows[last]
         return t, q, model, "recorded frames"
     if not data.segments:
         raise ValueError(f"{data.path} holds neither skeleton frames nor raw samples")

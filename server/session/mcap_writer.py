@@ -8,7 +8,7 @@ generic writer (offline writers may compress chunks in a worker thread: ``compre
 0 means "not computed" in the MCAP spec).  It must never be used from two threads at once (its own compression worker aside).
 
 Many messages of one channel whose data have one length (fixed-width JSON rows, see
-``server.session.layout``) are added at once with :func:`message_block` + :meth:`LeanWriter.add_block`:
+``server.session.numbers``) are added at once with :func:`message_block` + :meth:`LeanWriter.add_block`:
 the records are one numpy buffer (header fields through a structured view), appended to the chunk
 with one copy, and their index entries are built with numpy, so no Python object per message.
 """

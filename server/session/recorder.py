@@ -3,7 +3,7 @@
 The runtime calls :class:`Recorder` from its hot threads (zenoh callbacks, the filter worker,
 the frame thread).  Those calls only put a tuple on a queue and return: the recorder must never
 block its caller, never raise into it and never slow it.  One writer thread owns every file
-(``server.session.layout.SessionWriter``), flushes each open file at least every
+(``server.session.writer.SessionWriter``), flushes each open file at least every
 ``flush_interval_s`` (a SIGKILL then loses at most about that much) and closes a suit's session
 after ``idle_timeout_s`` without raw data.
 
@@ -37,14 +37,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
-from server.session import layout as fmt
+from server.session import layout
+from server.session.ids import new_session_id
+from server.session.writer import SessionWriter
 from server.interface import SessionBusy, SessionInfo, SessionLabels
 from server.protocol.keys import check_name
 
 log = logging.getLogger("bodycap.recorder")
 
 _STOP = object()
-_DATA_KINDS = ("raw", "orientations", "frame")
 
 
 @dataclass
@@ -55,7 +56,7 @@ class _Session:
     start_ns: int
     labels: dict[str, str] = field(default_factory=dict)
     state: str = "pending"  # pending → recording → stopping → finished | failed
-    writer: fmt.SessionWriter | None = None
+    writer: SessionWriter | None = None
     last_raw: float = field(default_factory=time.monotonic)
     error: str | None = None
     end_ns: int | None = None
@@ -70,7 +71,7 @@ class _Session:
             duration_s=max(0.0, ((end_ns or self.start_ns) - self.start_ns) / 1e9),
             size_bytes=w.size_bytes() if w else 0, messages=w.messages if w else 0,
             raw_samples=w.raw_samples if w else 0, segments=sorted(w.segments) if w else [],
-            labels=SessionLabels(**{k: self.labels.get(k) for k in fmt.LABEL_KEYS}), error=self.error,
+            labels=SessionLabels(**{k: self.labels.get(k) for k in layout.LABEL_KEYS}), error=self.error,
         )
 
 
@@ -80,11 +81,15 @@ def _raise_vanished(path: Path) -> None:
 
 
 class Recorder:
-    """Records suit sessions to ``sessions_dir``; thread-safe and never blocking (see module doc)."""
+    """Records suit sessions to ``sessions_dir``; thread-safe and never blocking (see module doc).
+
+    Implements ``server.interface.RecordingSink`` (what the live runtime calls) and
+    ``server.interface.SessionStore``.
+    """
 
     def __init__(self, sessions_dir: str | os.PathLike, *, idle_timeout_s: float = 5.0,
                  flush_interval_s: float = 1.0, max_queue: int = 200_000,
-                 chunk_size: int = fmt.CHUNK_SIZE):
+                 chunk_size: int = layout.CHUNK_SIZE):
         self.sessions_dir = Path(sessions_dir)
         self.idle_timeout_s = float(idle_timeout_s)
         self.flush_interval_s = float(flush_interval_s)
@@ -130,26 +135,45 @@ class Recorder:
             return
         self._q.put(item)
 
+    def _count_bad_input(self) -> None:
+        with self._drop_lock:
+            self._bad_input += 1
+
     def raw(self, suit: str, segment: str, payload: bytes, batch: Any, recv_time_ns: int) -> None:
         """A decoded, accepted raw batch and its exact wire bytes."""
         self._put_data("raw", ("raw", suit, segment, payload, batch, recv_time_ns))
 
     def orientations(self, suit: str, time_s: float, orientations: Mapping[str, Any]) -> None:
         """Fused orientations (filter output, [w,x,y,z]) of some segments at ``time_s`` (server s)."""
-        self._put_data("orientations", ("orientations", suit, time_s, dict(orientations)))
+        try:
+            item = ("orientations", suit, time_s, dict(orientations))
+        except (TypeError, ValueError):
+            self._count_bad_input()
+            return
+        self._put_data("orientations", item)
 
     def frame(self, frame: Any, json_bytes: bytes | None = None) -> None:
         """One skeleton frame (``server.schemas.SkeletonFrame``) and its published JSON."""
-        self._put_data("frame", ("frame", frame.suit, frame, json_bytes))
+        self._put_data("frame", ("frame", getattr(frame, "suit", None), frame, json_bytes))
 
     def event(self, suit: str, kind: str, data: Mapping[str, Any] | None = None,
               time_ns: int | None = None) -> None:
         """calibration | node_join | node_leave (any dict of JSON-able data)."""
-        self._q.put(("event", suit, kind, dict(data or {}), time.time_ns() if time_ns is None else time_ns))
+        try:
+            item = ("event", suit, kind, dict(data or {}), time.time_ns() if time_ns is None else time_ns)
+        except (TypeError, ValueError):
+            self._count_bad_input()
+            return
+        self._q.put(item)
 
     def set_config(self, suit: str, config: Mapping[str, Any]) -> None:
         """Merge into a suit's configuration (body model, calibration, estimator parameters, …)."""
-        self._q.put(("config", suit, dict(config)))
+        try:
+            item = ("config", suit, dict(config))
+        except (TypeError, ValueError):
+            self._count_bad_input()
+            return
+        self._q.put(item)
 
     # ==========================================================================================
     # SessionStore (API/CLI threads; return quickly)
@@ -195,7 +219,7 @@ class Recorder:
         now = time.time_ns()
         with self._lock:
             taken = set(self._sessions)
-            sid = fmt.new_session_id(suit, now, taken, self.sessions_dir)
+            sid = new_session_id(suit, now, taken, self.sessions_dir)
             s = _Session(id=sid, suit=suit, path=self.sessions_dir / f"{sid}.mcap", start_ns=now,
                          labels={k: str(v) for k, v in (labels.model_dump() if labels else {}).items()
                                  if v is not None})
@@ -331,7 +355,7 @@ class Recorder:
         try:
             self._handle(item)
         except Exception as exc:  # noqa: BLE001 — bad input must never kill the thread
-            self._bad_input += 1
+            self._count_bad_input()
             log.error("recorder: dropped a %s item it could not write: %r", item[0], exc)
 
     def _handle(self, item: tuple) -> None:
@@ -400,7 +424,7 @@ class Recorder:
         check_name(suit, "suit")
         start_ns = time.time_ns()
         with self._lock:
-            sid = fmt.new_session_id(suit, start_ns, set(self._sessions), self.sessions_dir)
+            sid = new_session_id(suit, start_ns, set(self._sessions), self.sessions_dir)
             s = _Session(id=sid, suit=suit, path=self.sessions_dir / f"{sid}.mcap", start_ns=start_ns)
             self._sessions[sid] = s
         self._open(s)
@@ -408,7 +432,7 @@ class Recorder:
 
     def _open(self, s: _Session) -> None:
         try:
-            writer = fmt.SessionWriter(s.path, suit=s.suit, session_id=s.id, start_ns=s.start_ns,
+            writer = SessionWriter(s.path, suit=s.suit, session_id=s.id, start_ns=s.start_ns,
                                        labels=s.labels, config=self._config.get(s.suit, {}),
                                        chunk_size=self.chunk_size)
         except OSError as exc:

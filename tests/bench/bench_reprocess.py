@@ -40,7 +40,7 @@ def main() -> None:
     import numpy as np
 
     from server.offline import reprocess
-    from server.session import store as sessions
+    from server.session import load as sessions
     from tests.sessions.helpers import simulated_session
 
     if args.zstd_level is not None:

@@ -5,7 +5,7 @@ The block writers (``SessionWriter.write_orientation_series`` / ``write_frame_se
 with the offline layout's differences only (docs/sessions.md, "Files written offline"): numbers
 as fixed-point text within its stated error, no ``/pose`` (``/skeleton`` and ``/joints`` hold
 its content, ``/status`` the statuses), conventions in the ``/joints`` channel metadata — and
-``sessions.load_session`` must give the same frames from both, in files the ``mcap`` package
+``load.load_session`` must give the same frames from both, in files the ``mcap`` package
 reads fully.
 """
 
@@ -19,8 +19,8 @@ import pytest
 from mcap.reader import make_reader
 
 from server.offline import reprocess
-from server.session import store as sessions
-from server.session import layout as fmt
+from server.session import load, numbers, writer
+from server.session import reader as session_reader
 from server.session.mcap_writer import LeanWriter, message_block
 from tests.sessions.helpers import messages, simulated_session
 
@@ -36,11 +36,11 @@ def test_float_fields_parse_back_to_the_very_same_float64():
     x = np.concatenate([x[np.isfinite(x)], rng.normal(0, 1, 50_000), rng.uniform(-1, 1, 50_000),
                         [0.0, -0.0, 1.0, -1.0, 0.1, 1e16, 1e17, 9.999999999999999e16, 5e-324,
                          2.2250738585072014e-308, 1.7976931348623157e308, 0.30000000000000004]])
-    text = _rows(fmt.float_fields(x))
-    assert all(len(t) == fmt.FLOAT_WIDTH for t in text)
+    text = _rows(numbers.float_fields(x))
+    assert all(len(t) == numbers.FLOAT_WIDTH for t in text)
     back = np.array(json.loads("[" + ",".join(text) + "]"), dtype=np.float64)
     assert np.array_equal(back.view(np.uint64), x.view(np.uint64))  # -0.0 stays -0.0 too
-    assert _rows(fmt.float_fields([np.nan, np.inf, -np.inf])) == ["null".rjust(fmt.FLOAT_WIDTH)] * 3
+    assert _rows(numbers.float_fields([np.nan, np.inf, -np.inf])) == ["null".rjust(numbers.FLOAT_WIDTH)] * 3
 
 
 def test_fixed_fields_are_json_numbers_within_their_stated_error():
@@ -48,28 +48,28 @@ def test_fixed_fields_are_json_numbers_within_their_stated_error():
     unit = np.concatenate([rng.uniform(-1, 1, 100_000), rng.uniform(-9.9999, 9.9999, 10_000),
                            [0.0, -0.0, 1.0, -1.0, 5e-10, -4.9e-10, 9.9999999994, 1e-300]])
     angle = np.concatenate([rng.uniform(-999.9, 999.9, 100_000), [0.0, -0.0, 180.0, -180.0, -5e-9, 999.99999994]])
-    for x, decimals, bound in ((unit, fmt.UNIT_DECIMALS, 5e-10), (angle, fmt.ANGLE_DECIMALS, 5e-8)):
-        text = _rows(fmt.fixed_fields(x, decimals))
-        assert all(len(t) == fmt.FIXED_WIDTH for t in text)
+    for x, decimals, bound in ((unit, numbers.UNIT_DECIMALS, 5e-10), (angle, numbers.ANGLE_DECIMALS, 5e-8)):
+        text = _rows(numbers.fixed_fields(x, decimals))
+        assert all(len(t) == numbers.FIXED_WIDTH for t in text)
         back = np.array(json.loads("[" + ",".join(text) + "]"), dtype=np.float64)
         assert np.max(np.abs(back - x)) <= bound * (1 + 1e-6)
-    assert _rows(fmt.fixed_fields([np.nan, np.inf, -np.inf, 0.5])) == \
-        ["null".rjust(fmt.FIXED_WIDTH)] * 3 + [" 0.500000000"]
-    assert _rows(fmt.fixed_fields([-12.5, 7.0], fmt.ANGLE_DECIMALS)) == [" -12.5000000", "   7.0000000"]
+    assert _rows(numbers.fixed_fields([np.nan, np.inf, -np.inf, 0.5])) == \
+        ["null".rjust(numbers.FIXED_WIDTH)] * 3 + [" 0.500000000"]
+    assert _rows(numbers.fixed_fields([-12.5, 7.0], numbers.ANGLE_DECIMALS)) == [" -12.5000000", "   7.0000000"]
     # out of range: None, and compact_fields writes the exact 24-byte text instead
-    assert fmt.fixed_fields([0.5, 10.0]) is None and fmt.fixed_fields([1000.0], fmt.ANGLE_DECIMALS) is None
-    wide = fmt.compact_fields([0.5, 12.25])
-    assert wide.shape == (2, fmt.FLOAT_WIDTH) and json.loads("[" + ",".join(_rows(wide)) + "]") == [0.5, 12.25]
+    assert numbers.fixed_fields([0.5, 10.0]) is None and numbers.fixed_fields([1000.0], numbers.ANGLE_DECIMALS) is None
+    wide = numbers.compact_fields([0.5, 12.25])
+    assert wide.shape == (2, numbers.FLOAT_WIDTH) and json.loads("[" + ",".join(_rows(wide)) + "]") == [0.5, 12.25]
 
 
 def test_int_and_string_fields_are_padded_json_values():
-    assert _rows(fmt.int_fields([0, 7, 123456789], 9)) == ["        0", "        7", "123456789"]
-    assert [json.loads(t) for t in _rows(fmt.int_fields([5, 1234]))] == [5, 1234]
+    assert _rows(numbers.int_fields([0, 7, 123456789], 9)) == ["        0", "        7", "123456789"]
+    assert [json.loads(t) for t in _rows(numbers.int_fields([5, 1234]))] == [5, 1234]
     with pytest.raises(ValueError):
-        fmt.int_fields([-1])
+        numbers.int_fields([-1])
     with pytest.raises(ValueError):
-        fmt.int_fields([1000], 3)
-    s = _rows(fmt.string_fields(np.array(["ok", "uncalibrated", 'a"b'], dtype=object)))
+        numbers.int_fields([1000], 3)
+    s = _rows(numbers.string_fields(np.array(["ok", "uncalibrated", 'a"b'], dtype=object)))
     assert len({len(t) for t in s}) == 1 and [json.loads(t) for t in s] == ["ok", "uncalibrated", 'a"b']
 
 
@@ -97,19 +97,19 @@ def test_block_writer_gives_the_documents_of_the_per_frame_writer(tmp_path):
     joints = [("knee_l", 'knee "convention"', ["flexion", "adduction", "rotation"], rng.normal(0, 40, (T, 3))),
               ("hip_l", "hip", ["flexion"], rng.normal(0, 40, (T, 1)))]
 
-    a = fmt.SessionWriter(tmp_path / "a.mcap", suit="s", session_id="a", start_ns=1, config=config)
+    a = writer.SessionWriter(tmp_path / "a.mcap", suit="s", session_id="a", start_ns=1, config=config)
     for k in range(T):
         a.write_orientations(t_s[k], {s: q_sensor[s][k] for s in names})
         segs = {s: _Seg(q_seg[s][k].tolist(), pos[s][k].tolist()) for s in names}
         jd = {j: {"convention": c, "names": n, "degrees": d[k].tolist()} for j, c, n, d in joints}
         doc = {"suit": "s", "seq": k, "time": float(t_s[k]),
-               "segments": {s: {"orientation": q_seg[s][k].tolist(), "position": [fmt._finite(v) for v in pos[s][k]],
+               "segments": {s: {"orientation": q_seg[s][k].tolist(), "position": [writer._finite(v) for v in pos[s][k]],
                                 "status": status[s][k]} for s in names},
                "joints": jd}
         a.write_frame_parts(t_s[k], k, segs, jd, json.dumps(doc).encode())
     a.close()
 
-    b = fmt.SessionWriter(tmp_path / "b.mcap", suit="s", session_id="b", start_ns=1, config=config,
+    b = writer.SessionWriter(tmp_path / "b.mcap", suit="s", session_id="b", start_ns=1, config=config,
                           chunk_size=8192)  # the blocks span several chunks
     t_ns = np.rint(t_s * 1e9).astype(np.int64)
     b.write_orientation_series(t_ns, q_sensor)
@@ -137,8 +137,8 @@ def test_block_writer_gives_the_documents_of_the_per_frame_writer(tmp_path):
         chans = {c.topic: c for c in make_reader(f).get_summary().channels.values()}
     assert json.loads(chans["/joints"].metadata["conventions"]) == {j: c for j, c, _, _ in joints}
     # read back: the same frames (segments composed from /skeleton), joint angles and conventions included
-    fa = sessions.load_session(tmp_path / "a.mcap", orientations=False).frames
-    fb = sessions.load_session(tmp_path / "b.mcap", orientations=False).frames
+    fa = load.load_session(tmp_path / "a.mcap", orientations=False).frames
+    fb = load.load_session(tmp_path / "b.mcap", orientations=False).frames
     assert len(fa) == len(fb) == T and fb[3]["joints"]["knee_l"]["convention"] == 'knee "convention"'
     assert fb[5]["segments"]["loose"]["position"] == [None, None, None]
     _assert_close(fa, fb, "frames", 1e-8, time=1e-6)
@@ -169,7 +169,7 @@ def _assert_close(a, b, where: str, bound: float, key: str = "", **bounds: float
 
 
 def test_a_non_finite_orientation_is_refused_and_the_other_segments_written(tmp_path):
-    w = fmt.SessionWriter(tmp_path / "n.mcap", suit="s", session_id="n", start_ns=1)
+    w = writer.SessionWriter(tmp_path / "n.mcap", suit="s", session_id="n", start_ns=1)
     q = np.tile([1.0, 0.0, 0.0, 0.0], (4, 1))
     bad = q.copy()
     bad[2, 1] = np.nan
@@ -191,7 +191,7 @@ def test_message_blocks_mixed_with_single_messages_are_indexed_and_read_back():
         n = 150
         block, data = message_block(n, 12)
         data[:] = np.frombuffer(b'{"v":      }', np.uint8)
-        data[:, 6:11] = fmt.int_fields(np.arange(n) + rep * 1000, 5)
+        data[:, 6:11] = numbers.int_fields(np.arange(n) + rep * 1000, 5)
         times = 1_000_000 + rep * 10_000_000 + np.arange(n) * 1000
         w.add_block(a, block, times, times + 5, np.arange(n) + rep * n)
         sent += [(a, int(times[i]), int(times[i]) + 5, i + rep * n, bytes(data[i])) for i in range(n)]
@@ -208,9 +208,9 @@ def test_message_blocks_mixed_with_single_messages_are_indexed_and_read_back():
 
 def test_load_session_keep_raw_reads_the_same_and_the_raw_messages_in_one_pass(tmp_path):
     path = simulated_session(tmp_path, suit="arm", preset="arm", duration_s=2.0)
-    data = sessions.load_session(path, frames=False, orientations=False, keep_raw=True)
+    data = load.load_session(path, frames=False, orientations=False, keep_raw=True)
     raw = data.raw_messages
-    ref = sessions.load_session(path, frames=False, orientations=False)
+    ref = load.load_session(path, frames=False, orientations=False)
     assert data.metadata == ref.metadata and data.events == ref.events and data.complete == ref.complete
     assert set(data.segments) == set(ref.segments)
     for seg, s in ref.segments.items():
@@ -218,8 +218,8 @@ def test_load_session_keep_raw_reads_the_same_and_the_raw_messages_in_one_pass(t
         for field in ("t_us", "seq", "time_s", "gyr", "acc", "mag"):
             assert np.array_equal(getattr(d, field), getattr(s, field), equal_nan=True), (seg, field)
         assert (d.batches, d.bad_batches) == (s.batches, s.bad_batches)
-    assert [(t, m.data) for t, m in raw] == [(t, m.data) for t, m in sessions.iter_messages(path, prefixes=("/raw/",))]
-    with_imu = sessions.load_session(path, frames=False, orientations=False, keep_raw=True,
+    assert [(t, m.data) for t, m in raw] == [(t, m.data) for t, m in session_reader.iter_messages(path, prefixes=("/raw/",))]
+    with_imu = load.load_session(path, frames=False, orientations=False, keep_raw=True,
                                      keep_imu=True).raw_messages
     assert sum(t.startswith("/imu/") for t, _ in with_imu) == sum(len(s.t_us) for s in ref.segments.values())
     assert len(raw) == sum(s.batches for s in ref.segments.values())

@@ -1,12 +1,11 @@
 """``wire.decode_batches`` (many payloads at once) against ``wire.decode_batch`` one by one, and
-``sessions.load_session`` segments against a per-batch reference assembly."""
+``load.load_session`` segments against a per-batch reference assembly."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from server.session import store as sessions
-from server.session import layout as fmt
+from server.session import load, reader, writer
 from server.protocol import wire
 from tests.sessions.helpers import simulated_session
 
@@ -55,7 +54,7 @@ def test_decode_batches_equals_decode_batch_one_by_one_bad_payloads_counted_and_
             continue
         n = len(b.t_us)
         ref_t.append(b.t_us)
-        ref_seq.append(fmt.sample_seqs(b, bytes(p)))
+        ref_seq.append(writer.sample_seqs(b, bytes(p)))
         ref_g.append(b.gyr)
         ref_a.append(b.acc)
         ref_m.append(np.full((n, 3), np.nan) if b.mag is None else b.mag)
@@ -78,16 +77,16 @@ def test_decode_batches_of_nothing_is_empty():
 
 def test_load_session_segments_equal_the_batches_decoded_one_by_one(tmp_path):
     path = simulated_session(tmp_path, suit="arm", preset="arm", duration_s=2.0)
-    data = sessions.load_session(path, frames=False, orientations=False)
+    data = load.load_session(path, frames=False, orientations=False)
     per_seg: dict[str, list] = {}
-    for topic, msg in sessions.iter_messages(path, prefixes=("/raw/",)):
+    for topic, msg in reader.iter_messages(path, prefixes=("/raw/",)):
         per_seg.setdefault(topic[5:], []).append((msg.log_time, wire.decode_batch(msg.data), msg.data))
     assert set(per_seg) == set(data.segments)
     for seg, batches in per_seg.items():
         s = data.segments[seg]
         t = np.concatenate([b.t_us for _, b, _ in batches])
         ts = np.concatenate([(r - (int(b.t_us[-1]) - b.t_us) * 1000) / 1e9 for r, b, _ in batches])
-        seq = np.concatenate([fmt.sample_seqs(b, p) for _, b, p in batches])
+        seq = np.concatenate([writer.sample_seqs(b, p) for _, b, p in batches])
         gyr = np.concatenate([b.gyr for _, b, _ in batches])
         assert np.array_equal(s.t_us, t) and np.array_equal(s.time_s, ts) and np.array_equal(s.seq, seq)
         assert np.array_equal(s.gyr, gyr) and (s.batches, s.bad_batches) == (len(batches), 0)

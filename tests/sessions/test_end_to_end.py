@@ -18,9 +18,13 @@ import zenoh
 from mcap.reader import make_reader
 
 from server.protocol import keys
+from server.session import load
+from server.session import reader as session_reader
 from server.session import store as sessions
 from server.protocol import zenoh_config
 
+from tests.pipeline_helpers import query_status
+from tests.sessions.helpers import wait_for
 from tests.sessions.test_replay import free_port
 
 REPO = Path(__file__).resolve().parents[2]
@@ -65,20 +69,37 @@ def stop(proc: subprocess.Popen, timeout: float = 30.0) -> str:
     return err
 
 
-def wait_listening(port: int, proc: subprocess.Popen, timeout: float = 20.0) -> None:
-    """Until a zenoh client session can connect (the server is up)."""
+def probe(port: int) -> zenoh.Session:
+    """A client session of the test connected to the server on ``port``."""
+    return zenoh.open(zenoh_config.build_config("client", connect=[f"tcp/127.0.0.1:{port}"]))
+
+
+def wait_listening(port: int, proc: subprocess.Popen, suit: str = SUIT, timeout: float = 30.0) -> None:
+    """Until the server on ``port`` listens and subscribes to ``suit``'s raw samples."""
     import socket
 
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
+    def listening():
         if proc.poll() is not None:
             pytest.fail(f"server exited: {proc.stderr.read()[-2000:]}")
         with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                time.sleep(0.5)  # subscriptions declared right after listening
-                return
-        time.sleep(0.1)
-    pytest.fail("server did not listen in time")
+            return s.connect_ex(("127.0.0.1", port)) == 0
+
+    assert wait_for(listening, timeout), "server did not listen in time"
+    with probe(port) as z:
+        pub = z.declare_publisher(keys.imu(suit, "pelvis"))
+        assert wait_for(lambda: pub.matching_status.matching, timeout), "the server never subscribed"
+        pub.undeclare()
+
+
+def wait_fused(port: int, suit: str, samples: dict[str, int], timeout: float = 30.0) -> None:
+    """Until the server on ``port`` reports ``samples[segment]`` samples of every segment."""
+    with probe(port) as z:
+        def counts():
+            replies = query_status(z, f"bodycap/{suit}/status")
+            got = {g["name"]: g["samples"] for _, doc in replies if isinstance(doc, dict) for g in doc["segments"]}
+            return got if all(got.get(seg, 0) >= n for seg, n in samples.items()) else None
+
+        assert wait_for(counts, timeout, 0.2), f"the server has not fused everything: {samples}"
 
 
 def orientations(path: Path) -> dict[str, np.ndarray]:
@@ -112,13 +133,15 @@ def recorded(tmp_path_factory):
         conf = zenoh_config.build_config("server", listen=[f"tcp/127.0.0.1:{own}"])
         with zenoh.open(conf) as z:
             sub = z.declare_subscriber(keys.imu_pattern(SUIT), on_sample)
-            time.sleep(0.3)
             node = bodycap("node", "sim", "--suit", SUIT, "--duration", "6", "--batch", "5",
                            "--zenoh-connect", f"tcp/127.0.0.1:{port}", "--zenoh-connect", f"tcp/127.0.0.1:{own}")
             _, node_err = node.communicate(timeout=60)
             assert node.returncode == 0, node_err
-            time.sleep(1.0)
+            per_segment = int(node_err.split(":")[1].split()[0])  # "bodycap node sim: N samples per segment published"
+            assert wait_for(lambda: len(seen) == 15 and all(len(v) * 5 >= per_segment for v in seen.values())), \
+                {k: len(v) for k, v in seen.items()}
             sub.undeclare()
+        wait_fused(port, SUIT, {seg: per_segment for seg in seen})
     finally:
         server_err = stop(server)
     assert server.returncode == 0, server_err[-3000:]
@@ -129,16 +152,16 @@ def recorded(tmp_path_factory):
 
 def test_every_published_raw_sample_is_in_the_session_file(recorded):
     path, seen, node_err, _ = recorded
-    assert sessions.is_complete(path), "the server closes its sessions on exit"
+    assert session_reader.is_complete(path), "the server closes its sessions on exit"
     per_segment = int(node_err.split(":")[1].split()[0])  # "bodycap node sim: N samples per segment published"
     assert per_segment >= 500
     got: dict[str, list[bytes]] = {}
-    for topic, msg in sessions.iter_messages(path, prefixes=("/raw/",)):
+    for topic, msg in session_reader.iter_messages(path, prefixes=("/raw/",)):
         got.setdefault(topic[5:], []).append(msg.data)
     assert len(got) == 15 and set(got) == set(seen)
     for seg in got:
         assert got[seg] == seen[seg], f"{seg}: recorded payloads differ from the published ones"
-    data = sessions.load_session(path, frames=False, orientations=False)
+    data = load.load_session(path, frames=False, orientations=False)
     for seg, s in data.segments.items():
         assert list(s.seq) == list(range(per_segment)), f"{seg}: sequence numbers"
 
@@ -165,7 +188,8 @@ def test_the_real_runtime_writes_foxglove_channels_and_events(recorded):
 
 
 def test_replay_through_a_fresh_server_yields_the_same_fused_orientations(recorded):
-    path, _, _, tmp = recorded
+    path, seen, node_err, tmp = recorded
+    per_segment = int(node_err.split(":")[1].split()[0])  # "bodycap node sim: N samples per segment published"
     port = free_port()
     server = serve(port, tmp / "b")
     try:
@@ -173,7 +197,7 @@ def test_replay_through_a_fresh_server_yields_the_same_fused_orientations(record
         player = bodycap("replay", str(path), "--speed", "2", "--zenoh-connect", f"tcp/127.0.0.1:{port}")
         _, err = player.communicate(timeout=60)
         assert player.returncode == 0, err
-        time.sleep(1.0)
+        wait_fused(port, SUIT, {seg: per_segment for seg in seen})
     finally:
         server_err = stop(server)
     files = list((tmp / "b").glob(f"{SUIT}_*.mcap"))
@@ -190,7 +214,7 @@ def test_reprocessing_with_the_live_settings_gives_the_live_orientations(recorde
 
     path, *_ = recorded
     live = orientations(path)
-    est = reprocess.estimate(sessions.load_session(path, frames=False, orientations=False))
+    est = reprocess.estimate(load.load_session(path, frames=False, orientations=False))
     for seg, q_live in live.items():
         q = est.q[seg][4::5][: len(q_live)]  # the live server records the last sample of each 5-sample batch
         assert q.shape == q_live.shape
@@ -209,14 +233,19 @@ def test_sigkilled_server_loses_at_most_about_a_second_and_the_file_recovers(tmp
                 (time.monotonic(), bytes(sample.payload.to_bytes())))
 
     try:
-        wait_listening(port, server)
+        wait_listening(port, server, "kill")
         conf = zenoh_config.build_config("server", listen=[f"tcp/127.0.0.1:{own}"])
         with zenoh.open(conf) as z:
             z.declare_subscriber(keys.imu_pattern("kill"), on_sample)
             node = bodycap("node", "sim", "--suit", "kill", "--segments", "pelvis,thigh_l,shank_l",
-                           "--duration", "8", "--batch", "5", "--zenoh-connect", f"tcp/127.0.0.1:{port}",
+                           "--duration", "30", "--batch", "5", "--zenoh-connect", f"tcp/127.0.0.1:{port}",
                            "--zenoh-connect", f"tcp/127.0.0.1:{own}")
-            time.sleep(4.5)
+
+            def streamed(seconds):  # batches of 5 samples at 100 Hz: 20 per second
+                with lock:
+                    return len(seen) == 3 and all(len(v) >= 20 * seconds for v in seen.values())
+
+            assert wait_for(lambda: streamed(4.5), 60.0), "the node did not stream 4.5 s of data"
             server.send_signal(signal.SIGKILL)
             killed_at = time.monotonic()
             server.wait(10)
@@ -227,9 +256,9 @@ def test_sigkilled_server_loses_at_most_about_a_second_and_the_file_recovers(tmp
             server.kill()
         server.communicate()
     (path,) = list((tmp_path / "k").glob("kill_*.mcap"))
-    assert not sessions.is_complete(path)
+    assert not session_reader.is_complete(path)
     got: dict[str, list[bytes]] = {}
-    for topic, msg in sessions.iter_messages(path, prefixes=("/raw/",)):
+    for topic, msg in session_reader.iter_messages(path, prefixes=("/raw/",)):
         got.setdefault(topic[5:], []).append(msg.data)
     assert set(got) == {"pelvis", "thigh_l", "shank_l"}
     for seg, recorded in got.items():

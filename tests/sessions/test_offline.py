@@ -13,6 +13,7 @@ from mcap.reader import make_reader
 
 from server.offline import analyze
 from server.offline import reprocess
+from server.session import load, reader
 from server.session import store as sessions
 from server.commands import analyze as analyze_cmd
 from server.commands import export as export_cmd
@@ -42,7 +43,7 @@ def recovered(session_file, tmp_path_factory):
     cut = d / session_file.name
     data = session_file.read_bytes()
     cut.write_bytes(data[: int(len(data) * 0.8)])
-    assert not sessions.is_complete(cut)
+    assert not reader.is_complete(cut)
     report = sessions.recover(cut)
     assert not report.source_complete and report.bytes_lost > 0
     return cut.with_name(f"{cut.stem}.recovered.mcap")
@@ -66,7 +67,7 @@ def test_reprocess_writes_a_new_session_with_frames_and_the_raw_payloads_bit_for
     assert all(s == "ok" for s in status[-1].values()) and len(status) < 10
     joints = [json.loads(m.data) for _, m in new["/joints"]]
     assert 40 < max(j["joints"]["knee_l"]["degrees"][0] for j in joints[400:]) < 90  # walking knee flexion
-    frames = sessions.load_session(out, orientations=False).frames  # readers rebuild the frames
+    frames = load.load_session(out, orientations=False).frames  # readers rebuild the frames
     assert len(frames) == len(joints) and all(s["status"] == "ok" for s in frames[-1]["segments"].values())
     assert [f["joints"]["knee_l"]["degrees"] for f in frames] == [j["joints"]["knee_l"]["degrees"] for j in joints]
     assert frames[-1]["joints"]["knee_l"]["convention"] and frames[-1]["joints"]["knee_l"]["names"][0] == "flexion"
@@ -82,7 +83,7 @@ def test_reprocess_with_another_method_and_parameters(session_file, tmp_path):
     b = reprocess.run(session_file, tmp_path / "b.mcap", params={"acc_noise": 0.1}, calibration="recorded")
     assert a.method == "two-stage-ekf-offline" and a.frames > 190
     assert b.params == {"acc_noise": 0.1}
-    frame = sessions.load_session(tmp_path / "a.mcap", orientations=False).frames[-1]
+    frame = load.load_session(tmp_path / "a.mcap", orientations=False).frames[-1]
     assert all(s["status"] == "uncalibrated" for s in frame["segments"].values())
 
 
@@ -158,3 +159,22 @@ def test_export_uses_recorded_frames_when_the_file_has_them(session_file, tmp_pa
     assert rows[0][0] == "time_s" and len(rows) - 1 == len(messages(re_file)["/skeleton"])
     values = np.array(rows[1:], dtype=float)
     assert np.all(np.isfinite(values))
+
+
+def test_segment_series_holds_a_late_segments_first_value_and_a_gaps_last_value(tmp_path):
+    q_first = [0.8, 0.6, 0.0, 0.0]
+    q_later = [0.0, 0.0, 0.6, 0.8]
+    frames = []
+    for i in range(6):  # forearm_r absent from frames 0-1 and 4
+        segs = {"torso": {"orientation": [1.0, 0.0, 0.0, 0.0]}}
+        if i in (2, 3):
+            segs["forearm_r"] = {"orientation": q_first if i == 2 else q_later}
+        elif i == 5:
+            segs["forearm_r"] = {"orientation": q_first}
+        frames.append({"suit": "s", "seq": i, "time": i / 100, "segments": segs})
+    data = load.SessionData(path=tmp_path / "s_20260101T000000Z.mcap", metadata={}, segments={},
+                            frames=frames, events=[], orientations={})
+    t, q, model, source = reprocess.segment_series(data, preset="arm")
+    assert source == "recorded frames" and t.tolist() == [i / 100 for i in range(6)]
+    assert q["forearm_r"].tolist() == [q_first, q_first, q_first, q_later, q_later, q_first]
+    assert q["torso"].tolist() == [[1.0, 0.0, 0.0, 0.0]] * 6

@@ -1,4 +1,4 @@
-"""Reading session files: ``sessions.iter_messages`` through the indexes gives what the record scan gives.
+"""Reading session files: ``reader.iter_messages`` through the indexes gives what the record scan gives.
 
 A complete file is read through its summary's chunk indexes and the message indexes; whatever
 those do not account for (no summary, messages outside chunks, no message indexes) is scanned
@@ -14,6 +14,7 @@ import pytest
 from mcap.writer import CompressionType, IndexType, Writer
 
 from server.offline import reprocess
+from server.session import reader
 from server.session import store as sessions
 from tests.sessions.helpers import simulated_session
 
@@ -22,20 +23,20 @@ def _both(path, topics=None, prefixes=()):
     """(messages, metadata, channels, complete) of iter_messages and of the record scan."""
     out = []
     for read in ("auto", "scan"):
-        meta, chans, result = {}, {}, sessions.ScanResult()
+        meta, chans, result = {}, {}, reader.ScanResult()
         if read == "auto":
-            got = list(sessions.iter_messages(path, topics, prefixes, metadata=meta, result=result, channels=chans))
+            got = list(reader.iter_messages(path, topics, prefixes, metadata=meta, result=result, channels=chans))
         else:
             def want(t):
                 return (topics is None and not prefixes) or bool(topics and t in topics) or \
                     bool(prefixes and t.startswith(prefixes))
-            got = list(sessions._scan_messages(path, want, meta, result, chans))
+            got = list(reader._scan_messages(path, want, meta, result, chans))
         out.append((got, meta, {t: m for t, m in chans.items() if any(t == g for g, _ in got)}, result.complete))
     return out
 
 
 def _uses_indexes(path):
-    plan = sessions._indexed_plan(path, lambda t: True)
+    plan = reader._indexed_plan(path, lambda t: True)
     assert plan is not None
     plan.close()
 
@@ -62,7 +63,7 @@ def test_a_reprocessed_file_reads_alike_and_keeps_its_channel_metadata(recorded,
 
 
 def test_files_the_indexes_do_not_cover_fall_back_to_the_scan(recorded, tmp_path):
-    messages = list(sessions.iter_messages(recorded))
+    messages = list(reader.iter_messages(recorded))
     cases = {"unchunked": dict(use_chunking=False), "no message indexes": dict(index_types=IndexType.CHUNK),
              "no summary": dict(use_statistics=False, index_types=IndexType.NONE)}
     for name, options in cases.items():
@@ -78,9 +79,9 @@ def test_files_the_indexes_do_not_cover_fall_back_to_the_scan(recorded, tmp_path
                 w.add_message(cids[topic], msg.log_time, msg.data, msg.publish_time, msg.sequence)
             w.add_metadata("bodycap.labels", {"subject": "x"})
             w.finish()
-        assert sessions._indexed_plan(path, lambda t: True) is None, name  # then it is scanned
+        assert reader._indexed_plan(path, lambda t: True) is None, name  # then it is scanned
         meta = {}
-        got = [(t, m.data) for t, m in sessions.iter_messages(path, metadata=meta)]
+        got = [(t, m.data) for t, m in reader.iter_messages(path, metadata=meta)]
         assert got == [(t, m.data) for t, m in messages] and meta["bodycap.labels"] == {"subject": "x"}, name
 
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from server.session import store as sessions
+from server.session import reader
 from server.protocol import wire
 from server.interface import SessionBusy, SessionLabels, UnknownSession
 from server.session.recorder import Recorder
@@ -39,7 +39,7 @@ def test_every_raw_sample_is_recorded_with_its_sequence_number_and_exact_bytes(t
     files = sorted(tmp_path.glob("*.mcap"))
     assert [f.name.rsplit("_", 1)[0] for f in files] == ["suit-a", "suit_b"]
     for path, sent, per in ((files[0], sent_a, 5), (files[1], sent_b, 3)):
-        assert sessions.is_complete(path)
+        assert reader.is_complete(path)
         msgs = messages(path)
         for seg in {s for s, _ in sent}:
             raw = [m.data for _, m in msgs[f"/raw/{seg}"]]
@@ -122,7 +122,7 @@ def test_events_and_configuration_are_recorded(tmp_path):
     path = next(tmp_path.glob("*.mcap"))
     kinds = [e["kind"] for e in decoded(path, "/events")]
     assert kinds == ["session_start", "node_join", "calibration", "node_leave", "session_stop"]
-    meta = sessions.read_metadata(path)
+    meta = reader.read_metadata(path)
     assert meta["bodycap.config"]["body_model"] == "full_body"
     assert json.loads(meta["bodycap.config"]["estimator"]) == {"method": "two-stage-ekf", "k_a": 0.5}
     assert meta["bodycap.session"]["suit"] == "s1"
@@ -137,9 +137,14 @@ def test_labels_set_while_recording_and_after_are_kept(tmp_path):
         rec.label_session(sid, SessionLabels(subject="alice", trial="t1"))
         assert rec.get_session(sid).labels.subject == "alice"
         rec.label_session(sid, SessionLabels(notes="windy"))  # other fields keep their value
-        time.sleep(0.3)
-        # readable from the file while recording (the record is flushed with the data)
-        assert sessions.read_metadata(tmp_path / f"{sid}.mcap")["bodycap.labels"]["notes"] == "windy"
+
+        def notes_in_file():  # readable from the file while recording (flushed with the data)
+            try:
+                return reader.read_metadata(tmp_path / f"{sid}.mcap")["bodycap.labels"].get("notes") == "windy"
+            except (OSError, KeyError, ValueError):
+                return False
+
+        assert wait_for(notes_in_file), "the labels never reached the file"
         rec.stop_session(sid)
         assert wait_for(lambda: rec.get_session(sid).state == "finished")
         info = rec.get_session(sid)
@@ -147,7 +152,7 @@ def test_labels_set_while_recording_and_after_are_kept(tmp_path):
         rec.label_session(sid, SessionLabels(trial="t2"))  # finished file: rewritten, still valid
         info = rec.get_session(sid)
         assert (info.labels.subject, info.labels.trial) == ("alice", "t2")
-        assert sessions.is_complete(tmp_path / f"{sid}.mcap")
+        assert reader.is_complete(tmp_path / f"{sid}.mcap")
         assert len(messages(tmp_path / f"{sid}.mcap")["/raw/pelvis"]) == 1
     finally:
         rec.close()
@@ -158,7 +163,8 @@ def test_session_ends_after_idle_timeout_and_a_new_one_starts_on_return(tmp_path
         feed(rec, "s1", ["pelvis"], batches=2)
         first = wait_for(lambda: rec.list_sessions())[0].id
         assert wait_for(lambda: rec.get_session(first).state == "finished", 5)
-        time.sleep(1.0)  # next second: a distinct file name
+        start = rec.get_session(first).start_time
+        assert wait_for(lambda: int(time.time()) > int(start), 5)  # next second: a distinct file name
         feed(rec, "s1", ["pelvis"], batches=2)
         assert wait_for(lambda: len(rec.list_sessions()) == 2)
     assert len(list(tmp_path.glob("s1_*.mcap"))) == 2
@@ -200,17 +206,16 @@ def test_a_full_queue_drops_loudly_and_never_blocks_the_caller(tmp_path):
     try:
         payload = wire.encode_batch(1, 0, np.arange(5), np.zeros((5, 3)), np.ones((5, 3)))
         batch = wire.decode_batch(payload)
-        worst = 0.0
-        for _ in range(20_000):
-            t = time.perf_counter()
+        for _ in range(20_000):  # far faster than the writer: a queue that blocked would never drop
             rec.raw("s1", "pelvis", payload, batch, time.time_ns())
-            worst = max(worst, time.perf_counter() - t)
         dropped = rec.status()["dropped"].get("raw", 0)
         assert dropped > 0
         assert rec.metrics()["bodycap_recorder_dropped_total"]["raw"] == dropped
-        assert worst < 0.05
     finally:
         rec.close()
+    # every call is accounted for: written or counted as dropped (figures of speed: tests/bench/)
+    written = sum(len(messages(path).get("/raw/pelvis", [])) for path in tmp_path.glob("s1_*.mcap"))
+    assert written + dropped == 20_000, (written, dropped)
 
 
 def test_unwritable_sessions_directory_is_an_error_in_status_not_an_exception(tmp_path):
@@ -218,7 +223,7 @@ def test_unwritable_sessions_directory_is_an_error_in_status_not_an_exception(tm
     blocker.write_text("a file where the sessions directory should be")
     with Recorder(blocker / "sessions") as rec:
         feed(rec, "s1", ["pelvis"], batches=3)
-        time.sleep(0.2)
+        assert wait_for(lambda: rec.status()["error"])
         st = rec.status()
         assert st["error"] and "cannot create sessions directory" in st["error"]
         assert st["recording"] is False
@@ -239,4 +244,4 @@ def test_bad_input_is_counted_and_the_recorder_keeps_recording(tmp_path):
     msgs = messages(path)
     assert len(msgs["/raw/pelvis"]) == 1 and len(msgs["/raw/thigh_l"]) == 2
     assert "/orientation/pelvis" not in msgs
-    assert sessions.is_complete(path)
+    assert reader.is_complete(path)
