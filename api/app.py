@@ -2,12 +2,11 @@
 
 :func:`create_app` is the only way the server builds its HTTP layer.  The app reads the
 runtime only through :class:`server.interface.RuntimeView` (and recordings only through the
-``SessionStore`` protocol); it must never import filters, zenoh or the recorder.
+``SessionService`` protocol); it must never import filters, zenoh or the recorder.
 """
 
 from __future__ import annotations
 
-import importlib.util
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
@@ -16,15 +15,15 @@ from fastapi.middleware.cors import CORSMiddleware
 from api import errors
 from api.auth import AuthSettings
 from api.metrics import RequestCounter
-from api.routers import body, calibration, health, metrics, streams, suits
+from api.routers import body, calibration, health, metrics, sessions as sessions_routes, streams, suits
 from api.static import mount_viewer
 from api.streaming import FrameHub
-from server.interface import RuntimeView
+from server.interface import RuntimeView, SessionService
 
 PREFIX = "/api/v1"
 
 
-def create_app(view: RuntimeView, *, sessions=None, admin_token: str | None = None,
+def create_app(view: RuntimeView, *, sessions: SessionService | None = None, admin_token: str | None = None,
                read_token: str | None = None, demo: bool = False,
                cors_origins: tuple[str, ...] | list[str] = (),
                stall_timeout_s: float = 5.0) -> FastAPI:
@@ -61,11 +60,8 @@ def create_app(view: RuntimeView, *, sessions=None, admin_token: str | None = No
     app.state.http_counts = {}
     errors.install(app)
 
-    for module in (health, suits, calibration, body, streams):
+    for module in (health, suits, calibration, body, streams, sessions_routes):  # sessions: 503 without a store
         app.include_router(module.router, prefix=PREFIX)
-    if importlib.util.find_spec("api.sessions") is not None:
-        from api.sessions import sessions_router  # answers 503 while no store is configured
-        app.include_router(sessions_router(sessions), prefix=PREFIX)
     app.include_router(metrics.router)
     mount_viewer(app)
 

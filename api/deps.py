@@ -1,4 +1,4 @@
-"""Shared state of the app as FastAPI dependencies (the runtime view, the frame hub).
+"""Shared state of the app as FastAPI dependencies (the runtime view, the frame hub, the sessions).
 
 Route functions get what they need from here instead of from globals; this module must never
 hold state of its own.
@@ -13,8 +13,8 @@ from fastapi import Depends, Path, Request
 from api.errors import ApiError
 from api.models import ErrorBody
 from api.streaming import FrameHub
-from server.interface import RuntimeView
-from server.schemas import NAME_PATTERN
+from server.interface import RuntimeView, SessionService
+from server.protocol.keys import NAME_CHARS, NAME_MAX_LEN, NAME_PATTERN
 
 
 def get_view(request: Request) -> RuntimeView:
@@ -25,19 +25,22 @@ def get_hub(request: Request) -> FrameHub:
     return request.app.state.hub
 
 
-def get_sessions(request: Request):
-    """The session store (``server.interface.SessionStore``); 503 when recording is off."""
-    store = request.app.state.sessions
+def get_sessions(request: Request) -> SessionService:
+    """The recorded sessions (``server.interface.SessionService``); 503 when the server records none."""
+    store = getattr(request.app.state, "sessions", None)
     if store is None:
         raise ApiError(503, "sessions_unavailable",
-                       "this server does not record sessions (started without a session store)")
+                       "this server does not record sessions (started without a sessions directory)")
     return store
 
 
 View = Annotated[RuntimeView, Depends(get_view)]
 Hub = Annotated[FrameHub, Depends(get_hub)]
-SuitName = Annotated[str, Path(pattern=NAME_PATTERN, max_length=64, description="suit name, [a-z0-9_-]+")]
-SegmentName = Annotated[str, Path(pattern=NAME_PATTERN, max_length=64, description="segment name, [a-z0-9_-]+")]
+Sessions = Annotated[SessionService, Depends(get_sessions)]
+_NAME_RULE = f"1–{NAME_MAX_LEN} of [{NAME_CHARS}]"
+SuitName = Annotated[str, Path(pattern=NAME_PATTERN, max_length=NAME_MAX_LEN, description=f"suit name, {_NAME_RULE}")]
+SegmentName = Annotated[str, Path(pattern=NAME_PATTERN, max_length=NAME_MAX_LEN,
+                                  description=f"segment name, {_NAME_RULE}")]
 
 #: OpenAPI documentation of the error answers, per kind of route
 ERR_READ = {401: {"model": ErrorBody, "description": "read token required"},

@@ -12,7 +12,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from server.schemas import CalibrationPose, SegmentPose, SegmentStats
+from server.schemas import (MAX_HEIGHT_M, MIN_HEIGHT_M, NAME_MAX_LEN, NAME_PATTERN, CalibrationPose, SegmentPose,
+                            SegmentStats)
 
 
 class ErrorBody(BaseModel):
@@ -47,11 +48,13 @@ class BodyModelSpec(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     preset: str = Field(
-        pattern=r"^[a-z0-9_-]{1,64}$",
+        pattern=NAME_PATTERN,
+        max_length=NAME_MAX_LEN,
         description="body model preset: full_body, lower_body, upper_body or arm",
         examples=["full_body"],
     )
-    height_m: float = Field(gt=0.5, le=2.6, description="subject height in metres")
+    height_m: float = Field(ge=MIN_HEIGHT_M, le=MAX_HEIGHT_M,
+                            description=f"subject height in metres, {MIN_HEIGHT_M:g}–{MAX_HEIGHT_M:g}")
 
 
 class SegmentDetail(BaseModel):

@@ -6,12 +6,13 @@ event loop once (``call_soon_threadsafe``) and offers it to every subscriber of 
 
 * **credit mode** (a client that acknowledges, see docs/api.md): at most ``window`` frames are
   sent and not yet acknowledged; while the window is full only the newest frame is kept;
-* **without the client's cooperation**: before each send the transport's write buffer and the
-  socket's unsent kernel queue (SIOCOUTQ) are checked; when the write buffer is not empty or
-  more than ``UNSENT_LIMIT_BYTES`` wait for the peer (its receive buffer is full: the client is
-  not reading) only the newest frame is kept; the kernel send buffer of each stream socket is
-  kept small; a client that stays blocked for ``stall_timeout_s`` is disconnected by the
-  watchdog.
+* **without the client's cooperation**: a client that does not take what it is sent is seen
+  through :func:`client_backed_up` — the asyncio transport holds bytes the kernel would not
+  take (``transport.get_write_buffer_size()``, every platform); the kernel send buffer of each
+  stream socket is kept small (``SO_SNDBUF``) so that happens early.  Where the transport
+  cannot be found (:func:`find_transport` gives ``None``: another ASGI server) a send that
+  does not complete stands for the same thing.  Either way only the newest frame is kept, and
+  a client that stays blocked for ``stall_timeout_s`` is disconnected by the watchdog.
 
 This module must never block the event loop, never wait on a client without a bound, and never
 let one client's slowness delay another's frames.
@@ -20,12 +21,9 @@ let one client's slowness delay another's frames.
 from __future__ import annotations
 
 import asyncio
-import fcntl
 import json
 import logging
 import socket
-import struct
-import termios
 import time
 from bisect import bisect_left
 from collections import deque
@@ -40,11 +38,10 @@ log = logging.getLogger("bodycap.api.streams")
 LATENCY_BUCKETS = (0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5)
 
 MAX_WINDOW = 64
-STREAM_SNDBUF_BYTES = 64 * 1024
-#: bytes the peer has not yet taken into its kernel (SIOCOUTQ) above which a client counts as
-#: not keeping up (on loopback this is ~0 while the client's receive buffer has room; on a real
-#: network it also holds the bytes in flight, hence the margin)
-UNSENT_LIMIT_BYTES = 64 * 1024
+#: ``SO_SNDBUF`` asked for on each stream socket: once a client stops reading, this much (Linux
+#: doubles the figure for its bookkeeping: about 50 KiB of frames on loopback) waits in the
+#: kernel before the transport starts buffering and the client counts as backed up
+STREAM_SNDBUF_BYTES = 32 * 1024
 
 
 class Outgoing:
@@ -92,10 +89,12 @@ class StreamStats:
 
 
 def find_transport(send: Callable) -> asyncio.Transport | None:
-    """The asyncio transport behind an ASGI ``send`` callable of uvicorn, if it can be found.
+    """The asyncio transport behind an ASGI ``send`` callable, when it can be found.
 
-    uvicorn passes its protocol's bound ``send``; Starlette/FastAPI may wrap it in closures.
-    Returns ``None`` (and the subscriber relies on the send watchdog alone) when not found.
+    ASGI gives an application no handle on its connection; this is the one place that looks
+    for it, and only uvicorn's layout is known: its protocol's bound ``send``, possibly wrapped
+    in closures by Starlette's middleware.  ``None`` elsewhere — the streams then detect a
+    client that stopped reading by its blocked sends (see the module docstring).
     """
     seen = 0
     todo = [send]
@@ -104,7 +103,7 @@ def find_transport(send: Callable) -> asyncio.Transport | None:
         seen += 1
         owner = getattr(obj, "__self__", None)
         transport = getattr(owner, "transport", None)
-        if transport is not None and hasattr(transport, "get_write_buffer_size"):
+        if transport is not None and hasattr(transport, "get_write_buffer_size"):  # asyncio or uvloop
             return transport
         for cell in getattr(obj, "__closure__", None) or ():
             try:
@@ -114,24 +113,16 @@ def find_transport(send: Callable) -> asyncio.Transport | None:
     return None
 
 
-def socket_fd(transport: asyncio.Transport | None) -> int | None:
+def client_backed_up(transport: asyncio.Transport | None) -> bool:
+    """Whether a client is not taking what it is sent: its transport holds bytes the kernel's
+    send buffer had no room for.  ``False`` without a transport (the sender then goes by its
+    blocked sends alone)."""
     if transport is None:
-        return None
-    sock = transport.get_extra_info("socket")
+        return False
     try:
-        return sock.fileno() if sock is not None else None
-    except (OSError, ValueError):
-        return None
-
-
-def unsent_bytes(fd: int | None) -> int:
-    """Bytes in the kernel send queue not yet acknowledged by the peer (0 when unknown)."""
-    if fd is None or fd < 0:
-        return 0
-    try:
-        return struct.unpack("i", fcntl.ioctl(fd, termios.TIOCOUTQ, b"\0\0\0\0"))[0]
-    except OSError:
-        return 0
+        return transport.get_write_buffer_size() > 0
+    except (AttributeError, RuntimeError, OSError):  # a transport closing under us
+        return False
 
 
 def shrink_send_buffer(transport: asyncio.Transport | None, size: int = STREAM_SNDBUF_BYTES) -> None:
@@ -167,10 +158,10 @@ class Subscriber:
         self.closed = False
         self.close_reason = "client"
         self.transport = transport
-        self.fd = socket_fd(transport)
         self.last_time = float("-inf")
         self.last_seq = -1
         self.send_started: float | None = None
+        self.sending = False  # a WebSocket send is in progress (it returns at once unless blocked)
         self.blocked_since: float | None = None
         self.sent = 0
 
@@ -185,6 +176,8 @@ class Subscriber:
         self.pending.append(item)
         if self.credit_mode and len(self.inflight) >= self.window:
             self._keep_newest("credit")  # the window is full: only the newest frame waits
+        elif self.sending:
+            self._keep_newest("write_buffer")  # the last send has not completed: the client is behind
         elif len(self.pending) > self.queue_len:
             self.pending.popleft()
             self.hub.stats.frames_dropped["queue"] += 1
@@ -239,9 +232,7 @@ class Subscriber:
         if self.credit_mode and len(self.inflight) >= self.window:
             self._keep_newest("credit")
             return None
-        transport = self.transport
-        if transport is not None and (transport.get_write_buffer_size() > 0
-                                      or unsent_bytes(self.fd) > UNSENT_LIMIT_BYTES):
+        if client_backed_up(self.transport):
             self._keep_newest("write_buffer")
             if self.blocked_since is None:
                 self.blocked_since = time.monotonic()
@@ -270,7 +261,11 @@ class Subscriber:
             if self.credit_mode:
                 self.inflight.append(item.seq)  # before the send: its ack may come right after
             self.send_started = loop.time()
-            await send_text(item.text_for(self.segments))
+            self.sending = True
+            try:
+                await send_text(item.text_for(self.segments))
+            finally:
+                self.sending = False
             self.send_started = None
             self.sent += 1
             stats.frames_sent[self.kind] += 1

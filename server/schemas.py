@@ -3,7 +3,8 @@
 These models are the single source of the schema of everything the server publishes: the
 skeleton frame (zenoh ``bodycap/<suit>/pose``, WebSocket, SSE, REST), the per-segment
 orientation message, the suit status (zenoh ``bodycap/<suit>/status`` queryable and
-``GET /api/v1/suits``) and the calibration report.  The HTTP layer (``api/``) imports them
+``GET /api/v1/suits``), the calibration report and a session's analysis
+(``GET /api/v1/sessions/{id}/analysis``).  The HTTP layer (``api/``) imports them
 from here; this module must never import ``api``, zenoh or any filter code.
 """
 
@@ -99,3 +100,55 @@ class CalibrationReport(BaseModel):
     pose: CalibrationPose
     time: float
     segments: list[SegmentCalibrationQuality]
+
+
+# --- Session analysis (``GET /api/v1/sessions/{id}/analysis``, ``server.offline.analyze.summary``) --
+
+
+class JointAngleRange(BaseModel):
+    """Range of motion of one named angle of one joint over a session (calibrated frames only)."""
+
+    joint: str
+    angle: str = Field(description="the angle's name in its decomposition, e.g. flexion")
+    convention: str = Field(description="the decomposition, e.g. 'ZXY intrinsic (ISB knee)'")
+    min_deg: float
+    max_deg: float
+    range_of_motion_deg: float = Field(description="max_deg − min_deg")
+    mean_deg: float
+    peak_abs_deg: float
+    mean_abs_velocity_dps: float = Field(description="mean |angular velocity|, degrees/s")
+    peak_abs_velocity_dps: float
+
+
+class SegmentDataQuality(BaseModel):
+    """Data quality of one segment's raw samples over a session."""
+
+    segment: str
+    samples: int = Field(description="samples received")
+    expected: int = Field(description="samples expected from the sequence numbers")
+    dropped: int
+    dropped_pct: float
+    gaps: int = Field(description="intervals longer than 3 nominal sample periods")
+    longest_gap_s: float
+    rate_hz: float = Field(description="measured sample rate")
+    bad_batches: int = Field(description="recorded payloads that could not be decoded")
+    mag_present: bool = Field(description="the node sent magnetometer readings")
+    mag_disturbed_pct: float = Field(description="share of samples flagged magnetically disturbed")
+    mag_episodes: int = Field(description="runs of consecutive disturbed samples")
+    frames_ok_pct: float | None = Field(default=None,
+                                        description="share of frames showing the segment ok (none without frames)")
+
+
+class SessionAnalysis(BaseModel):
+    """Analytics of one session: per joint range of motion, per segment data quality."""
+
+    session: str = Field(description="session id")
+    suit: str
+    duration_s: float
+    complete_file: bool = Field(description="false for a file without summary (interrupted recording)")
+    source: Literal["recorded frames", "reprocessed"] = Field(
+        description="where the joint angles come from: the recorded frames, or raw samples reprocessed")
+    joints: list[JointAngleRange]
+    segments: list[SegmentDataQuality]
+    labels: dict[str, str] = Field(default_factory=dict, description="the session's labels that are set")
+    notes: list[str] = Field(default_factory=list, description="caveats of this analysis, in words")

@@ -24,7 +24,7 @@ from api.deps import ERR_SUIT, Hub, SuitName, View
 from api.errors import ApiError, unknown_suit
 from api.streaming import MAX_WINDOW, find_transport, shrink_send_buffer
 from server.interface import UnknownSuit
-from server.protocol.keys import NAME_RE
+from server.protocol.keys import NAME_CHARS, NAME_MAX_LEN, NAME_RE
 
 router = APIRouter(tags=["streams"])
 
@@ -93,7 +93,7 @@ async def stream(websocket: WebSocket, suit: str) -> None:
     hub, view = app.state.hub, app.state.view
     error = check_read(app.state.auth, token_from(websocket.headers, websocket.query_params))
     if error is None and not NAME_RE.match(suit):
-        error = ApiError(422, "invalid_request", "suit names are [a-z0-9_-]+")
+        error = ApiError(422, "invalid_request", f"suit names are 1–{NAME_MAX_LEN} of [{NAME_CHARS}]")
     options = None
     if error is None:
         q = websocket.query_params

@@ -2,7 +2,11 @@
 
 It implements :class:`server.interface.RuntimeView` with a thread producing frames at a fixed
 rate (segments swinging on sines) so the API can be exercised in isolation from the filter
-pipeline.  It must never be used by the server itself; end-to-end tests use the real runtime.
+pipeline.  Its refusals are the real runtime's (unknown suit, unknown preset, a height outside
+the one range, calibration refused) — ``test_api_conformance.py`` holds it to
+``server.live.runtime.Runtime``.  One scripted difference: a T-pose is always refused (the
+subject is "moving"), so the API's 409 path has something to answer.  It must never be used by
+the server itself; end-to-end tests use the real runtime.
 """
 
 from __future__ import annotations
@@ -11,13 +15,16 @@ import math
 import threading
 import time
 
-from server.interface import CalibrationRefused, UnknownSuit
-from server.schemas import (CalibrationReport, JointAngles, SegmentCalibrationQuality, SegmentPose,
-                            SegmentStats, SkeletonFrame, SuitStatus)
+from typing import Callable, get_args
+
+from server.interface import CalibrationRefused, FrameListener, UnknownSuit
+from server.schemas import (MAX_HEIGHT_M, MIN_HEIGHT_M, CalibrationPose, CalibrationReport, JointAngles,
+                            SegmentCalibrationQuality, SegmentPose, SegmentStats, SkeletonFrame, SuitStatus)
+from skeleton import PRESETS
 
 SEGMENTS = ("pelvis", "torso", "head", "upper_arm_l", "upper_arm_r", "forearm_l", "forearm_r",
             "hand_l", "hand_r", "thigh_l", "thigh_r", "shank_l", "shank_r", "foot_l", "foot_r")
-PRESETS = ("full_body", "lower_body", "upper_body", "arm")
+POSES = get_args(CalibrationPose)
 
 
 class SyntheticView:
@@ -103,7 +110,7 @@ class SyntheticView:
         self._check(suit)
         return self._latest[suit]
 
-    def add_frame_listener(self, listener):
+    def add_frame_listener(self, listener: FrameListener) -> Callable[[], None]:
         self._listeners.append(listener)
 
         def remove() -> None:
@@ -111,12 +118,19 @@ class SyntheticView:
                 self._listeners.remove(listener)
         return remove
 
-    def calibrate(self, suit: str, pose) -> CalibrationReport:
+    def calibrate(self, suit: str, pose: CalibrationPose) -> CalibrationReport:
+        if pose not in POSES:
+            raise CalibrationRefused(f"unknown calibration pose {pose!r}: use {', '.join(POSES)}")
         self._check(suit)
         self.calibrate_calls.append((suit, pose))
         if pose == "t-pose":
             raise CalibrationRefused("subject is moving: hold still in the T-pose for 2 s and retry")
-        self._calibration[suit] = pose
+        if pose == "heading-reset":
+            if self._calibration[suit] is None:
+                raise CalibrationRefused(f"suit {suit} is not calibrated yet: calibrate in n-pose or "
+                                         f"t-pose first, then reset the heading")
+        else:
+            self._calibration[suit] = pose
         return CalibrationReport(suit=suit, pose=pose, time=time.time(),
                                  segments=[SegmentCalibrationQuality(segment=n, residual_tilt_deg=1.0,
                                                                      stillness_dps=0.5)
@@ -127,12 +141,18 @@ class SyntheticView:
         return self._body[suit]
 
     def set_body(self, suit: str, preset: str, height_m: float) -> None:
+        try:
+            height = float(height_m)
+        except (TypeError, ValueError):
+            raise ValueError(f"height must be a number of metres, got {height_m!r}") from None
+        if not (MIN_HEIGHT_M <= height <= MAX_HEIGHT_M):
+            raise ValueError(f"height {height} m is outside {MIN_HEIGHT_M:g}–{MAX_HEIGHT_M:g} m")
         self._check(suit)
         if preset not in PRESETS:
             raise ValueError(f"unknown body model preset {preset!r}; use one of {', '.join(PRESETS)}")
-        self._body[suit] = (preset, float(height_m))
+        self._body[suit] = (preset, height)
 
-    def metrics(self) -> dict:
+    def metrics(self) -> dict[str, float | dict[str, float]]:
         return {"samples_in_total": float(sum(self._seq.values()) * len(self.segment_names)),
                 "drops_by_reason_total": {"bad_magic": 0, "seq_gap": 0},
                 "filter_step_seconds": 2e-5, "weird": float("nan"),

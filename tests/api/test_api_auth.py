@@ -107,3 +107,20 @@ def test_cors_is_closed_by_default_and_opens_for_configured_origins(view, serve)
     assert r.status_code == 200 and r.headers["access-control-allow-origin"] == origin
     r = httpx.get(opened.url + "/api/v1/suits", headers={"Origin": "http://elsewhere.example"})
     assert "access-control-allow-origin" not in r.headers
+
+
+def test_an_unparsable_body_is_refused_before_auth_and_never_reaches_the_runtime(view, serve):
+    # FastAPI reads and decodes a JSON body before it runs the route's dependencies (auth among
+    # them): bytes that are not UTF-8 are a 400, text that is not JSON a 422, with or without
+    # credentials; a body that parses gets the auth answer first (docs/api.md, "Auth")
+    server = serve(view, admin_token=ADMIN)
+    url = server.url + CALIBRATE
+    json_type = {"content-type": "application/json"}
+    r = httpx.post(url, content=b"\xff\xfe{", headers=json_type)
+    assert r.status_code == 400 and r.json()["error"] == "bad_request"
+    assert httpx.post(url, content=b"\xff\xfe{", headers={**json_type, **bearer("wrong")}).status_code == 400
+    r = httpx.post(url, content=b'{"pose": ', headers=json_type)
+    assert r.status_code == 422 and r.json()["error"] == "invalid_request"
+    assert httpx.post(url, json={"pose": "lotus"}).status_code == 401  # parsed: auth comes first
+    assert httpx.post(url, json={"pose": "n-pose"}, headers=bearer("wrong")).status_code == 403
+    assert view.calibrate_calls == []
