@@ -3,6 +3,7 @@ histories, calibration matrices and frame assembly (in-process, no zenoh session
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
@@ -14,7 +15,8 @@ from estimators import quaternion as qt
 from server.protocol import wire
 from server.live.frames import MountMap, SegmentHistory
 from server.live.ingest import Ingest, SampleItem, WorkQueue
-from server.live.runtime import Runtime, RuntimeConfig
+from server.live.config import RuntimeConfig
+from server.live.runtime import Runtime
 from server.schemas import SkeletonFrame
 from skeleton.simulate import simulate_suit
 
@@ -55,7 +57,7 @@ def test_one_drain_with_many_samples_per_segment_fuses_like_sample_by_sample_ste
     reference = estimators.FilterBank(100.0, 0)
     for name, c in chunks.items():
         i = reference.add(1)
-        seg = rt._suits["s1"].segments[name]
+        seg = rt.registry.suits["s1"].segments[name]
         q_ref = None
         for k in range(len(c.t)):
             dt = 0.01
@@ -65,7 +67,7 @@ def test_one_drain_with_many_samples_per_segment_fuses_like_sample_by_sample_ste
         assert np.allclose(seg.history.latest, q_ref, atol=1e-9), name
         assert seg.samples == len(c.t)
     # one bank.step call per sample index, each advancing every segment at once
-    assert rt.step_calls == len(next(iter(chunks.values())).t)
+    assert rt.worker.step_calls == len(next(iter(chunks.values())).t)
 
 
 def test_segment_history_slerps_between_outputs_and_holds_at_both_ends():
@@ -313,24 +315,86 @@ def test_frames_with_non_finite_values_fall_back_to_pydantic_and_stay_valid_json
 
 
 def test_frame_thread_catches_up_after_a_stalled_tick_instead_of_skipping_frames():
-    rt = Runtime(None, RuntimeConfig(frame_rate_hz=100.0))
-    calls = []
+    from server.live.config import FRAME_BACKLOG_S
 
-    def tick(now_wall):  # every 10th tick stalls 25 ms (2.5 periods, within the 50 ms backlog)
-        calls.append(now_wall)
+    rate_hz = 100.0
+    period = 1.0 / rate_hz
+    rt = Runtime(None, RuntimeConfig(frame_rate_hz=rate_hz))
+    calls: list[float] = []
+    enough = threading.Event()
+
+    def tick(now_wall):  # every 10th tick stalls 25 ms (2.5 periods, within the backlog)
+        calls.append(time.perf_counter())
         if len(calls) % 10 == 0:
-            time.sleep(0.025)
+            time.sleep(0.025)  # the stall under test
+        if len(calls) >= 120:
+            enough.set()
         return []
 
     rt.tick = tick
+    t_start = time.perf_counter()  # the frame thread's schedule starts after this
     rt.start()
     try:
-        time.sleep(0.3)
-        n0, t0 = len(calls), time.perf_counter()
-        time.sleep(1.2)
-        n1, t1 = len(calls), time.perf_counter()
+        assert enough.wait(30.0), f"only {len(calls)} ticks in 30 s"
+        late = rt.ticker.frames_late
     finally:
-        rt.close()
-    rate = (n1 - n0) / (t1 - t0)
-    assert rate > 96.0, f"{rate:.1f} ticks/s, {rt.frames_late} skipped"  # skipping would give ~83
-    assert rt.frames_late == 0
+        rt.close()  # (wakes the thread early for one last tick: only the first 120 are checked)
+    calls = calls[:120]
+    assert late == 0, f"{late} ticks skipped after stalls within the backlog"
+    # tick k (1-based) is run for schedule slot k: never before its slot (the rate is never
+    # exceeded) and, catching up after each stall, never further behind than the backlog; a loop
+    # that restarted its schedule after a late tick would be 12 stalls x 2.5 = 30 slots behind
+    for k, t in enumerate(calls, start=1):
+        assert t >= t_start + k * period - 1e-4, f"tick {k} ran before its slot"
+    behind = (calls[-1] - t_start) / period - len(calls)
+    assert behind <= FRAME_BACKLOG_S / period + 1, f"tick {len(calls)} ran {behind:.1f} periods late"
+
+
+def test_ingest_counters_keep_exact_totals_under_concurrent_accepts_and_drops():
+    from server.live.ingest import IngestCounters
+
+    counters = IngestCounters()
+    threads, rounds = 8, 20_000
+    go = threading.Barrier(threads)
+
+    def hammer(k: int) -> None:
+        go.wait()
+        for _ in range(rounds):
+            counters.accept(3)
+            counters.drop(("s1", "pelvis"), "seq_gap", 2)
+            counters.drop((f"s{k}", "torso"), "overload")
+
+    workers = [threading.Thread(target=hammer, args=(k,)) for k in range(threads)]
+    for t in workers:
+        t.start()
+    for t in workers:
+        t.join()
+    assert counters.accepted_batches == threads * rounds
+    assert counters.accepted_samples == 3 * threads * rounds
+    drops = counters.snapshot()
+    assert drops[("s1", "pelvis")] == {"seq_gap": 2 * threads * rounds}
+    assert all(drops[(f"s{k}", "torso")] == {"overload": rounds} for k in range(threads))
+
+
+def test_ingest_from_many_threads_counts_every_accepted_batch_and_sample():
+    q = WorkQueue()
+    ing = Ingest(q)
+    threads, batches = 6, 400
+
+    refused = []
+
+    def publish(k: int) -> None:
+        key = f"bodycap/s{k}/imu/pelvis"
+        for i in range(batches):  # seq counts samples: 2 per batch, none missing
+            if not ing.handle_payload(key, _batch(2 * i, [10 * i + 1, 10 * i + 2]), 0.0):
+                refused.append((k, i))
+
+    workers = [threading.Thread(target=publish, args=(k,)) for k in range(threads)]
+    for t in workers:
+        t.start()
+    for t in workers:
+        t.join()
+    assert refused == []
+    assert ing.counters.accepted_batches == threads * batches == len(q)
+    assert ing.counters.accepted_samples == 2 * threads * batches
+    assert ing.counters.snapshot() == {}

@@ -140,7 +140,8 @@ def run_server(args: argparse.Namespace, *, demo: bool = False,
     """
     import zenoh
 
-    from server.live.runtime import Runtime, RuntimeConfig
+    from server.live.config import RuntimeConfig
+    from server.live.runtime import Runtime
 
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")

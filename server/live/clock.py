@@ -52,12 +52,6 @@ class ClockAligner:
         self._lock = threading.Lock()
         self._clear()
 
-    def reset(self) -> None:
-        """Forget everything (e.g. the node restarted with a new clock id); counted in ``resets``."""
-        with self._lock:
-            self.resets += 1
-            self._clear()
-
     def _clear(self) -> None:
         self._node0_us: int | None = None  # reference node time (first observation)
         self._server0 = 0.0  # reference server time (first observation)
@@ -68,7 +62,6 @@ class ClockAligner:
         self._dirty = False
         self._opened = 0  # buckets opened since the start (monotonic)
         self._fitted_at = -1  # value of _opened at the last fit
-        self.observations = 0
 
     @property
     def ready(self) -> bool:
@@ -90,7 +83,6 @@ class ClockAligner:
             self._clear()
         if self._node0_us is None:
             self._node0_us, self._server0 = node_t_us, server_t
-        self.observations += 1
         x = (node_t_us - self._node0_us) * 1e-6
         y = (server_t - self._server0) - x
         k = math.floor(x / self.bucket_s)

@@ -1,7 +1,7 @@
 """Zenoh ingest: raw sample batches and node liveliness in, validated work items out.
 
 The subscriber callbacks run on zenoh's threads, so they only decode (``server.protocol.wire``),
-validate (per-node ``StreamChecker``) and enqueue; the filter worker (``server.live.runtime``) does
+validate (per-node ``StreamChecker``) and enqueue; the filter worker (``server.live.worker``) does
 everything else.  A payload that fails a check is counted per node and reason, and dropped: it
 never reaches the queue, and nothing here ever raises into zenoh.
 
@@ -60,6 +60,12 @@ class IngestCounters:
     accepted_batches: int = 0
     accepted_samples: int = 0
     lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    def accept(self, samples: int) -> None:
+        """Count one accepted batch of ``samples`` samples."""
+        with self.lock:
+            self.accepted_batches += 1
+            self.accepted_samples += samples
 
     def drop(self, node: tuple[str, str], reason: str, n: int = 1) -> None:
         with self.lock:
@@ -188,6 +194,5 @@ class Ingest:
         if not self.queue.put(SampleItem(suit, segment, batch, payload, recv_time, restarted)):
             self.counters.drop(node, "overload")
             return False
-        self.counters.accepted_batches += 1
-        self.counters.accepted_samples += len(batch)
+        self.counters.accept(len(batch))
         return True

@@ -37,7 +37,6 @@ class Publishers:
         self._pose: dict[str, zenoh.Publisher] = {}
         self._orientation: dict[tuple[str, str], zenoh.Publisher] = {}
         self._queryable = session.declare_queryable(f"{keys.PREFIX}/{suits}/status", self._on_query)
-        self.queries_answered = 0
 
     def pose(self, suit: str, data: bytes) -> None:
         pub = self._pose.get(suit)
@@ -80,7 +79,6 @@ class Publishers:
                 if concrete:
                     query.reply_err(json.dumps({"error": f"unknown suit {parts[1]!r}: no node of it has "
                                                          f"been seen by this server"}).encode())
-            self.queries_answered += 1
         except Exception:  # never raise into zenoh
             log.exception("status query %s failed", query.key_expr)
 

@@ -88,7 +88,8 @@ def bench_components() -> None:
     import skeleton
     from server.protocol import wire
     from server.live.ingest import SampleItem
-    from server.live.runtime import Runtime, RuntimeConfig
+    from server.live.config import RuntimeConfig
+    from server.live.runtime import Runtime
     from skeleton.simulate import simulate_suit
 
     print("components (in-process, no zenoh; CPU time of this process, robust to a busy machine)")

@@ -1,0 +1,196 @@
+"""The filter worker: queued samples → server-time alignment → one filter-bank step → histories.
+
+One thread runs :meth:`FilterWorker.run`; it is the only thread that steps the shared
+``estimators.FilterBank`` and the per-segment clock aligners.  Each drain of the
+:class:`server.live.ingest.WorkQueue` is fused in as few ``bank.step`` calls as possible: the
+samples are grouped by their rank within their segment (each instance at most once per call).
+Node timestamps become server time through a ``server.live.clock.ClockAligner`` per segment;
+a new clock id (node restart) or a node-time gap over ``RESET_GAP_S`` resets the segment's
+filter and clock estimate.  Outputs land in the segment's history (under the registry lock),
+then raw batches and the newest orientation of each go to the recording sink.
+
+The worker fuses whatever is queued as soon as it wakes: it never waits for more.  Under load
+the queue gathers messages by itself while a drain is being fused, so drains grow with the
+message rate.
+
+This module must never touch zenoh or ``api`` and never do per-sample Python work where numpy
+can do it.
+"""
+
+from __future__ import annotations
+
+import bisect
+import logging
+import threading
+import time
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+import estimators
+from server.live.clock import ClockAligner
+from server.live.config import LATENCY_BUCKETS_MS, LEFT_GRACE_S, NOMINAL_RATE_HZ, RATE_WINDOW_S, RESET_GAP_S, \
+    RuntimeConfig
+from server.live.ingest import LivelinessItem, WorkQueue
+from server.live.registry import Registry
+
+if TYPE_CHECKING:
+    from server.interface import RecordingSink
+
+log = logging.getLogger(__name__)
+
+
+class FilterWorker:
+    """Fuses queued items into the registry's segments; counters are read by any thread."""
+
+    def __init__(self, config: RuntimeConfig, queue: WorkQueue, bank: estimators.FilterBank,
+                 registry: Registry, sink: RecordingSink):
+        self.config = config
+        self.queue = queue
+        self.bank = bank
+        self.registry = registry
+        self.sink = sink
+        self.samples_fused = 0
+        self.step_calls = 0
+        self.step_time_s = 0.0
+        self.latency_hist = [0] * (len(LATENCY_BUCKETS_MS) + 1)
+        self.latency_sum_ms = 0.0
+        self.latency_count = 0
+
+    def run(self, stop: threading.Event) -> None:
+        """Drain and fuse until ``stop`` is set (wake the queue to stop promptly)."""
+        while not stop.is_set():
+            items = self.queue.drain(timeout=0.1)
+            if items:
+                try:
+                    self.process(items)
+                except Exception:  # a bug must not stop the pipeline silently: log and go on
+                    log.exception("filter worker failed on %d items", len(items))
+
+    def process(self, items: list) -> None:
+        """Fuse a list of queued items (liveliness events and sample batches), in order."""
+        # per batch: (item, segment, dt, server times, rank of its first sample, n); a
+        # one-sample batch — the usual live message — carries dt and time as floats
+        pending: list[tuple] = []
+        ranks: dict[int, int] = {}
+        registry = self.registry
+        for item in items:
+            if isinstance(item, LivelinessItem):
+                self._on_liveliness(item)
+                continue
+            with registry.lock:
+                suit = registry.suit_state(item.suit)
+                seg = registry.segment_state(suit, item.segment)
+            t_us = item.batch.t_us
+            n = len(t_us)
+            first = int(t_us[0])
+            reset = item.restarted or seg.aligner is None
+            if not reset and seg.last_t_us is not None and (first - seg.last_t_us) * 1e-6 > RESET_GAP_S:
+                reset = True
+            if reset:
+                if seg.index in ranks:  # samples of the old stream still pending: fuse them first
+                    self._step(pending, ranks)
+                    pending, ranks = [], {}
+                self.bank.reset([seg.index])
+                seg.aligner = ClockAligner()
+                seg.last_t_us = None
+            prev = seg.last_t_us
+            last = int(t_us[-1]) if n > 1 else first
+            seg.last_t_us = last
+            seg.aligner.observe(last, item.recv_time)
+            s0 = seg.aligner.to_server(first)
+            # no sample was taken after it arrived: a clock estimate still settling (e.g. after a
+            # stall at start-up) must not push samples into the future, where frames would show
+            # older data as "now"
+            if n == 1:
+                dt = 1.0 / NOMINAL_RATE_HZ if prev is None else (first - prev) * 1e-6
+                times = min(s0, item.recv_time)
+            else:
+                dt = np.empty(n)
+                dt[0] = 1.0 / NOMINAL_RATE_HZ if prev is None else (first - prev) * 1e-6
+                dt[1:] = (t_us[1:] - t_us[:-1]) * 1e-6
+                # within one batch the node clock's drift (ppm) is far below a microsecond
+                times = s0 + (t_us - first) * 1e-6
+                np.minimum(times, item.recv_time, out=times)
+            base = ranks.get(seg.index, 0)
+            ranks[seg.index] = base + n
+            pending.append((item, seg, dt, times, base, n))
+        if pending:
+            self._step(pending, ranks)
+
+    def _step(self, pending: list, ranks: dict[int, int]) -> None:
+        if len(pending) == sum(p[5] for p in pending):  # one sample per batch: arrays straight from floats
+            inst = np.array([p[1].index for p in pending], dtype=np.intp)
+            rank = np.array([p[4] for p in pending], dtype=np.intp)
+            dt = np.array([p[2] for p in pending], dtype=np.float64)
+        else:
+            inst = np.concatenate([np.full(p[5], p[1].index, dtype=np.intp) for p in pending])
+            rank = np.concatenate([p[4] + np.arange(p[5]) for p in pending])
+            dt = np.concatenate([np.atleast_1d(p[2]) for p in pending])
+        gyr = np.concatenate([p[0].batch.gyr for p in pending])
+        acc = np.concatenate([p[0].batch.acc for p in pending])
+        mag = np.concatenate([p[0].batch.mag if p[0].batch.mag is not None
+                              else np.full((p[5], 3), np.nan) for p in pending])
+        t0 = time.perf_counter()
+        out = np.empty((len(inst), 4))
+        if max(ranks.values()) <= 1:
+            out[:] = self.bank.step(inst, gyr, acc, mag, dt)
+            calls = 1
+        else:
+            order = np.argsort(rank, kind="stable")
+            cuts = np.flatnonzero(np.diff(rank[order])) + 1
+            groups = np.split(order, cuts)
+            for g in groups:
+                out[g] = self.bank.step(inst[g], gyr[g], acc[g], mag[g], dt[g])
+            calls = len(groups)
+        fused_at = time.time()
+        self.step_time_s += time.perf_counter() - t0
+        self.step_calls += calls
+        self.samples_fused += len(inst)
+        now = time.monotonic()
+        start = 0
+        stale_after = self.config.stale_after_s
+        with self.registry.lock:
+            for item, seg, _dt, times, _base, n in pending:
+                if n == 1:
+                    seg.history.append_one(times, out[start], item.batch.gyr[0])
+                else:
+                    seg.history.append(times, out[start:start + n], item.batch.gyr)
+                start += n
+                if seg.last_recv is None or seg.first_recv is None or now - seg.last_recv > stale_after:
+                    seg.first_recv = now
+                seg.last_recv = now
+                if seg.alive is False and item.recv_time > seg.left_at + LEFT_GRACE_S:
+                    seg.alive = None  # data keeps coming without a token: the node is there
+                seg.samples += n
+                seg.rate_log.append((now, n))
+                while seg.rate_log and now - seg.rate_log[0][0] > RATE_WINDOW_S:
+                    seg.rate_log.popleft()
+                lat = (fused_at - item.recv_time) * 1e3
+                seg.latency_ms.append(lat)
+                self._count_latency(lat)
+        raw, orientations = self.sink.raw, self.sink.orientations
+        start = 0
+        for item, _seg, _dt, times, _base, n in pending:
+            raw(item.suit, item.segment, item.payload, item.batch, int(item.recv_time * 1e9))
+            newest = times if n == 1 else float(times[-1])
+            orientations(item.suit, newest, {item.segment: out[start + n - 1].copy()})
+            start += n
+
+    def _count_latency(self, ms: float) -> None:
+        self.latency_hist[bisect.bisect_left(LATENCY_BUCKETS_MS, ms)] += 1
+        self.latency_sum_ms += ms
+        self.latency_count += 1
+
+    def _on_liveliness(self, item: LivelinessItem) -> None:
+        registry = self.registry
+        with registry.lock:
+            suit = registry.suit_state(item.suit)
+            seg = registry.segment_state(suit, item.segment)
+            changed = seg.alive is not item.alive
+            seg.alive = item.alive
+            if not item.alive:
+                seg.left_at = item.recv_time
+        if changed:
+            kind = "node_join" if item.alive else "node_leave"
+            self.sink.event(item.suit, kind, {"segment": item.segment}, time_ns=int(item.recv_time * 1e9))
