@@ -11,7 +11,7 @@ BROAD  ?= ../shared/data/broad
 $(PY):
 	$(PYTHON) -m venv $(VENV)
 
-$(STAMP): pyproject.toml setup.py estimators/_kernel.c clients/python/pyproject.toml | $(PY)
+$(STAMP): pyproject.toml setup.py estimators/_kernel.c skeleton/_kinematics.c clients/python/pyproject.toml | $(PY)
 	PYTHONWARNINGS=ignore $(PY) -m pip install -q --upgrade pip
 	PYTHONWARNINGS=ignore $(PY) -m pip install -q -e '.[dev]'
 	PYTHONWARNINGS=ignore $(PY) -m pip install -q -e clients/python
@@ -35,3 +35,12 @@ bench: $(STAMP)
 
 clean-venv:
 	rm -rf $(VENV)
+
+# bodycap-c-node on zenoh-pico, built out of tree into clients/c/build/ (docs/nodes.md).
+# zenoh-pico comes from ZENOH_PICO_DIR (a source tree) or else the release tarball below.
+ZENOH_PICO_DIR     ?=
+ZENOH_PICO_TARBALL ?= ../shared/vendor/zenoh-pico-1.9.0.tar.gz
+
+.PHONY: c-node
+c-node:
+	ZENOH_PICO_DIR="$(ZENOH_PICO_DIR)" ZENOH_PICO_TARBALL="$(abspath $(ZENOH_PICO_TARBALL))" sh clients/c/build-node.sh

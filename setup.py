@@ -33,7 +33,9 @@ def kernel(name: str, source: str, sha_macro: str) -> Extension:
     return Extension(
         name,
         [source],
-        extra_compile_args=["-O2", "-std=c99"],
+        # -O3 and no errno from libm are faster and change no number; no reassociation and no
+        # fused multiply-add (-ffp-contract=off), so the kernels round as numpy's arithmetic does
+        extra_compile_args=["-O3", "-fno-math-errno", "-ffp-contract=off", "-std=c99"],
         define_macros=[(sha_macro, f'"{sha}"')],
         libraries=[] if sys.platform == "win32" else ["m"],
         optional=True,

@@ -1,6 +1,6 @@
 """Orientation estimation for bodycap: quaternion maths, the two-stage EKF family, the bank.
 
-The contract (DESIGN.md, "Estimator contract")::
+The contract (docs/design.md, "Estimator contract")::
 
     q = estimators.estimate(gyr, acc, mag, rate_hz, method="two-stage-ekf", **params)  # (N,4)
 
@@ -9,6 +9,10 @@ Methods: ``"two-stage-ekf"`` (the project's real-time filter, tuned defaults),
 seed paper's AKF as published) and ``"dkf"`` (the same with a fixed accelerometer covariance,
 Sabatelli et al. 2013).  Online: :class:`TwoStageEKF` (scalar reference, one sample per call)
 and :class:`FilterBank` (many instances stepped together; the server runs this one).
+
+Shared pieces: ``estimators.frames`` (gravity, the earth field, frame conventions),
+``estimators.common`` (what the scalar filter and the bank share).  Evaluation tools (the BROAD
+loader and metric, the accuracy benchmark, synthetic recordings) are in ``estimators.evaluation``.
 
 Nothing in this package imports the server, the API or the skeleton.
 """
@@ -101,9 +105,15 @@ def estimate_many(recordings, rate_hz: float, method: str = "two-stage-ekf", **p
 
 
 def _run_bank(gyr, acc, mag, rate_hz, **params) -> np.ndarray:
-    """One recording through the online filter (the compiled kernel when built, else the
-    Python reference; both agree to 1e-9)."""
-    f = TwoStageEKF(rate_hz, **params)
+    """One recording through the online filter: in one call of the compiled kernel when it is
+    built (``FilterBank.run``, no Python per sample), else sample by sample through the Python
+    reference; both give the numbers of ``TwoStageEKF.update`` per sample (tests: to 1e-9)."""
+    from estimators.bank import kernel_status
+
+    if kernel_status()[0]:
+        bank = FilterBank(rate_hz, 1, backend="c", **params)
+        return bank.run([0], gyr[:, None], acc[:, None], None if mag is None else mag[:, None])["q"][:, 0]
+    f = TwoStageEKF(rate_hz, backend="python", **params)
     out = np.empty((len(gyr), 4))
     for i in range(len(gyr)):
         out[i] = f.update(gyr[i], acc[i], None if mag is None else mag[i])

@@ -1,6 +1,7 @@
 /*
  * Compiled step of estimators.bank.FilterBank: advances k selected instances by one sample each,
- * in place on the bank's own numpy state arrays (loaded with ctypes, not imported).
+ * in place on the bank's own numpy state arrays (loaded with ctypes, not imported), and
+ * bodycap_bank_run: T such steps in one call, for whole recordings (no Python per sample).
  *
  * It implements exactly the arithmetic of FilterBank.step / FilterBank._update (the numpy path
  * documents it and is the fallback; estimators/ekf.py is the scalar reference), one instance at a
@@ -8,19 +9,23 @@
  * parameters come as arrays of length n (the Python side broadcasts scalars once).
  *
  * It must never: allocate, keep state between calls, use anything beyond <math.h>, <stdint.h>
- * and <stddef.h>, or touch an instance outside the given index list.  A call with an index out of
+ * and <stddef.h>, touch an instance outside the given index list, or call the Python C API
+ * (it is loaded with ctypes.CDLL, which releases the GIL during a call).  A call with an index out of
  * range or listed twice changes nothing and returns an error code (the Python side then takes the
  * numpy path, which has numpy's semantics for those).
  *
  * When the state layout or the signature changes, bump BODYCAP_KERNEL_ABI (and the Python side).
+ *
+ * Longer than 600 lines for one job: it is one translation unit on purpose — the step and its
+ * small helpers are compiled together so they inline, and setup.py builds one file per library.
  */
 #include <math.h>
 #include <stddef.h>
 #include <stdint.h>
 
-#define BODYCAP_KERNEL_ABI 3
+#define BODYCAP_KERNEL_ABI 4
 
-/* estimators/params.py and estimators/bank.py constants */
+/* estimators/frames.py and estimators/common.py constants */
 #define GRAVITY 9.81
 #define ACC_RANGE (16.0 * 9.81)
 #define GYR_RANGE 35.0
@@ -34,14 +39,14 @@
 #define PI_ 3.141592653589793
 #define SQRT2_ 1.4142135623730951
 
-/* order of the state pointers (matched by name to estimators/bank.py FilterBank._STATE) */
+/* order of the state pointers (matched by name to estimators/common.py STATE_FIELDS) */
 enum {
     S_Q, S_BIAS, S_P, S_INITIALIZED, S_GYR_LP, S_ACC_LP, S_ACC_EARTH_LP, S_REST_T,
     S_MAG_REF, S_MAG_REF_OK, S_MAG_CAND, S_MAG_CAND_T, S_MAG_CAND_OK, S_MAG_CALM_T, S_SKIPPED,
     S_MAG_SKIPPED, S_FUSED, S_AT_REST, S_ACC_REJECTED, S_MAG_DISTURBED, S_COUNT
 };
 
-/* order of the parameter pointers (matched by name to estimators/bank.py _FLOAT_PARAMS) */
+/* order of the parameter pointers (matched by name to estimators/common.py FLOAT_PARAMS) */
 enum {
     P_GYR_NOISE, P_BIAS_WALK, P_BIAS_SIGMA0, P_ACC_NOISE, P_ACC_ADAPT, P_ACC_REJECT, P_MAG_NOISE,
     P_MAG_NORM_TOL, P_ACC_TAU, P_MAG_DIP_TOL, P_MAG_ADAPT, P_MAG_REJECT, P_MAG_REF_TAU,
@@ -103,11 +108,12 @@ static void qnormalize(double *q)
     if (!isfinite(n) || n < 1e-12) {
         q[0] = 1.0;
         q[1] = q[2] = q[3] = 0.0;
-    } else {
-        q[0] /= n;
-        q[1] /= n;
-        q[2] /= n;
-        q[3] /= n;
+    } else { /* one division (the numpy path divides each component: the same to rounding) */
+        double inv = 1.0 / n;
+        q[0] *= inv;
+        q[1] *= inv;
+        q[2] *= inv;
+        q[3] *= inv;
     }
 }
 
@@ -127,13 +133,28 @@ static void qrotate(const double *q, const double *v, double *out)
     out[2] = v[2] + w * t[2] + ut[2];
 }
 
-/* quaternion.exp_map of a rotation vector */
+/*
+ * quaternion.exp_map of a rotation vector.  The rotations of one sample are small: below half an
+ * angle of 0.1 rad, cos(h) and sin(h)/(2h) come from their Taylor series to the h¹⁰ term
+ * (truncation below 1e-20, i.e. libm's results to rounding) at a fraction of libm's cost.
+ */
 static void qexp(const double *v, double *out)
 {
     double theta = norm3(v);
     double half = 0.5 * theta;
-    double k = theta < 1e-6 ? 0.5 - theta * theta / 48.0 : sin(half) / theta;
-    out[0] = cos(half);
+    double k, c;
+    if (theta < 1e-6) {
+        k = 0.5 - theta * theta / 48.0;
+        c = cos(half);
+    } else if (half < 0.1) {
+        double h2 = half * half;
+        c = 1.0 + h2 * (-1.0 / 2.0 + h2 * (1.0 / 24.0 + h2 * (-1.0 / 720.0 + h2 * (1.0 / 40320.0 + h2 * (-1.0 / 3628800.0)))));
+        k = 0.5 * (1.0 + h2 * (-1.0 / 6.0 + h2 * (1.0 / 120.0 + h2 * (-1.0 / 5040.0 + h2 * (1.0 / 362880.0 + h2 * (-1.0 / 39916800.0))))));
+    } else {
+        k = sin(half) / theta;
+        c = cos(half);
+    }
+    out[0] = c;
     out[1] = k * v[0];
     out[2] = k * v[1];
     out[3] = k * v[2];
@@ -154,7 +175,7 @@ static void qmatrix(const double *q, double r[3][3])
     r[2][2] = w * w - x * x - y * y + z * z;
 }
 
-/* bank.butter2: (b0, b1, b2, a1, a2) */
+/* common.butter2: (b0, b1, b2, a1, a2) */
 static void butter2(double tau, double dt, double c[5])
 {
     if (tau <= 0.0) {
@@ -209,7 +230,7 @@ static void from_two_vectors(const double *a_in, const double *b_in, double *q)
     qnormalize(q);
 }
 
-/* bank.initial_orientation for one row; mag NULL = no valid magnetometer sample */
+/* common.initial_orientation for one row; mag NULL = no valid magnetometer sample */
 static int initial_orientation(const double *acc, const double *mag, double *q)
 {
     static const double ez[3] = {0.0, 0.0, 1.0};
@@ -253,18 +274,20 @@ static void scalar_update(double P[6][6], double *delta, int i, double sign, dou
     for (a = 0; a < 6; a++) {
         double u = S * K[a] - sign * Pi[a];
         sK[a] = sign * K[a];
-        for (c = 0; c < 6; c++)
-            P[a][c] += u * K[c];
+        for (c = 0; c < 6; c++) /* the numpy path's two updates, in its order: (P + u K) − sK Pi */
+            P[a][c] = (P[a][c] + u * K[c]) - sK[a] * Pi[c];
     }
-    for (a = 0; a < 6; a++)
-        for (c = 0; c < 6; c++)
-            P[a][c] -= sK[a] * Pi[c];
 }
 
 /* apply an error-state correction: q ← normalize(exp(δθ) ⊗ q), low-pass states follow, b += δb */
 static void apply_correction(const double *delta, double *q, double *z, double *b)
 {
     double rot[4];
+    if (delta[0] == 0.0 && delta[1] == 0.0 && delta[2] == 0.0 && delta[3] == 0.0 && delta[4] == 0.0 &&
+        delta[5] == 0.0) { /* exp(0) ⊗ q is q and the low-pass states stay, bit for bit: only normalise */
+        qnormalize(q);
+        return;
+    }
     qexp(delta, rot);
     qmul(rot, q, q);
     qnormalize(q);
@@ -286,10 +309,24 @@ static void apply_correction(const double *delta, double *q, double *z, double *
  * q_out: (k,4) receives the instances' quaternions after the step.
  * Returns 0, -1 (index out of range) or -2 (index listed twice); on error nothing changed.
  */
+static int bank_step(int64_t n, int64_t k, const int64_t *idx, const double *gyr, const double *acc,
+                     const double *mag, const double *dt_arr, double dt_default, double dt_init, int estimate_bias,
+                     void *const *state, const double *const *prm, uint8_t *mark, double *q_out, double *memo);
+
 int bodycap_bank_step(int64_t n, int64_t k, const int64_t *idx, const double *gyr, const double *acc,
                       const double *mag, const double *dt_arr, double dt_default, double dt_init,
                       int estimate_bias, void *const *state, const double *const *prm, uint8_t *mark,
                       double *q_out)
+{
+    double memo[7] = {NAN, NAN, 0.0, 0.0, 0.0, 0.0, 0.0};
+    return bank_step(n, k, idx, gyr, acc, mag, dt_arr, dt_default, dt_init, estimate_bias, state, prm, mark, q_out,
+                     memo);
+}
+
+/* the step; memo: (acc_tau, dt, b0, b1, b2, a1, a2) of the last butter2, kept across the rows of a run */
+static int bank_step(int64_t n, int64_t k, const int64_t *idx, const double *gyr, const double *acc,
+                     const double *mag, const double *dt_arr, double dt_default, double dt_init, int estimate_bias,
+                     void *const *state, const double *const *prm, uint8_t *mark, double *q_out, double *memo)
 {
     double *s_q = (double *)state[S_Q];
     double *s_bias = (double *)state[S_BIAS];
@@ -315,7 +352,6 @@ int bodycap_bank_step(int64_t n, int64_t k, const int64_t *idx, const double *gy
     const double keep1[6] = {1.0, 1.0, 0.0, bias_keep, bias_keep, bias_keep};
     const double keep2[6] = {0.0, 0.0, 1.0, bias_keep, bias_keep, bias_keep};
     const double keep_all[6] = {1.0, 1.0, 1.0, 1.0, 1.0, 1.0};
-    double cf_memo[5], memo_tau = NAN, memo_dt = NAN; /* butter2 of the last (acc_tau, dt) seen */
     int64_t j;
     int rc = 0;
 
@@ -458,11 +494,11 @@ int bodycap_bank_step(int64_t n, int64_t k, const int64_t *idx, const double *gy
 
             /* stage 1: accelerometer on the earth-frame 2nd-order Butterworth low-pass, tilt only */
             double x[3], y[3], ze[6], delta[6];
-            const double *cf = cf_memo;
-            if (!(PRM(P_ACC_TAU) == memo_tau && dt == memo_dt)) { /* same tuning and dt as before: same coefficients */
-                memo_tau = PRM(P_ACC_TAU);
-                memo_dt = dt;
-                butter2(memo_tau, memo_dt, cf_memo);
+            const double *cf = memo + 2;
+            if (!(PRM(P_ACC_TAU) == memo[0] && dt == memo[1])) { /* same tuning and dt as before: same coefficients */
+                memo[0] = PRM(P_ACC_TAU);
+                memo[1] = dt;
+                butter2(memo[0], memo[1], memo + 2);
             }
             qrotate(q, a, x);
             for (r = 0; r < 3; r++) {
@@ -493,8 +529,9 @@ int bodycap_bank_step(int64_t n, int64_t k, const int64_t *idx, const double *gy
             int calm = 0, disturbed = 0, use_mag = 0, accept = 0, same = 0;
             if (mag_ok) {
                 qrotate(q, m, m_e);
-                double horiz = hypot(m_e[0], m_e[1]);
-                mag_ok = horiz > 1e-6 * np_maximum(mn, 1e-12);
+                /* hypot(m_e,x, m_e,y) > 1e-6·max(‖m‖, 1e-12), squared (‖m‖ is finite here, so are the squares) */
+                double floor_ = 1e-6 * np_maximum(mn, 1e-12);
+                mag_ok = m_e[0] * m_e[0] + m_e[1] * m_e[1] > floor_ * floor_;
             }
             if (mag_ok) {
                 double sn = m_e[2] / mn;
@@ -637,4 +674,48 @@ int bodycap_bank_step_args(const bodycap_step_args *a)
 {
     return bodycap_bank_step(a->n, a->k, a->idx, a->gyr, a->acc, a->mag, a->dt, a->dt_default, a->dt_init,
                              (int)a->estimate_bias, a->state, a->prm, a->mark, a->q_out);
+}
+
+/*
+ * T steps of the same instances, one row of samples after the other, in one call (a whole
+ * recording).  Row t reads gyr, acc (and mag, dt when given) at t·3k (t·k for dt) past the struct's
+ * pointers and writes q_out at t·4k: the arrays are (T,k,3), (T,k) and (T,k,4).  After each row it
+ * copies, where the pointer is not NULL, the instances' state quaternions to q_state (T,k,4), the
+ * attitude block P[0:3,0:3] of their covariances to p_att (T,k,3,3) and their biases to bias (T,k,3).
+ * Every row gives the numbers of one bodycap_bank_step_args call.  Returns 0, or the step's error
+ * code for an index out of range or listed twice (checked on the first row: nothing changed).
+ */
+int bodycap_bank_run(const bodycap_step_args *a, int64_t T, double *q_state, double *p_att, double *bias)
+{
+    const int64_t k = a->k;
+    int64_t t, j;
+    double memo[7] = {NAN, NAN, 0.0, 0.0, 0.0, 0.0, 0.0};
+    for (t = 0; t < T; t++) {
+        int rc = bank_step(a->n, k, a->idx, a->gyr + 3 * k * t, a->acc + 3 * k * t,
+                           a->mag ? a->mag + 3 * k * t : NULL, a->dt ? a->dt + k * t : NULL, a->dt_default,
+                           a->dt_init, (int)a->estimate_bias, a->state, a->prm, a->mark, a->q_out + 4 * k * t, memo);
+        if (rc)
+            return rc;
+        for (j = 0; j < k; j++) {
+            const int64_t i = a->idx[j];
+            int r, c;
+            if (q_state) {
+                const double *q = (const double *)a->state[S_Q] + 4 * i;
+                for (r = 0; r < 4; r++)
+                    q_state[4 * (k * t + j) + r] = q[r];
+            }
+            if (p_att) {
+                const double *P = (const double *)a->state[S_P] + 36 * i;
+                for (r = 0; r < 3; r++)
+                    for (c = 0; c < 3; c++)
+                        p_att[9 * (k * t + j) + 3 * r + c] = P[6 * r + c];
+            }
+            if (bias) {
+                const double *b = (const double *)a->state[S_BIAS] + 3 * i;
+                for (r = 0; r < 3; r++)
+                    bias[3 * (k * t + j) + r] = b[r];
+            }
+        }
+    }
+    return 0;
 }

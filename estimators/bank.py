@@ -10,10 +10,19 @@ Parameters may be scalars (one tuning for all instances) or, for tuning runs, ar
 value per instance.
 
 Two backends run the same step: a compiled C99 kernel (``estimators/_kernel.c``, built at install
-time, loaded with ctypes; one scalar loop per instance, in place on this bank's state arrays) and
-the numpy code below, which documents the arithmetic and is the fallback when the kernel is not
-built.  ``backend="auto"`` (default) takes C when it loads, else numpy with one logged warning;
-a test holds the two (and the scalar reference) to 1e-9.
+time, loaded with ``ctypes.CDLL`` so the GIL is released during a call; one scalar loop per
+instance, in place on this bank's state arrays) and the numpy code below, which documents the
+arithmetic and is the fallback when the kernel is not built or does not fit (its ABI, source or
+state/parameter layout differ: :func:`kernel_status` says why).  ``backend="auto"`` (default) takes
+C when it loads, else numpy with one logged warning; a test holds the two (and the scalar
+reference) to 1e-9.  :meth:`FilterBank.run` steps a whole series (a recording) in one kernel call.
+
+What the bank shares with the scalar reference (state layout, ranges, Butterworth coefficients,
+initial orientation) is in ``estimators.common``.
+
+Longer than 600 lines for one job: the bank's state and its two steps belong together — the
+numpy step documents the arithmetic the kernel repeats, and the kernel glue hands exactly these
+arrays over in place; apart, a change of the state would have to be made in two files at once.
 
 This module never imports the server or the API.
 """
@@ -22,131 +31,120 @@ from __future__ import annotations
 
 import ctypes
 import logging
-import operator
 import threading
 from pathlib import Path
 
 import numpy as np
 
 from estimators import native, quaternion as quat
-from estimators.params import ACC_RANGE, GRAVITY, GYR_RANGE, MAX_DT, MIN_DT, NOMINAL_DT, Params
+from estimators.common import (
+    ACC_RANGE,
+    CALM_AT_START,
+    FLOAT_PARAMS as _FLOAT_PARAMS,
+    GYR_RANGE,
+    INIT_HEADING_SIGMA_MAG,
+    INIT_HEADING_SIGMA_NOMAG,
+    INIT_TILT_SIGMA,
+    MAX_DT,
+    MIN_DT,
+    NOMINAL_DT,
+    STATE_FIELDS,
+    butter2,
+    initial_orientation,
+)
+from estimators.frames import GRAVITY
+from estimators.params import Params
 
 __all__ = ["FilterBank", "kernel_status"]
 
 log = logging.getLogger(__name__)
 
-_FLOAT_PARAMS = [
-    "gyr_noise", "bias_walk", "bias_sigma0", "acc_noise", "acc_adapt", "acc_reject",
-    "mag_noise", "mag_norm_tol", "acc_tau", "mag_dip_tol", "mag_adapt", "mag_reject", "mag_ref_tau",
-    "mag_new_field_s", "mag_new_min_gyr", "mag_settle_s", "rest_gyr", "rest_gyr_max", "rest_acc", "rest_time", "rest_lp_tau", "rest_bias_noise",
-    "output_lead",
-]
-
-INIT_TILT_SIGMA = 0.05  # rad: σ of the tilt taken from the first accelerometer sample
-INIT_HEADING_SIGMA_MAG = 0.1  # rad: σ of the heading taken from the first magnetometer sample
-INIT_HEADING_SIGMA_NOMAG = np.pi  # rad: heading unknown until a magnetometer sample arrives
-CALM_AT_START = 1e9  # s: the field is trusted from the start (it defines the reference)
-
-
-def butter2(tau, dt):
-    """Coefficients ``(b0, b1, b2, a1, a2)`` of a 2nd-order Butterworth low-pass (bilinear transform).
-
-    Cutoff ``f_c = √2 / (2π·tau)`` (so a step settles like a first-order filter of time constant
-    ``tau``); ``tau <= 0`` gives a pass-through.  Vectorised over ``tau`` and ``dt``.
-    """
-    tau = np.asarray(tau, dtype=float)
-    dt = np.asarray(dt, dtype=float)
-    through = tau <= 0.0
-    fc = np.sqrt(2.0) / (2.0 * np.pi * np.where(through, 1.0, tau))
-    k = np.tan(np.pi * np.minimum(fc * dt, 0.45))
-    norm = 1.0 / (1.0 + np.sqrt(2.0) * k + k * k)
-    b0 = np.where(through, 1.0, k * k * norm)
-    a1 = np.where(through, 0.0, 2.0 * (k * k - 1.0) * norm)
-    a2 = np.where(through, 0.0, (1.0 - np.sqrt(2.0) * k + k * k) * norm)
-    b1 = np.where(through, 0.0, 2.0 * b0)
-    b2 = np.where(through, 0.0, b0)
-    return b0, b1, b2, a1, a2
-
-
-def initial_orientation(acc: np.ndarray, mag: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-    """Orientation from one accelerometer (and magnetometer) sample, vectorised over rows.
-
-    Returns ``(q, has_heading)``: tilt from gravity, heading from the horizontal part of the
-    field when a valid ``mag`` row is given (ENU: y points to magnetic north), else heading 0.
-    """
-    acc = np.atleast_2d(acc)
-    up = acc / np.linalg.norm(acc, axis=-1, keepdims=True)
-    # rotation taking the measured up direction (sensor frame) to earth z
-    q_tilt = quat.from_two_vectors(up, np.broadcast_to([0.0, 0.0, 1.0], up.shape))
-    has_heading = np.zeros(len(acc), dtype=bool)
-    if mag is None:
-        return q_tilt, has_heading
-    mag = np.atleast_2d(mag)
-    m_e = quat.rotate(q_tilt, np.nan_to_num(mag))
-    horiz = np.hypot(m_e[:, 0], m_e[:, 1])
-    ok = np.all(np.isfinite(mag), axis=1) & (horiz > 1e-9)
-    # heading error of the tilt-only estimate, corrected by a rotation about earth z
-    psi = np.where(ok, np.arctan2(m_e[:, 0], m_e[:, 1]), 0.0)
-    q_yaw = quat.from_axis_angle(np.broadcast_to([0.0, 0.0, 1.0], m_e.shape), psi)
-    return quat.normalize(quat.multiply(q_yaw, q_tilt)), ok
-
-
 # ---------------------------------------------------------------- compiled kernel (ctypes)
-_KERNEL_ABI = 3  # must equal BODYCAP_KERNEL_ABI in _kernel.c
-_kernel_lib = None
-_kernel_error: str | None = None
-_kernel_loaded = False
-_kernel_warned = False
+_KERNEL_ABI = 4  # must equal BODYCAP_KERNEL_ABI in _kernel.c
+
+
+def layout_mismatch(state_names, param_names) -> str:
+    """Why a kernel reporting these state and parameter names cannot serve this bank ("" if it can)."""
+    problems = []
+    for what, have, want in (("state", state_names, FilterBank._STATE), ("parameters", param_names, _FLOAT_PARAMS)):
+        missing, extra = sorted(set(want) - set(have)), sorted(set(have) - set(want))
+        if missing or extra:
+            problems.append(f"{what}: missing {missing}, unknown {extra}")
+    return "; ".join(problems)
+
+
+class _Kernel:
+    """The compiled kernel of ``_kernel.c`` next to this file, loaded on first use, once.
+
+    ``lib`` is the ctypes library (None when it is unusable, ``reason`` then says why);
+    ``warned`` records that the fallback to numpy has been logged.  ``dll`` is how the library is
+    loaded (``ctypes.CDLL``: the GIL is released during calls; see ``estimators.native``).
+    """
+
+    def __init__(self, dll: type[ctypes.CDLL] = ctypes.CDLL) -> None:
+        self.dll = dll
+        self.lib = None
+        self.reason = ""
+        self.loaded = False
+        self.warned = False
+
+    def get(self):
+        if not self.loaded:
+            self.loaded = True
+            self.lib, self.reason = self._load(self.dll)
+        return self.lib
+
+    @staticmethod
+    def _load(dll):
+        lib, reason = native.load(Path(__file__).resolve().parent, "_kernel", "bodycap_kernel", _KERNEL_ABI,
+                                  "compiled kernel", dll=dll)
+        if lib is None:
+            return None, reason
+        name = Path(lib._name).name
+        try:
+            lib.bodycap_kernel_layout.restype = ctypes.c_char_p
+            state_names, param_names = lib.bodycap_kernel_layout().decode().split(";")
+        except (AttributeError, ValueError) as exc:
+            return None, f"compiled kernel {name} does not describe its layout: {exc}"
+        lib.c_state = tuple(state_names.split(","))
+        lib.c_params = tuple(param_names.split(","))
+        mismatch = layout_mismatch(lib.c_state, lib.c_params)
+        if mismatch:
+            return None, f"compiled kernel {name} does not know this bank's layout ({mismatch}; update _kernel.c)"
+        lib.bodycap_bank_step_args.restype = ctypes.c_int
+        lib.bodycap_bank_step_args.argtypes = [ctypes.POINTER(_StepArgs)]
+        lib.bodycap_bank_run.restype = ctypes.c_int
+        lib.bodycap_bank_run.argtypes = [ctypes.POINTER(_StepArgs), ctypes.c_int64, ctypes.c_void_p,
+                                         ctypes.c_void_p, ctypes.c_void_p]
+        return lib, ""
+
+
+_kernel = _Kernel()
 
 
 def _load_kernel():
-    """The ctypes library of ``_kernel.c`` next to this file, or None (reason in ``_kernel_error``)."""
-    global _kernel_lib, _kernel_error, _kernel_loaded
-    if _kernel_loaded:
-        return _kernel_lib
-    _kernel_loaded = True
-    lib, reason = native.load(Path(__file__).resolve().parent, "_kernel", "bodycap_kernel", _KERNEL_ABI,
-                              "compiled kernel")
-    if lib is None:
-        _kernel_error = reason
-        return None
-    try:
-        lib.bodycap_kernel_layout.restype = ctypes.c_char_p
-        state_names, param_names = lib.bodycap_kernel_layout().decode().split(";")
-    except (AttributeError, ValueError) as exc:
-        _kernel_error = f"compiled kernel does not describe its layout: {exc}"
-        return None
-    lib.c_state = tuple(state_names.split(","))
-    lib.c_params = tuple(param_names.split(","))
-    if set(lib.c_state) != set(FilterBank._STATE) or set(lib.c_params) != set(_FLOAT_PARAMS):
-        _kernel_error = f"compiled kernel {path.name} does not know this bank's state/parameters (update _kernel.c)"
-        return None
-    lib.bodycap_bank_step_args.restype = ctypes.c_int
-    lib.bodycap_bank_step_args.argtypes = [ctypes.POINTER(_StepArgs)]
-    _kernel_lib = lib
-    return lib
+    """The ctypes library of the compiled kernel, or None (the reason in :func:`kernel_status`)."""
+    return _kernel.get()
 
 
 def kernel_status() -> tuple[bool, str]:
     """``(available, reason)`` of the compiled kernel (reason is empty when it is available)."""
-    lib = _load_kernel()
-    return lib is not None, "" if lib is not None else str(_kernel_error)
+    lib = _kernel.get()
+    return lib is not None, "" if lib is not None else _kernel.reason
 
 
 _ptr = native.address
+_LAYOUT: dict[str, tuple[tuple[int, ...], np.dtype]] = {}
 
 
-_STEP_AT: dict[int, object] = {}
-
-
-def _step_at(lib):
-    """``bodycap_bank_step_args`` taking the struct's address as a plain integer (cached)."""
-    fn = _STEP_AT.get(id(lib))
-    if fn is None:
-        fn = lib._FuncPtr(("bodycap_bank_step_args", lib))
-        fn.restype, fn.argtypes = ctypes.c_int, [ctypes.c_void_p]
-        _STEP_AT[id(lib)] = fn
-    return fn
+def _state_layout() -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+    """State name → (shape of one instance's row, dtype), as :meth:`FilterBank._alloc` makes them."""
+    if not _LAYOUT:
+        template = FilterBank.__new__(FilterBank)
+        FilterBank._alloc(template, 1)
+        _LAYOUT.update({name: (getattr(template, name).shape[1:], getattr(template, name).dtype)
+                        for name in FilterBank._STATE})
+    return _LAYOUT
 
 
 class _StepArgs(ctypes.Structure):
@@ -164,33 +162,33 @@ class FilterBank:
     """N independent two-stage EKFs with per-instance masks (see the module docstring)."""
 
     def __init__(self, rate_hz: float, n: int = 0, params: Params | None = None, backend: str = "auto", **overrides):
-        global _kernel_warned
         if not (rate_hz > 0 and np.isfinite(rate_hz)):
             raise ValueError(f"rate_hz must be a positive number, got {rate_hz!r}")
         if backend not in ("auto", "c", "numpy"):
             raise ValueError(f"backend must be 'auto', 'c' or 'numpy', got {backend!r}")
         lib = None if backend == "numpy" else _load_kernel()
         if backend == "c" and lib is None:
-            raise RuntimeError(f"backend='c' asked for, but {_kernel_error}")
-        if backend == "auto" and lib is None and not _kernel_warned:
-            _kernel_warned = True
-            log.warning("FilterBank runs its numpy path (slower): %s", _kernel_error)
+            raise RuntimeError(f"backend='c' asked for, but {_kernel.reason}")
+        if backend == "auto" and lib is None and not _kernel.warned:
+            _kernel.warned = True
+            log.warning("FilterBank runs its numpy path (slower): %s", _kernel.reason)
         self.backend = "numpy" if lib is None else "c"
         self._lib = lib
         self._c_cache = None
         self._c_lock = threading.Lock()  # the kernel's argument buffers are shared by the calls
         base = params if params is not None else Params()
         scalar_overrides = {k: v for k, v in overrides.items() if np.ndim(v) == 0}
-        self.params = base.replace(**scalar_overrides)
+        self.params = base.replace(**scalar_overrides) if scalar_overrides else base
         self._array_params = {k: np.asarray(v, dtype=float) for k, v in overrides.items() if np.ndim(v) > 0}
         unknown = set(self._array_params) - set(_FLOAT_PARAMS)
         if unknown:
             raise TypeError(f"per-instance arrays are only allowed for float parameters, not {sorted(unknown)}")
         self.rate_hz = float(rate_hz)
-        self.n = 0
-        self._alloc(0)
-        if n:
-            self.add(n)
+        if n < 0:
+            raise ValueError("n must be >= 0")
+        self._alloc(n)
+        self.n = n
+        self._check_array_params()
 
     # ----------------------------------------------------------------- state
     def _alloc(self, n: int) -> None:
@@ -215,11 +213,7 @@ class FilterBank:
         self.acc_rejected = np.zeros(n, dtype=bool)
         self.mag_disturbed = np.zeros(n, dtype=bool)
 
-    _STATE = [
-        "q", "bias", "P", "initialized", "gyr_lp", "acc_lp", "acc_earth_lp", "rest_t", "mag_ref",
-        "mag_ref_ok", "mag_cand", "mag_cand_t", "mag_cand_ok", "mag_calm_t", "skipped", "mag_skipped", "fused", "at_rest",
-        "acc_rejected", "mag_disturbed",
-    ]
+    _STATE = STATE_FIELDS
 
     def add(self, k: int = 1) -> np.ndarray:
         """Append ``k`` fresh instances; returns their indices."""
@@ -229,12 +223,16 @@ class FilterBank:
         fresh = FilterBank.__new__(FilterBank)
         FilterBank._alloc(fresh, k)
         for name in self._STATE:
-            setattr(self, name, np.concatenate([getattr(self, name), getattr(fresh, name)]))
+            arr = getattr(fresh, name)
+            setattr(self, name, arr if old == 0 else np.concatenate([getattr(self, name), arr]))
         self.n = old + k
+        self._check_array_params()
+        return np.arange(old, self.n)
+
+    def _check_array_params(self) -> None:
         for name, arr in self._array_params.items():
             if len(arr) < self.n:
                 raise ValueError(f"per-instance parameter {name} has {len(arr)} values for {self.n} instances")
-        return np.arange(old, self.n)
 
     def reset(self, indices) -> None:
         """Return the given instances to their initial state (counters kept)."""
@@ -245,10 +243,6 @@ class FilterBank:
             if name in ("skipped", "mag_skipped", "fused"):
                 continue
             getattr(self, name)[idx] = getattr(fresh, name)
-
-    @property
-    def quaternions(self) -> np.ndarray:
-        return self.q
 
     def _param(self, name: str, idx: np.ndarray):
         arr = self._array_params.get(name)
@@ -271,9 +265,23 @@ class FilterBank:
         """:meth:`step` of the same instances on each row of a series; returns (T,k,4).
 
         ``gyr``/``acc``: (T,k,3); ``mag``: (T,k,3) with NaN rows where absent, or None; ``dt``:
-        (T,k) seconds, or None.  The same numbers as T calls of :meth:`step` (offline work: the
-        compiled kernel is called once per row on views of these arrays, with no copies).
+        (T,k) seconds, or None.  The same numbers as T calls of :meth:`step` (see :meth:`run`).
         """
+        return self.run(indices, gyr, acc, mag, dt)["q"]
+
+    def run(self, indices, gyr, acc, mag=None, dt=None, keep=()) -> dict[str, np.ndarray]:
+        """A whole series through instances ``indices``: T rows of :meth:`step`, in one call.
+
+        Inputs as :meth:`step_series`.  Returns ``{"q": (T,k,4)}`` — what each step reports —
+        plus, per name in ``keep``, the instances' values after each row: ``"q_state"`` (T,k,4,
+        the filter states, without the output lead), ``"P_att"`` (T,k,3,3, the attitude block
+        of the covariance), ``"bias"`` (T,k,3).  With the compiled kernel the whole series is one
+        call (``bodycap_bank_run``, no Python per sample, the GIL released); else the numpy step
+        runs row by row.  Both give the numbers of T calls of :meth:`step`.
+        """
+        unknown = set(keep) - {"q_state", "P_att", "bias"}
+        if unknown:
+            raise ValueError(f"keep: unknown outputs {sorted(unknown)}; choose from q_state, P_att, bias")
         idx = np.asarray(indices, dtype=np.intp).reshape(-1)
         k = len(idx)
         gyr = np.ascontiguousarray(gyr, dtype=np.float64).reshape(-1, k, 3)
@@ -281,48 +289,41 @@ class FilterBank:
         acc = np.ascontiguousarray(acc, dtype=np.float64).reshape(T, k, 3)
         mag = None if mag is None else np.ascontiguousarray(mag, dtype=np.float64).reshape(T, k, 3)
         dt = None if dt is None else np.ascontiguousarray(np.broadcast_to(np.asarray(dt, dtype=np.float64), (T, k)))
-        out = np.empty((T, k, 4))
+        shapes = {"q": (4,), "q_state": (4,), "P_att": (3, 3), "bias": (3,)}
+        out = {name: np.empty((T, k) + shapes[name]) for name in ("q", *keep)}
         if T == 0 or k == 0:
             return out
         if self._lib is not None:
             with self._c_lock:
-                done = self._step_series_c(idx, gyr, acc, mag, dt, out)
+                done = self._run_c(idx, gyr, acc, mag, dt, out)
             if done:
                 return out
         for j in range(T):
-            out[j] = self.step(idx, gyr[j], acc[j], None if mag is None else mag[j], None if dt is None else dt[j])
+            out["q"][j] = self.step(idx, gyr[j], acc[j], None if mag is None else mag[j], None if dt is None else dt[j])
+            if "q_state" in out:
+                out["q_state"][j] = self.q[idx]
+            if "P_att" in out:
+                out["P_att"][j] = self.P[idx, :3, :3]
+            if "bias" in out:
+                out["bias"][j] = self.bias[idx]
         return out
 
-    def _step_series_c(self, idx, gyr, acc, mag, dt, out) -> bool:
-        """The compiled step on each row; False (nothing changed) when numpy's semantics apply.
-
-        Each row gets its own copy of the kernel's argument struct (a (T, fields) int64 table:
-        the cache's struct with the data pointers moved to that row), so a row costs one call.
-        """
+    def _run_c(self, idx, gyr, acc, mag, dt, out) -> bool:
+        """The series through ``bodycap_bank_run``; False (nothing changed) when numpy's semantics
+        apply (an index out of range or listed twice, or state the kernel cannot take)."""
         T, k = gyr.shape[:2]
         prepared = self._c_prepare(k)
         if prepared is None:
             return False
-        cache, (iv, *_) = prepared
-        args = cache["args"]
-        np.copyto(iv, idx, casting="unsafe")
+        idx64 = np.ascontiguousarray(idx, dtype=np.int64)
+        args = _StepArgs.from_buffer_copy(prepared[0]["args"])  # the state/parameter pointers of the cache
         args.k = k
         args.dt_default = args.dt_init = 1.0 / self.rate_hz
-        table = np.empty((T, ctypes.sizeof(_StepArgs) // 8), dtype=np.int64)
-        table[:] = np.frombuffer(bytes(args), dtype=np.int64)
-        rows = np.arange(T, dtype=np.int64)
-        for name, data, row_bytes in (("gyr", gyr, 24 * k), ("acc", acc, 24 * k), ("mag", mag, 24 * k),
-                                      ("dt", dt, 8 * k), ("q_out", out, 32 * k)):
-            col = getattr(_StepArgs, name).offset // 8
-            table[:, col] = 0 if data is None else _ptr(data) + rows * row_bytes
-        step = _step_at(self._lib)
-        base, size = _ptr(table), table.strides[0]
-        for j in range(T):
-            if step(base + j * size) != 0:  # an index out of range or listed twice: the same on every row
-                if j:
-                    raise RuntimeError("the compiled step refused a row after accepting the first")
-                return False
-        return True
+        args.idx, args.gyr, args.acc, args.q_out = _ptr(idx64), _ptr(gyr), _ptr(acc), _ptr(out["q"])
+        args.mag = None if mag is None else _ptr(mag)
+        args.dt = None if dt is None else _ptr(dt)
+        extra = [_ptr(out[name]) if name in out else None for name in ("q_state", "P_att", "bias")]
+        return self._lib.bodycap_bank_run(ctypes.byref(args), T, *extra) == 0
 
     def __getstate__(self):
         # the kernel's pointers belong to this object's arrays: a copy builds its own
@@ -368,29 +369,36 @@ class FilterBank:
     def _c_build(self):
         lib = self._lib
         n = self.n
-        template = FilterBank.__new__(FilterBank)
-        FilterBank._alloc(template, 1)
+        layout = _state_layout()
+        arrays = []
         for name in lib.c_state:
             arr = getattr(self, name)
-            want = getattr(template, name)
-            if not isinstance(arr, np.ndarray) or arr.shape != (n,) + want.shape[1:]:
+            row_shape, dtype = layout[name]
+            if not isinstance(arr, np.ndarray) or arr.shape != (n,) + row_shape:
                 return None
-            if arr.dtype != want.dtype or not arr.flags.c_contiguous:
-                object.__setattr__(self, name, np.ascontiguousarray(arr, dtype=want.dtype))
-            if not getattr(self, name).flags.writeable:
+            if arr.dtype != dtype or not arr.flags.c_contiguous:
+                arr = np.ascontiguousarray(arr, dtype=dtype)
+                object.__setattr__(self, name, arr)
+            if not arr.flags.writeable:
                 return None
-        params = []
-        for name in lib.c_params:
+            arrays.append(arr)
+        # scalar parameters broadcast into the rows of one block; per-instance arrays handed over
+        # themselves (a live view when they are contiguous float64 already)
+        block = np.empty((len(lib.c_params), max(n, 1)))
+        block[:] = np.array([float(getattr(self.params, name)) for name in lib.c_params])[:, None]
+        base, row = _ptr(block), block.strides[0]
+        param_addr = [base + j * row for j in range(len(lib.c_params))]
+        params = [block]
+        for j, name in enumerate(lib.c_params):
             arr = self._array_params.get(name)
             if arr is None:
-                params.append(np.full(n, float(getattr(self.params, name))))
-            elif arr.ndim != 1 or len(arr) < n:
+                continue
+            if arr.ndim != 1 or len(arr) < n:
                 return None
-            else:
-                params.append(np.ascontiguousarray(arr[:n], dtype=np.float64))  # a live view when it can be
-        arrays = [getattr(self, name) for name in lib.c_state]
+            params.append(np.ascontiguousarray(arr[:n], dtype=np.float64))
+            param_addr[j] = _ptr(params[-1])
         state_ptrs = (ctypes.c_void_p * len(arrays))(*[_ptr(a) for a in arrays])
-        param_ptrs = (ctypes.c_void_p * len(params))(*[_ptr(a) for a in params])
+        param_ptrs = (ctypes.c_void_p * len(param_addr))(*param_addr)
         mark = np.zeros(max(n, 1), dtype=np.uint8)
         args = _StepArgs()
         args.n = n

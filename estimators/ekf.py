@@ -35,22 +35,31 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from estimators.bank import (
+from estimators.common import (
+    ACC_RANGE,
     CALM_AT_START,
-    butter2,
+    GYR_RANGE,
     INIT_HEADING_SIGMA_MAG,
     INIT_HEADING_SIGMA_NOMAG,
     INIT_TILT_SIGMA,
+    MAX_DT,
+    MIN_DT,
+    NOMINAL_DT,
+    butter2,
     initial_orientation,
 )
-from estimators.params import ACC_RANGE, GRAVITY, GYR_RANGE, MAX_DT, MIN_DT, NOMINAL_DT, Params
+from estimators.frames import GRAVITY
+from estimators.params import Params
+from estimators.quaternion import multiply_scalar as _qmul
 
 __all__ = ["TwoStageEKF", "State"]
 
 
 @dataclass
 class State:
-    """Everything that evolves with the samples; copy it to checkpoint, assign it to restore."""
+    """Everything that evolves with the samples; copy it to checkpoint, assign it to restore.
+
+    Its fields are ``estimators.common.STATE_FIELDS``, in that order (the bank's arrays; tested)."""
 
     q: list = field(default_factory=lambda: [1.0, 0.0, 0.0, 0.0])
     bias: list = field(default_factory=lambda: [0.0, 0.0, 0.0])
@@ -91,17 +100,6 @@ def _plain(value):
     if isinstance(value, np.ndarray):
         return value.tolist()
     return value.item() if isinstance(value, np.generic) else value
-
-
-def _qmul(p, q):
-    pw, px, py, pz = p
-    qw, qx, qy, qz = q
-    return [
-        pw * qw - px * qx - py * qy - pz * qz,
-        pw * qx + px * qw + py * qz - pz * qy,
-        pw * qy - px * qz + py * qw + pz * qx,
-        pw * qz + px * qy - py * qx + pz * qw,
-    ]
 
 
 def _qexp(vx, vy, vz):
@@ -159,8 +157,6 @@ def _scalar_update(P, delta, i, sign, innovation, r, keep):
             row[c] = row[c] - (sKa * Pi[c] + Pia * sign * K[c]) + S * (Ka * K[c])
 
 
-_KEEP1 = (1.0, 1.0, 0.0, 1.0, 1.0, 1.0)
-_KEEP2 = (0.0, 0.0, 1.0, 1.0, 1.0, 1.0)
 _KEEP_ALL = (1.0,) * 6
 
 

@@ -6,6 +6,11 @@ from, compiled in by setup.py).  :func:`load` refuses a library that is missing,
 has another ABI or was built from another source, and says why — so the caller falls back to
 its numpy reference path knowingly, never silently computing with stale code.
 
+Libraries are loaded with ``ctypes.CDLL``, which releases the GIL for the duration of every call:
+other Python threads (the API, the recorder) run while a kernel computes.  That is only correct
+because the kernels touch no Python object and never call the Python C API — a rule each C file
+states in its header.  ``dll=ctypes.PyDLL`` (keeps the GIL) exists to measure the difference.
+
 Pure standard library; imported by ``estimators.bank`` (filter kernel) and
 ``skeleton.kinematics`` (kinematics kernel).
 """
@@ -18,15 +23,15 @@ import importlib.machinery
 from pathlib import Path
 
 
-def load(here: Path, stem: str, prefix: str, abi: int, what: str) -> tuple[ctypes.PyDLL | None, str]:
+def load(here: Path, stem: str, prefix: str, abi: int, what: str,
+         dll: type[ctypes.CDLL] = ctypes.CDLL) -> tuple[ctypes.CDLL | None, str]:
     """``(library, "")`` or ``(None, reason)``; ``what`` names the library in the reason."""
     candidates = [here / f"{stem}{suffix}" for suffix in importlib.machinery.EXTENSION_SUFFIXES]
     path = next((c for c in candidates if c.is_file()), None)
     if path is None:
         return None, f"{what} not built (no {candidates[0].name} in {here}; run pip install -e .)"
     try:
-        # PyDLL keeps the GIL: a call is short, and giving the GIL away costs a thread switch under load
-        lib = ctypes.PyDLL(str(path))
+        lib = dll(str(path))
         getattr(lib, f"{prefix}_abi").restype = ctypes.c_int
         getattr(lib, f"{prefix}_source_sha").restype = ctypes.c_char_p
         built_abi = getattr(lib, f"{prefix}_abi")()

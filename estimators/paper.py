@@ -1,7 +1,7 @@
 """The seed paper's AKF exactly as published, and the DKF it is compared against.
 
-Wang Jun et al., "Orientation Estimation Algorithm for Motion Based on Multi-Sensor", 2015
-(``shared/seed/``).  State: the quaternion q = [q0, q1, q2, q3] (eq. 2) itself — a 4-state EKF.
+Wang Jun et al., "Orientation Estimation Algorithm for Motion Based on Multi-Sensor", 2015 (the
+two-stage EKF paper this project started from).  State: the quaternion q = [q0, q1, q2, q3] (eq. 2) itself — a 4-state EKF.
 
 - Time update (eqs. 9-13): ``q⁻ = (I + ½·Ω(ω̂)·Δt)·q`` with Ω of eq. (11), ω̂ = ω − δ (eq. 12) and
   A = I + ½·Ω·Δt (eq. 13); ``P⁻ = A P Aᵀ + Q`` with Q = σ_ω²·(Δt/2)²·Ξ(q)Ξ(q)ᵀ, Ξ(q) the 4×3
@@ -15,7 +15,7 @@ Wang Jun et al., "Orientation Estimation Algorithm for Motion Based on Multi-Sen
   sensor frame with the stage-1 estimate), so the stage measures heading only; the correction's
   q1 and q2 components are set to 0.  The printed H2 has a sign typo in its second row (the
   derivative of ``q0² − q1² + q2² − q3²`` by q2 is ``+2q2``); we use the derived Jacobian,
-  ``tests/test_paper.py`` checks both Jacobians against finite differences.
+  ``tests/estimators/test_paper.py`` checks both Jacobians against finite differences.
 - Gyro bias δ: the paper uses the usual static compensation (abstract: 实践中一般采用静态补偿);
   here the mean gyro reading over the first rest window (sensor still for ``rest_time``) is taken
   causally and subtracted from then on.
@@ -32,8 +32,9 @@ import math
 import numpy as np
 
 from estimators import quaternion as quat
-from estimators.bank import initial_orientation
-from estimators.params import ACC_RANGE, GRAVITY, GYR_RANGE, MAX_DT, MIN_DT, NOMINAL_DT, PaperParams
+from estimators.common import ACC_RANGE, GYR_RANGE, MAX_DT, MIN_DT, NOMINAL_DT, initial_orientation
+from estimators.frames import GRAVITY
+from estimators.params import PaperParams
 
 __all__ = ["PaperAKF", "h1", "H1", "h2", "H2", "omega_matrix"]
 

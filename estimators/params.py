@@ -1,6 +1,6 @@
 """Parameters of the two-stage EKF family: what a user tunes, with unit, meaning and default.
 
-Three records, after VQF's layout (STYLE.md): :class:`Params` (what a user sets), the
+Three records, after the layout of VQF (Laidig & Seel 2023): :class:`Params` (what a user sets), the
 coefficients derived from params and the sample time (computed in the filters), and the state
 (what evolves with every sample; see ``estimators.ekf.State``).
 
@@ -13,19 +13,12 @@ This module holds values only; it never imports the server or the API.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import dataclass, fields, replace
 from typing import Any
-
-GRAVITY = 9.81  # m/s², DESIGN.md "Frames and units"
-ACC_RANGE = 16.0 * GRAVITY  # m/s²; samples beyond are invalid (sensor range)
-GYR_RANGE = 35.0  # rad/s; samples beyond are invalid (sensor range)
-MAX_DT = 1.0  # s; a gap longer than this cannot be integrated and the sample is skipped
-MIN_DT = 1e-6  # s; a shorter step (a repeated or denormal time stamp) is skipped: no sensor samples at 1 MHz
-NOMINAL_DT = 0.01  # s; noise parameters are given per sample at this sample time
 
 
 class _Record:
-    """What both parameter records share: checked replacement, names, a plain dict."""
+    """What both parameter records share: checked replacement and the field names."""
 
     def replace(self, **changes: Any):
         unknown = set(changes) - set(self.names())
@@ -36,9 +29,6 @@ class _Record:
     @classmethod
     def names(cls) -> list[str]:
         return [f.name for f in fields(cls)]
-
-    def as_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 @dataclass(frozen=True)

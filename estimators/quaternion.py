@@ -1,9 +1,12 @@
 """Quaternion maths, vectorised over leading axes.
 
-Conventions (DESIGN.md, "Frames and units"): quaternions are ``[w, x, y, z]``, Hamilton
+Conventions (docs/design.md, "Frames and units"; ``estimators.frames``): quaternions are ``[w, x, y, z]``, Hamilton
 product, unit norm, and a quaternion ``q`` rotates sensor-frame vectors into the earth frame:
 ``v_earth = q ⊗ v_sensor ⊗ q*``.  Every function accepts arrays of shape ``(..., 4)`` (and
-``(..., 3)`` for vectors) and broadcasts over the leading axes.
+``(..., 3)`` for vectors) and broadcasts over the leading axes — except :func:`multiply_scalar`,
+the one plain-float twin of :func:`multiply`, for the scalar reference filters (``estimators.ekf``)
+that multiply single quaternions per sample: there numpy's per-call overhead (array creation,
+``np.stack``) costs several times the arithmetic.
 
 This module is pure numpy: it must never import anything of the server, the API or the
 skeleton.
@@ -16,6 +19,7 @@ import numpy as np
 __all__ = [
     "identity",
     "multiply",
+    "multiply_scalar",
     "conjugate",
     "norm",
     "normalize",
@@ -56,6 +60,19 @@ def multiply(p: np.ndarray, q: np.ndarray) -> np.ndarray:
         ],
         axis=-1,
     )
+
+
+def multiply_scalar(p, q) -> list[float]:
+    """:func:`multiply` of two single quaternions given as 4 plain floats (list or tuple): the
+    same expressions, so the same rounding, without numpy's per-call cost (module docstring)."""
+    pw, px, py, pz = p
+    qw, qx, qy, qz = q
+    return [
+        pw * qw - px * qx - py * qy - pz * qz,
+        pw * qx + px * qw + py * qz - pz * qy,
+        pw * qy - px * qz + py * qw + pz * qx,
+        pw * qz + px * qy - py * qx + pz * qw,
+    ]
 
 
 def conjugate(q: np.ndarray) -> np.ndarray:

@@ -62,19 +62,11 @@ def run_bank(bank: FilterBank, G, A, Mg, keep_cov: bool = False, states: bool = 
     ``q`` is what ``step`` reports (carried forward by ``output_lead``), or with ``states`` the
     filter states themselves — the smoother fuses states and applies the lead once, after fusion.
     """
-    L, M = G.shape[:2]
-    idx = np.arange(M)
-    q_out = np.empty((L, M, 4))
-    p_out = np.empty((L, M, 3, 3)) if keep_cov else None
-    b_out = np.empty((L, M, 3)) if keep_bias else None
-    for i in range(L):
-        reported = bank.step(idx, G[i], A[i], Mg[i])
-        q_out[i] = bank.q if states else reported
-        if keep_cov:
-            p_out[i] = bank.P[:, :3, :3]
-        if keep_bias:
-            b_out[i] = bank.bias
-    return (q_out, p_out, b_out) if keep_bias else (q_out, p_out)
+    out = bank.run(np.arange(G.shape[1]), G, A, Mg,
+                   keep=("q_state",) * states + ("P_att",) * keep_cov + ("bias",) * keep_bias)
+    q_out = out["q_state"] if states else out["q"]
+    p_out = out.get("P_att")
+    return (q_out, p_out, out["bias"]) if keep_bias else (q_out, p_out)
 
 
 def smooth_many(recordings, rate_hz: float, **params) -> list[np.ndarray]:

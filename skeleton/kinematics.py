@@ -13,6 +13,7 @@ Pure numpy over ``estimators.quaternion``: this module must never import the ser
 from __future__ import annotations
 
 import ctypes
+import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,7 +23,9 @@ import numpy as np
 from estimators import native, quaternion as quat
 from estimators.native import address
 from skeleton.model import BodyModel
-from skeleton.rotations import from_sequence, unit_or_nan, unwrap_time
+from skeleton.rotations import unit_or_nan, unwrap_time
+
+log = logging.getLogger(__name__)
 
 AXES_NOTE = "segment axes in the N-pose: x anterior, y left, z up"
 
@@ -100,11 +103,6 @@ def model_joints(model: BodyModel) -> list[Joint]:
         if j.child in model and model.segment(j.child).parent == j.parent:
             out.append(j)
     return out
-
-
-def joint_rotation(joint: Joint, anatomical_rad: np.ndarray) -> np.ndarray:
-    """Relative rotation ``q_parent* ⊗ q_child`` that has the given anatomical angles (rad)."""
-    return from_sequence(joint.sequence, np.asarray(anatomical_rad, dtype=float) * np.asarray(joint.signs))
 
 
 def _tait_bryan(seq: str, r: np.ndarray) -> np.ndarray:
@@ -310,27 +308,44 @@ class KinematicsPlan:
 
 
 _KERNEL_ABI = 1  # must equal BODYCAP_KIN_ABI in _kinematics.c
-_kernel_state: list = []  # [library or None, reason], loaded on first use
+
+
+class _Kernel:
+    """The compiled kinematics kernel next to this file, loaded on first use, once; when it is
+    unusable the numpy path runs and one warning says why (``reason``, also :func:`kernel_status`)."""
+
+    def __init__(self) -> None:
+        self.lib = None
+        self.reason = ""
+        self.loaded = False
+
+    def get(self):
+        if not self.loaded:
+            self.loaded = True
+            self.lib, self.reason = native.load(Path(__file__).resolve().parent, "_kinematics", "bodycap_kin",
+                                                _KERNEL_ABI, "compiled kinematics kernel")
+            if self.lib is None:
+                log.warning("skeleton kinematics run their numpy path (slower): %s", self.reason)
+            else:
+                i64, ptr = ctypes.c_int64, ctypes.c_void_p
+                self.lib.bodycap_kin_positions.argtypes = [i64, i64, ptr, ptr, ptr, ptr, i64, ptr]
+                self.lib.bodycap_kin_positions.restype = None
+                self.lib.bodycap_kin_angles.argtypes = [i64, i64, i64, ptr, ptr, ptr, ptr, ptr, ptr]
+                self.lib.bodycap_kin_angles.restype = None
+        return self.lib
+
+
+_kernel_loader = _Kernel()
 
 
 def _kernel():
-    if not _kernel_state:
-        lib, reason = native.load(Path(__file__).resolve().parent, "_kinematics", "bodycap_kin", _KERNEL_ABI,
-                                  "compiled kinematics kernel")
-        if lib is not None:
-            i64, ptr = ctypes.c_int64, ctypes.c_void_p
-            lib.bodycap_kin_positions.argtypes = [i64, i64, ptr, ptr, ptr, ptr, i64, ptr]
-            lib.bodycap_kin_positions.restype = None
-            lib.bodycap_kin_angles.argtypes = [i64, i64, i64, ptr, ptr, ptr, ptr, ptr, ptr]
-            lib.bodycap_kin_angles.restype = None
-        _kernel_state[:] = [lib, reason]
-    return _kernel_state[0]
+    return _kernel_loader.get()
 
 
 def kernel_status() -> tuple[bool, str]:
     """``(available, reason)`` of the compiled kinematics kernel (reason empty when available)."""
-    _kernel()
-    return _kernel_state[0] is not None, _kernel_state[1]
+    lib = _kernel_loader.get()
+    return lib is not None, "" if lib is not None else _kernel_loader.reason
 
 
 _PLANS: dict[int, KinematicsPlan] = {}

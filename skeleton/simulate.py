@@ -12,9 +12,10 @@ along the model's ``sensor_normal``, random rotation about it — so a calibrati
 heading from it.  From the true motion:
 
 - gyroscope: angular velocity of the sensor in its own frame, from the orientation derivative;
-- accelerometer: ``R_sᵀ (a + [0, 0, 9.81])``, ``a`` the linear acceleration of the sensor's
-  position (an accelerometer at rest reads +9.81 along its up axis);
-- magnetometer: ``R_sᵀ m`` of an undisturbed earth field ``m = [0, 20, −40]`` µT (ENU);
+- accelerometer: ``R_sᵀ (a + [0, 0, g])``, ``a`` the linear acceleration of the sensor's
+  position (an accelerometer at rest reads +g along its up axis; ``estimators.frames.GRAVITY``);
+- magnetometer: ``R_sᵀ m`` of an undisturbed earth field ``m`` (``estimators.frames.EARTH_FIELD_UT``,
+  ``[0, 20, −40]`` µT, ENU);
 - with ``noise=True``: white noise on every channel and a constant gyroscope bias per sensor.
 
 :class:`SuitSimulator` streams: ``read(n)`` continues seamlessly from the previous call, and the
@@ -32,12 +33,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimators import quaternion as quat
+from estimators.frames import EARTH_FIELD_UT, GRAVITY
 from skeleton.kinematics import JOINT_OF_CHILD
 from skeleton.model import BodyModel
 from skeleton.rotations import AXES, yaw_quaternion
 
-GRAVITY = 9.81
-EARTH_FIELD_UT = (0.0, 20.0, -40.0)
 MOTIONS = ("walk", "arm-swing", "squat", "still")
 RAMP_S = 1.0  # blend from the N-pose into the motion
 DIFF_H = 1e-3  # s, central differences for angular velocity and acceleration
@@ -139,30 +139,22 @@ def _envelope_integral(tau: np.ndarray) -> np.ndarray:
     return np.where(tau > RAMP_S, tau - 0.5 * RAMP_S, ramp)  # same expression as the steady branch
 
 
-def _product_tables() -> tuple[np.ndarray, np.ndarray]:
-    """Constant tables that turn the outer product ``p_j q_k`` into ``p ⊗ q`` (16 × 4) and
-    ``q_j q_k`` into the rotation matrix of ``q`` (16 × 9): a product is then one matmul."""
+def _rotation_table() -> np.ndarray:
+    """The constant table (16 × 9) that turns the outer product ``q_j q_k`` into the rotation
+    matrix of ``q``: a matrix is then one matmul."""
     basis = np.eye(4)
-    mul = np.zeros((4, 4, 4))
     rot = np.zeros((4, 4, 9))
     for j in range(4):
         for k in range(4):
-            mul[j, k] = quat.multiply(basis[j], basis[k])
             if j == k:
                 rot[j, k] = quat.to_matrix(basis[j]).ravel()
             else:  # polarisation of the quadratic form, split evenly between (j, k) and (k, j)
                 both = quat.to_matrix(basis[j] + basis[k]) - quat.to_matrix(basis[j]) - quat.to_matrix(basis[k])
                 rot[j, k] = 0.5 * both.ravel()
-    return mul.reshape(16, 4), rot.reshape(16, 9)
+    return rot.reshape(16, 9)
 
 
-_MUL_TABLE, _ROT_TABLE = _product_tables()
-
-
-def _mul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Hamilton product ``p ⊗ q`` (broadcasting), lean: the simulator's hot path."""
-    outer = p[..., :, None] * q[..., None, :]
-    return outer.reshape(outer.shape[:-2] + (16,)) @ _MUL_TABLE
+_ROT_TABLE = _rotation_table()
 
 
 def _matrix(q: np.ndarray) -> np.ndarray:
@@ -383,15 +375,15 @@ class SuitSimulator:
             frames = [np.stack([np.cross(k, -v), k, -v], axis=-1) for v in (u, w)]  # axes in the pelvis frame
             q_thigh = quat.from_matrix(frames[0])  # relative to the pelvis
             q_shank = quat.from_matrix(np.swapaxes(frames[0], -1, -2) @ frames[1])  # relative to the thigh
-            q_foot_w = _mul(self._q_heading, quat.from_axis_angle(y_axis, pitch))
-            q_foot = _mul(quat.conjugate(_mul(q_root, _mul(q_thigh, q_shank))), q_foot_w)  # relative to the shank
+            q_foot_w = quat.multiply(self._q_heading, quat.from_axis_angle(y_axis, pitch))
+            q_foot = quat.multiply(quat.conjugate(quat.multiply(q_root, quat.multiply(q_thigh, q_shank))), q_foot_w)  # relative to the shank
             rels = [q_thigh, q_shank, quat.canonical(q_foot)]
             if not steady:
                 blend = env[:, None]
                 rels = [np.where(blend >= 1.0, rel, quat.exp_map(blend * quat.log_map(rel))) for rel in rels]
-            q[:, thigh] = _mul(q_root, rels[0])
-            q[:, shank] = _mul(q[:, thigh], rels[1])
-            q[:, foot] = _mul(q[:, shank], rels[2])
+            q[:, thigh] = quat.multiply(q_root, rels[0])
+            q[:, shank] = quat.multiply(q[:, thigh], rels[1])
+            q[:, foot] = quat.multiply(q[:, shank], rels[2])
 
     # --- the true motion -----------------------------------------------------------------------
     def _pose(self, t: np.ndarray, anchored: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -415,12 +407,12 @@ class SuitSimulator:
         elem = np.empty(half.shape + (4,))
         elem[..., 0] = np.cos(half)
         elem[..., 1:] = np.sin(half)[..., None] * self._onehot[None]
-        rel = _mul(_mul(elem[:, :, 0], elem[:, :, 1]), elem[:, :, 2])  # (T, S, 4)
+        rel = quat.multiply(quat.multiply(elem[:, :, 0], elem[:, :, 1]), elem[:, :, 2])  # (T, S, 4)
 
         q = np.empty_like(rel)
-        q[:, 0] = _mul(self._q_heading, rel[:, 0])
+        q[:, 0] = quat.multiply(self._q_heading, rel[:, 0])
         for level in self._levels:
-            q[:, level] = _mul(q[:, self._parent[level]], rel[:, level])
+            q[:, level] = quat.multiply(q[:, self._parent[level]], rel[:, level])
         pos = np.empty(rel.shape[:-1] + (3,))
         if self._legs:
             pelvis_h, gait_h, legs = self._walk_targets(tau, env, steady)
@@ -454,11 +446,11 @@ class SuitSimulator:
         # sensor position: proximal joint + R_seg · (its place on the segment)
         p_sensor = pos + (r_seg @ self._sensor_local[None])[..., 0]
         q0 = q_seg[n:2 * n]
-        out[..., 9:13] = _mul(q0, self._mounts_conj[None])  # q_sensor = q_segment ⊗ q_mount*
+        out[..., 9:13] = quat.multiply(q0, self._mounts_conj[None])  # q_sensor = q_segment ⊗ q_mount*
         out[..., 13:17] = q0
         # R_sensorᵀ = R_mount · R_segmentᵀ maps earth vectors into the sensor frame
         to_sensor = self._r_mount[None] @ np.swapaxes(r_seg[n:2 * n], -1, -2)
-        omega_seg = quat.log_map(_mul(q_seg[:n] * self._conj_sign, q_seg[2 * n:])) / (2.0 * h)
+        omega_seg = quat.log_map(quat.multiply(q_seg[:n] * self._conj_sign, q_seg[2 * n:])) / (2.0 * h)
         out[..., 0:3] = (self._r_mount[None] @ omega_seg[..., None])[..., 0]
         lin_acc = (p_sensor[2 * n:] - 2.0 * p_sensor[n:2 * n] + p_sensor[:n]) / (h * h)
         lin_acc[..., 2] += GRAVITY

@@ -16,10 +16,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimators import quaternion as qt
+from estimators import frames, quaternion as qt
 
-GRAVITY = np.array([0.0, 0.0, 9.81])      # accelerometer reading of an upright sensor at rest
-MAG_EARTH = np.array([0.0, 20.0, -40.0])  # µT, ENU: north and down (dip ~63°)
+GRAVITY = np.array([0.0, 0.0, frames.GRAVITY])  # accelerometer reading of an upright sensor at rest
+MAG_EARTH = np.array(frames.EARTH_FIELD_UT)     # µT, ENU: north and down (dip ~63°)
 
 
 @dataclass

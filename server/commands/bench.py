@@ -44,7 +44,7 @@ def register(subparsers) -> None:
 
 
 def run_accuracy(args: argparse.Namespace) -> int:
-    from estimators import benchmark
+    from estimators.evaluation import benchmark
 
     try:
         params = _parse_params(args.param)

@@ -16,7 +16,7 @@ sys.path.insert(0, str(ROOT))
 
 import estimators  # noqa: E402
 from estimators import quaternion as quat  # noqa: E402
-from estimators.simulation import rotation_table  # noqa: E402
+from estimators.evaluation.simulation import rotation_table  # noqa: E402
 
 
 def main() -> None:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import estimators
-from estimators import broad
+from estimators.evaluation import broad
 
 TRIALS = {
     # trial: tuned total RMSE of two-stage-ekf (docs/accuracy.md)

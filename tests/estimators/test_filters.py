@@ -11,7 +11,7 @@ from hypothesis.extra.numpy import arrays
 import estimators
 from estimators import FilterBank, TwoStageEKF
 from estimators import quaternion as quat
-from estimators.simulation import EARTH_FIELD_UT, rotation_table
+from estimators.evaluation.simulation import EARTH_FIELD_UT, rotation_table
 
 
 def _wobble(n=3000, rate=100.0, seed=1, rest_s=5.0):

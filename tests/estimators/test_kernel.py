@@ -14,7 +14,7 @@ from hypothesis.extra.numpy import arrays
 from estimators import FilterBank, TwoStageEKF
 from estimators import quaternion as quat
 from estimators.bank import kernel_status
-from estimators.simulation import EARTH_FIELD_UT
+from estimators.evaluation.simulation import EARTH_FIELD_UT
 
 AVAILABLE, REASON = kernel_status()
 needs_kernel = pytest.mark.skipif(not AVAILABLE, reason=f"compiled kernel unavailable: {REASON}")

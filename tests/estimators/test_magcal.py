@@ -21,17 +21,8 @@ import estimators
 from estimators import magcal
 from estimators import quaternion as quat
 
-try:
-    from estimators.frames import EARTH_FIELD_UT, GRAVITY
-except ImportError:  # the constants' older home
-    from estimators.params import GRAVITY
-
-    EARTH_FIELD_UT = (0.0, 20.0, -40.0)
-
-try:
-    from estimators.evaluation import broad
-except ImportError:
-    from estimators import broad
+from estimators.evaluation import broad
+from estimators.frames import EARTH_FIELD_UT, GRAVITY
 
 FIELD = np.array(EARTH_FIELD_UT, dtype=float)
 NOISE_UT = 0.3

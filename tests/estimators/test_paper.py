@@ -6,7 +6,7 @@ import pytest
 import estimators
 from estimators import paper
 from estimators import quaternion as quat
-from estimators.simulation import rotation_table
+from estimators.evaluation.simulation import rotation_table
 
 
 def _numeric_jacobian(h, q, eps=1e-7):

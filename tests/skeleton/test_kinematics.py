@@ -255,3 +255,24 @@ def test_unwrap_time_equals_numpy_unwrap_when_only_some_columns_jump():
     mixed[:, 2, 0], mixed[:, 4, 2] = wrapped[:, 2, 0], wrapped[:, 4, 2]
     for angles in (smooth, wrapped, mixed):
         np.testing.assert_array_equal(unwrap_time(angles), np.unwrap(angles, axis=0))
+
+
+def test_an_unusable_kinematics_kernel_falls_back_with_one_warning_and_its_reason(monkeypatch, caplog):
+    import logging
+
+    from skeleton import kinematics
+
+    monkeypatch.setattr(kinematics, "_kernel_loader", kinematics._Kernel())
+    monkeypatch.setattr(kinematics, "_KERNEL_ABI", 999)  # the Python side wants an ABI no build has
+    model = load_preset("full_body")
+    plan, ref = kinematics.KinematicsPlan(model), kinematics.KinematicsPlan(model)
+    ref.backend = "numpy"
+    q = quat.normalize(np.random.default_rng(4).normal(size=(5, len(model.order), 4)))
+    with caplog.at_level(logging.WARNING, logger="skeleton.kinematics"):
+        np.testing.assert_array_equal(plan.positions(q), ref.positions(q))
+        np.testing.assert_array_equal(plan.angles(q), ref.angles(q))
+    available, reason = kinematics.kernel_status()
+    assert not available and reason
+    assert "999" in reason or "not built" in reason or "another" in reason
+    warnings = [r for r in caplog.records if r.name == "skeleton.kinematics"]
+    assert len(warnings) == 1 and reason in warnings[0].getMessage()

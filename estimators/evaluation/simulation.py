@@ -16,9 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimators import quaternion as quat
-from estimators.params import GRAVITY
-
-EARTH_FIELD_UT = np.array([0.0, 20.0, -40.0])  # ENU, µT: 20 µT north, dip ≈ 63° downwards
+from estimators.frames import EARTH_FIELD_UT, GRAVITY
 
 
 @dataclass(frozen=True)

@@ -46,7 +46,7 @@ def default_broad_dir() -> Path | None:
     env = os.environ.get("BODYCAP_BROAD")
     if env:
         return Path(env)
-    here = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "broad"
+    here = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "broad"
     return here.resolve() if here.is_dir() else None
 
 

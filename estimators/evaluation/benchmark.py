@@ -1,7 +1,7 @@
 """The accuracy benchmark: the project's methods beside VQF and x-io Fusion on BROAD trials.
 
 ``run(broad_dir, methods)`` estimates every trial with every method in one run and scores it
-with the official BROAD metric (estimators.broad); ``format_table`` prints it per trial and per
+with the official BROAD metric (estimators.evaluation.broad); ``format_table`` prints it per trial and per
 group; ``bodycap bench accuracy --broad DIR`` is the command around it.  Peers come from the
 dev extras (``vqf``, ``imufusion``); a missing peer is reported, not fatal.
 
@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 
 import estimators
-from estimators import broad
+from estimators.evaluation import broad
+from estimators.frames import GRAVITY
 
 OUR_METHODS = ("two-stage-ekf", "two-stage-ekf-6d", "two-stage-ekf-offline", "paper", "dkf")
 PEERS = ("vqf-9d", "vqf-6d", "vqf-offline-9d", "xio-fusion-9d")
@@ -41,14 +42,14 @@ def _peer(name: str, trial: broad.Trial) -> np.ndarray:
         import imufusion
 
         settings = imufusion.AhrsSettings()
-        # the constructor's convention keyword is ignored (ECOSYSTEM.md): set the attribute
+        # imufusion's AhrsSettings constructor ignores its convention keyword: set the attribute
         settings.convention = imufusion.CONVENTION_ENU
         settings.sample_rate = trial.rate_hz
         ahrs = imufusion.Ahrs()
         ahrs.set_settings(settings)
         q = np.empty((trial.n, 4))
         gd = np.degrees(g)
-        ag = a / 9.81
+        ag = a / GRAVITY  # Fusion takes the accelerometer in g
         for i in range(trial.n):
             ahrs.update(gd[i], ag[i], m[i])
             q[i] = ahrs.get_quaternion()
