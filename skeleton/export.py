@@ -6,10 +6,18 @@ the body heading frame of a calibration) of a body model.  Formats (docs/skeleto
 - BVH: hierarchy from the body model (the N-pose is the rest pose), metres (``scale`` to
   change), Y up and the subject facing +Z; root channels ``Xposition Yposition Zposition
   Zrotation Xrotation Yrotation``, joints ``Zrotation Xrotation Yrotation`` (degrees, continuous).
-- CSV: ``time_s``, ``<segment>_qw, _qx, _qy, _qz`` per segment, ``<joint>_<angle>_deg`` per angle.
-- OpenSim ``.sto`` orientations as OpenSense reads them: ``DataRate``, ``DataType=Quaternion``,
-  ``version=3``, ``OpenSimVersion``, ``endheader``, then tab-separated ``time`` and
-  ``<segment>_imu`` columns, each cell ``w,x,y,z``.
+- CSV: optional ``# key: value`` metadata lines, then a header row ``time_s``, per segment
+  ``<segment>_qw, _qx, _qy, _qz`` (and ``<segment>_status`` when statuses are given; the
+  quaternion cells of a ``stale``/``missing`` row are empty), ``<joint>_<angle>_deg`` per angle
+  (empty where NaN).
+- OpenSim ``.sto`` orientations as OpenSense reads them: optional ``key=value`` metadata lines,
+  ``DataRate``, ``DataType=Quaternion``, ``version=3``, ``OpenSimVersion``, ``endheader``, then
+  tab-separated ``time`` and ``<segment>_imu`` (or given) columns, each cell ``w,x,y,z``.
+- Status companion (``write_status``): CSV ``time_s`` + ``<segment>_status`` per segment, for the
+  formats that cannot hold text per frame (``.sto``, BVH).
+
+Rates are written exactly: ``Frame Time`` is the shortest decimal that reads back as
+``1 / rate`` and ``DataRate`` the shortest that reads back as the rate.
 
 Writers take a path or an open text file; they never import the server or the API.
 """
@@ -79,6 +87,18 @@ def _fmt(x: float, digits: int) -> str:
     return f"{x:.{digits}f}"
 
 
+def exact(x: float) -> str:
+    """The shortest decimal that reads back as ``x`` (``0.01``, ``100.0``)."""
+    return repr(float(x))
+
+
+NO_DATA = ("stale", "missing")  # statuses whose rows hold no measured orientation
+
+
+def _metadata_value(v) -> str:
+    return " ".join(str(v).split())  # one line, no tabs
+
+
 def write_bvh(target: str | Path | IO[str], model: BodyModel, q_segments: dict[str, np.ndarray], rate_hz: float,
               root_positions: np.ndarray | None = None, scale: float = 1.0) -> None:
     """BVH of the body: every segment of ``model`` is a joint; a segment missing from
@@ -130,7 +150,7 @@ def write_bvh(target: str | Path | IO[str], model: BodyModel, q_segments: dict[s
         lines.append(f"{pad}}}")
 
     emit(model.root.name, 0)
-    lines += ["MOTION", f"Frames: {frames}", f"Frame Time: {1.0 / rate_hz:.6f}"]
+    lines += ["MOTION", f"Frames: {frames}", f"Frame Time: {exact(1.0 / rate_hz)}"]
     table = np.concatenate(channels, axis=1)
     with _text_out(target) as f:
         f.write("\n".join(lines) + "\n")
@@ -139,30 +159,83 @@ def write_bvh(target: str | Path | IO[str], model: BodyModel, q_segments: dict[s
 
 
 def write_csv(target: str | Path | IO[str], t: np.ndarray, q_segments: dict[str, np.ndarray],
-              angles: dict[str, JointAngleSeries] | None = None) -> None:
-    """CSV with a header row: time, per-segment quaternion, per-joint angles (degrees)."""
+              angles: dict[str, JointAngleSeries] | None = None, *,
+              status: dict[str, np.ndarray] | None = None, metadata: dict[str, object] | None = None) -> None:
+    """CSV: ``# key: value`` metadata lines (if any), a header row, then one row per frame: time,
+    per-segment quaternion (+ status), per-joint angles (degrees).  With ``status``, a segment's
+    quaternion cells are empty in its ``stale``/``missing`` rows; NaN angles are empty cells."""
     q_in, frames = _series(q_segments)
     t = _check_time(t, frames)
+    status = _check_status(status, q_in, frames)
     header = ["time_s"]
-    cols: list[np.ndarray] = [t[:, None]]
+    blocks: list[tuple[str, object]] = [("num", t[:, None])]
     for name, q in q_in.items():
         header += [f"{name}_q{c}" for c in "wxyz"]
-        cols.append(q)
+        if name in status:
+            header.append(f"{name}_status")
+            blocks.append(("quat+status", (q, status[name])))
+        else:
+            blocks.append(("num", q))
     for joint, series in (angles or {}).items():
         deg = np.asarray(series.degrees, dtype=float).reshape(frames, -1)
         header += [f"{joint}_{n}_deg" for n in series.names]
-        cols.append(deg)
-    table = np.concatenate(cols, axis=1)
+        blocks.append(("num", deg))
+    columns: list[list[str]] = []
+    for kind, block in blocks:
+        if kind == "num":
+            arr = np.asarray(block)
+            for k in range(arr.shape[1]):
+                col = arr[:, k]
+                columns.append(["" if not math.isfinite(v) else _fmt(v, 6) for v in col])
+        else:
+            q, st = block
+            empty = np.isin(st, NO_DATA)
+            for k in range(4):
+                columns.append(["" if e else _fmt(v, 6) for v, e in zip(q[:, k], empty)])
+            columns.append([str(v) for v in st])
     with _text_out(target) as f:
+        for key, value in (metadata or {}).items():
+            f.write(f"# {key}: {_metadata_value(value)}\n")
         w = csv.writer(f, lineterminator="\n")
         w.writerow(header)
-        for row in table:
-            w.writerow([_fmt(row[0], 6)] + [_fmt(c, 6) for c in row[1:]])
+        w.writerows(zip(*columns))
+
+
+def _check_status(status, q_in, frames) -> dict[str, np.ndarray]:
+    out = {}
+    for name, st in (status or {}).items():
+        if name not in q_in:
+            continue
+        a = np.asarray(st).astype(str).reshape(-1)
+        if len(a) != frames:
+            raise ValueError(f"status of {name!r} has {len(a)} entries but the orientations have {frames} frames")
+        out[name] = a
+    return out
+
+
+def write_status(target: str | Path | IO[str], t: np.ndarray, status: dict[str, np.ndarray],
+                 metadata: dict[str, object] | None = None) -> None:
+    """Per-frame per-segment status beside a file that cannot hold it: ``# key: value``
+    metadata lines, then ``time_s`` and ``<segment>_status`` columns."""
+    t = np.asarray(t, dtype=float).reshape(-1)
+    cols = {name: np.asarray(st).astype(str).reshape(-1) for name, st in status.items()}
+    for name, a in cols.items():
+        if len(a) != len(t):
+            raise ValueError(f"status of {name!r} has {len(a)} entries but time has {len(t)}")
+    with _text_out(target) as f:
+        for key, value in (metadata or {}).items():
+            f.write(f"# {key}: {_metadata_value(value)}\n")
+        w = csv.writer(f, lineterminator="\n")
+        w.writerow(["time_s"] + [f"{name}_status" for name in cols])
+        w.writerows(zip([_fmt(v, 6) for v in t], *cols.values()))
 
 
 def write_sto(target: str | Path | IO[str], t: np.ndarray, quats: dict[str, np.ndarray], rate_hz: float,
-              opensim_version: str = "4.5") -> None:
-    """OpenSim/OpenSense orientation file; columns ``<segment>_imu`` of ``w,x,y,z``.
+              opensim_version: str = "4.5", *, columns: dict[str, str] | None = None,
+              metadata: dict[str, object] | None = None) -> None:
+    """OpenSim/OpenSense orientation file; columns ``<segment>_imu`` (or ``columns[segment]``)
+    of ``w,x,y,z``; ``metadata`` as extra ``key=value`` header lines (OpenSim keeps them as table
+    metadata).
 
     The orientations are written as given (this project's z-up world); in OpenSense set
     ``sensor_to_opensim_rotations`` to (−π/2, 0, 0) to turn them into OpenSim's y-up ground.
@@ -171,9 +244,16 @@ def write_sto(target: str | Path | IO[str], t: np.ndarray, quats: dict[str, np.n
         raise ValueError(f"rate_hz must be positive, got {rate_hz!r}")
     q_in, frames = _series(quats)
     t = _check_time(t, frames)
+    names = [(columns or {}).get(name, f"{name}_imu") for name in q_in]
+    if len(set(names)) != len(names):
+        raise ValueError(f"two segments share one .sto column: {names}")
     buf = io.StringIO()
-    buf.write(f"DataRate={rate_hz:.6f}\nDataType=Quaternion\nversion=3\nOpenSimVersion={opensim_version}\nendheader\n")
-    buf.write("\t".join(["time"] + [f"{name}_imu" for name in q_in]) + "\n")
+    for key, value in (metadata or {}).items():
+        if "=" in str(key) or not str(key).strip():
+            raise ValueError(f"metadata key {key!r} must be non-empty and contain no '='")
+        buf.write(f"{key}={_metadata_value(value)}\n")
+    buf.write(f"DataRate={exact(rate_hz)}\nDataType=Quaternion\nversion=3\nOpenSimVersion={opensim_version}\nendheader\n")
+    buf.write("\t".join(["time"] + names) + "\n")
     arrays = list(q_in.values())
     for k in range(frames):
         cells = [_fmt(t[k], 6)] + [",".join(_fmt(c, 8) for c in q[k]) for q in arrays]

@@ -172,6 +172,20 @@ class BodyModel(BaseModel):
             todo.extend(c.name for c in self.children(name))
         return tuple(out)
 
+    @cached_property
+    def anatomical_order(self) -> tuple[str, ...]:
+        """Segment names root first, then down each chain to its end before the next chain
+        (depth first; sibling chains in the order the model lists them): for ``full_body``
+        pelvis, torso, head, upper_arm_l, forearm_l, hand_l, upper_arm_r, …, thigh_r, shank_r,
+        foot_r.  Exports list segments in this order."""
+        out: list[str] = []
+        todo = [self.root.name]
+        while todo:
+            name = todo.pop()
+            out.append(name)
+            todo.extend(reversed([c.name for c in self.children(name)]))
+        return tuple(out)
+
     def offset_of(self, name: str) -> np.ndarray:
         """Proximal joint of ``name`` in its parent's frame (m); zeros for the root."""
         seg = self.segment(name)

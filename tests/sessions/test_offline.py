@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import shutil
 
 import numpy as np
 import pytest
@@ -136,29 +135,7 @@ def test_analysis_counts_drops_gaps_and_magnetic_disturbance(tmp_path):
     assert seg["mag_episodes"] == 1
 
 
-@pytest.mark.parametrize("fmt, first", [("bvh", "HIERARCHY"), ("csv", "time_s"), ("sto", None)])
-def test_export_runs_on_a_recovered_file(recovered, tmp_path, fmt, first, capsys):
-    out = tmp_path / f"out.{fmt}"
-    assert _cli("export", str(recovered), "--format", fmt, "-o", str(out)) == 0
-    assert "frames from reprocessed" in capsys.readouterr().out
-    text = out.read_text()
-    if first:
-        assert text.startswith(first)
-    else:
-        assert "endheader" in text and "pelvis_imu" in text
-    assert len(text.splitlines()) > 500
-
-
-def test_export_uses_recorded_frames_when_the_file_has_them(session_file, tmp_path, capsys):
-    re_file = tmp_path / "re.mcap"
-    reprocess.run(session_file, re_file)
-    shutil.copy(re_file, tmp_path / "copy.mcap")
-    assert _cli("export", str(tmp_path / "copy.mcap"), "--format", "csv") == 0
-    assert "frames from recorded frames" in capsys.readouterr().out
-    rows = list(csv.reader(open(tmp_path / "copy.csv")))
-    assert rows[0][0] == "time_s" and len(rows) - 1 == len(messages(re_file)["/skeleton"])
-    values = np.array(rows[1:], dtype=float)
-    assert np.all(np.isfinite(values))
+# exports of a recovered file and of recorded frames: tests/sessions/test_export_session.py
 
 
 def test_segment_series_holds_a_late_segments_first_value_and_a_gaps_last_value(tmp_path):

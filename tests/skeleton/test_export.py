@@ -95,7 +95,7 @@ def test_bvh_reproduces_the_segment_orientations_and_joint_positions(recording):
     buf = io.StringIO()
     write_bvh(buf, model, q, RATE)
     joints, frame_time, table = _parse_bvh(buf.getvalue())
-    assert frame_time == pytest.approx(1.0 / RATE)
+    assert frame_time == 1.0 / RATE and "Frame Time: 0.02\n" in buf.getvalue()  # exact: 1 / rate as written
     assert [j[0] for j in joints][0] == "pelvis" and {j[0] for j in joints} == set(model.names)
     assert joints[0][3][:3] == ["Xposition", "Yposition", "Zposition"]
 
@@ -149,7 +149,7 @@ def test_sto_is_an_opensense_orientation_file(recording, tmp_path):
     lines = path.read_text().split("\n")
     end = lines.index("endheader")
     header = dict(line.split("=", 1) for line in lines[:end])
-    assert header["DataRate"] == f"{RATE:.6f}" and header["DataType"] == "Quaternion" and header["version"] == "3"
+    assert header["DataRate"] == "50.0" and header["DataType"] == "Quaternion" and header["version"] == "3"
     assert "OpenSimVersion" in header
     columns = lines[end + 1].split("\t")
     assert columns[0] == "time" and columns[1:] == [f"{s}_imu" for s in q]
@@ -171,3 +171,82 @@ def test_exports_refuse_inconsistent_input(recording):
     bad[2] = np.nan
     with pytest.raises(ValueError, match="NaN"):
         write_bvh(io.StringIO(), model, {"pelvis": bad}, RATE)
+
+
+def test_csv_with_statuses_leaves_no_data_cells_empty_and_writes_metadata(recording):
+    model, t, q = recording
+    q2 = {s: q[s] for s in ("pelvis", "thigh_l")}
+    status = {"pelvis": np.array(["ok"] * len(t)), "thigh_l": np.array(["ok"] * (len(t) - 3) + ["stale"] * 3)}
+    buf = io.StringIO()
+    write_csv(buf, t, q2, status=status, metadata={"rate_hz": "50.0", "note": "two\nlines"})
+    lines = buf.getvalue().splitlines()
+    assert lines[:2] == ["# rate_hz: 50.0", "# note: two lines"]
+    rows = list(csv.reader(lines[2:]))
+    assert rows[0] == ["time_s", "pelvis_qw", "pelvis_qx", "pelvis_qy", "pelvis_qz", "pelvis_status",
+                       "thigh_l_qw", "thigh_l_qx", "thigh_l_qy", "thigh_l_qz", "thigh_l_status"]
+    assert rows[-1][6:] == ["", "", "", "", "stale"] and rows[-4][10] == "ok" and rows[-4][6] != ""
+
+
+def test_sto_columns_and_metadata_and_the_status_companion(recording):
+    from skeleton.export import write_status
+
+    model, t, q = recording
+    buf = io.StringIO()
+    write_sto(buf, t, {"thigh_r": q["thigh_r"]}, RATE, columns={"thigh_r": "femur_r_imu"},
+              metadata={"bodycap_frame": "heading"})
+    head, body = buf.getvalue().split("endheader\n")
+    assert head.startswith("bodycap_frame=heading\nDataRate=50.0\n") and body.startswith("time\tfemur_r_imu\n")
+    with pytest.raises(ValueError, match="share one .sto column"):
+        write_sto(io.StringIO(), t, {"a": q["pelvis"], "b": q["torso"]}, RATE, columns={"a": "x_imu", "b": "x_imu"})
+    out = io.StringIO()
+    write_status(out, t[:2], {"femur_r_imu": np.array(["ok", "stale"])})
+    assert out.getvalue() == "time_s,femur_r_imu_status\n0.000000,ok\n0.020000,stale\n"
+
+
+def test_anatomical_order_is_root_first_then_each_chain():
+    model = load_preset("full_body")
+    assert model.anatomical_order == ("pelvis", "torso", "head", "upper_arm_l", "forearm_l", "hand_l", "upper_arm_r",
+                                      "forearm_r", "hand_r", "thigh_l", "shank_l", "foot_l", "thigh_r", "shank_r",
+                                      "foot_r")
+    for m in ("lower_body", "upper_body", "arm"):
+        order = load_preset(m).anatomical_order
+        assert sorted(order) == sorted(load_preset(m).names) and order[0] == load_preset(m).root.name
+
+
+def test_rajagopal_mapping_and_overrides():
+    from skeleton.opensim import body_mapping, parse_map
+
+    names = load_preset("full_body").anatomical_order
+    mapping, unmapped = body_mapping("rajagopal2015", names)
+    assert unmapped == ["head"] and mapping["thigh_r"] == "femur_r" and mapping["foot_l"] == "calcn_l"
+    assert mapping["forearm_r"] == "radius_r" and mapping["upper_arm_l"] == "humerus_l" and len(mapping) == 14
+    mapping, unmapped = body_mapping("rajagopal2015", names, parse_map(["head=skull", "hand_l="]))
+    assert mapping["head"] == "skull" and unmapped == ["hand_l"]
+    with pytest.raises(ValueError, match="both map to body 'torso'"):
+        body_mapping("rajagopal2015", names, {"head": "torso"})
+    with pytest.raises(ValueError, match="no segment 'tail'"):
+        body_mapping("rajagopal2015", names, {"tail": "x"})
+    with pytest.raises(ValueError, match="expected SEGMENT=BODY"):
+        parse_map(["head"])
+
+
+def test_c3d_writer_marks_stale_points_invalid(recording, tmp_path):
+    ezc3d = pytest.importorskip("ezc3d")
+    from skeleton.c3d import write_c3d
+
+    model, t, q = recording
+    status = {s: np.array(["ok"] * len(t), dtype=object) for s in q}
+    status["hand_r"][:5] = "missing"
+    write_c3d(tmp_path / "x.c3d", model, q, RATE, status=status, events=[(1.0, "calibration", "n-pose")],
+              metadata={"source": "test"})
+    f = ezc3d.c3d(str(tmp_path / "x.c3d"))
+    labels = list(f["parameters"]["POINT"]["LABELS"]["value"])
+    assert len(labels) == 2 * len(model.names) and labels[0] == "pelvis_prox"
+    k = labels.index("hand_r_end")
+    res = f["data"]["meta_points"]["residuals"][0, k]
+    assert np.all(res[:5] < 0) and np.all(res[5:] >= 0)
+    fk = forward_kinematics(model, q)
+    np.testing.assert_allclose(f["data"]["points"][:3, labels.index("shank_l_prox"), :].T, fk["shank_l"] * 1000,
+                               atol=0.01)
+    assert f["parameters"]["EVENT"]["TIMES"]["value"][1][0] == pytest.approx(1.0)
+    assert list(f["parameters"]["BODYCAP"]["SOURCE"]["value"]) == ["test"]
