@@ -133,6 +133,55 @@ class SessionBusy(RuntimeError):
     """The operation needs a finished session (e.g. delete while recording); ``str`` says why."""
 
 
+class RecordingFailed(RuntimeError):
+    """A session could not be created (or written); ``str`` says why, with the OS reason.
+
+    ``errno`` is the OS error number when there is one (``no_space``: the disk or quota is
+    full); ``session_id`` the id the failed session is listed under (state ``failed``).
+    """
+
+    def __init__(self, message: str, *, errno: int | None = None, session_id: str | None = None):
+        super().__init__(message)
+        self.errno = errno
+        self.session_id = session_id
+
+    @property
+    def no_space(self) -> bool:
+        import errno as _errno
+
+        return self.errno in (_errno.ENOSPC, _errno.EDQUOT)
+
+
+class RecordingCapacity(RecordingFailed):
+    """No new session now: as many suits are recording as the recorder allows."""
+
+
+class JobsBusy(RuntimeError):
+    """Every worker for heavy reads is busy and the waiting list is full; retry later."""
+
+    def __init__(self, message: str, retry_after_s: float = 1.0):
+        super().__init__(message)
+        self.retry_after_s = float(retry_after_s)
+
+
+class HeavyJob(Protocol):
+    """A heavy read (analysis, export) running outside the server process.
+
+    ``poll`` never blocks: it starts the job once a worker is free and answers whether it has
+    ended; ``result`` (after ``poll`` said True) returns the value or raises the job's error
+    (ValueError, MemoryError, RuntimeError); ``cancel`` ends it at once (its process killed).
+    """
+
+    def poll(self) -> bool:
+        """True once the job has ended (done, failed or cancelled)."""
+
+    def result(self) -> Any:
+        """The job's value, or its error raised."""
+
+    def cancel(self) -> None:
+        """Stop the job (kill its process) or drop it from the waiting list; idempotent."""
+
+
 class SessionStore(Protocol):
     """Recorded sessions: list, read, label, start, stop, delete.
 
@@ -149,7 +198,10 @@ class SessionStore(Protocol):
         """Set the labels given (fields left ``None`` keep their value); raises UnknownSession."""
 
     def start_session(self, suit: str, labels: SessionLabels | None = None) -> SessionInfo:
-        """Start a new session for ``suit`` (ending its current one); raises ValueError for a bad suit."""
+        """Start a new session for ``suit`` (ending its current one), its file created before
+        this returns; raises ValueError for a bad suit name, :class:`RecordingFailed` when the
+        file cannot be created (the failed session stays listed) and :class:`RecordingCapacity`
+        when the recorder records as many suits as it allows."""
 
     def stop_session(self, session_id: str) -> SessionInfo:
         """End a recording session; raises UnknownSession."""
@@ -176,3 +228,11 @@ class SessionService(SessionStore, Protocol):
     def session_export(self, session_id: str, fmt: str) -> Path:
         """A file of the session in ``fmt`` (bvh, csv, sto), made on demand and cached; raises
         UnknownSession, or ValueError (unknown format, nothing to export)."""
+
+    def analysis_job(self, session_id: str) -> HeavyJob:
+        """The analysis as a :class:`HeavyJob` (its result: what ``session_analysis`` returns);
+        raises UnknownSession, or :class:`JobsBusy`."""
+
+    def export_job(self, session_id: str, fmt: str) -> HeavyJob:
+        """The export as a :class:`HeavyJob` (its result: the file's path); raises
+        UnknownSession, ValueError (unknown format) or :class:`JobsBusy`."""

@@ -5,23 +5,38 @@ Routes only translate HTTP to the ``server.interface.SessionService`` protocol (
 by the path pattern and again by the store (no path traversal), errors become JSON answers.
 Reads need the read token (when one is configured), changes the admin token.  This module must
 never open session files itself except through the path the store returns.
+
+Heavy reads (analysis, export, file download) are rate-limited per token (per client address
+without one): a token bucket of :class:`HeavyRateLimit` (``app.state.heavy_rate_limit``,
+default 20 requests a minute), 429 with ``Retry-After`` beyond it.  Analyses and exports run as
+the service's jobs in child processes; the route waits for the job and kills it when the client
+disconnects.
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
+import math
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Depends, Path, Query
+import anyio
+from fastapi import APIRouter, Body, Depends, Path, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, Response
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
-from api.auth import require_admin, require_read
-from api.deps import ERR_ADMIN, ERR_READ, Sessions
+from api.auth import require_admin, require_read, token_from
+from api.deps import ERR_ADMIN, ERR_READ, Sessions, View
 from api.errors import ApiError
 from api.models import ErrorBody
-from server.interface import SessionBusy, SessionInfo, SessionLabels, UnknownSession
+from server.interface import (
+    JobsBusy, RecordingCapacity, RecordingFailed, SessionBusy, SessionInfo, SessionLabels, UnknownSession,
+)
 from server.schemas import NAME_MAX_LEN, NAME_PATTERN, SessionAnalysis
 
 log = logging.getLogger("bodycap.api.sessions")
@@ -33,17 +48,112 @@ SessionId = Annotated[str, Path(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,200}$", m
 
 _OFF = {503: {"model": ErrorBody, "description": "this server does not record sessions"}}
 _ERR_LIST = {**ERR_READ, **_OFF}
-_ERR_START = {**ERR_ADMIN, **_OFF}
+_ERR_START = {**ERR_ADMIN, **_OFF,
+              503: {"model": ErrorBody, "description": "no recording: the session file cannot be created "
+                    "(the OS reason in the message), too many suits recording, or no session store"},
+              507: {"model": ErrorBody, "description": "no space left for the session file"}}
 _ERR_SESSION_READ = {**ERR_READ, **_OFF, 404: {"model": ErrorBody, "description": "unknown session"},
                      409: {"model": ErrorBody, "description": "the session is recording or unreadable"}}
 _ERR_SESSION_ADMIN = {**ERR_ADMIN, **_OFF, 404: {"model": ErrorBody, "description": "unknown session"},
                       409: {"model": ErrorBody, "description": "the session is recording or unreadable"}}
+_ERR_HEAVY = {**_ERR_SESSION_READ,
+              429: {"model": ErrorBody, "description": "too many heavy requests with this token: "
+                    "retry after Retry-After seconds"},
+              503: {"model": ErrorBody, "description": "every worker for heavy reads is busy (Retry-After), "
+                    "the job needed more memory than allowed, or no session store"}}
 
 
 class StartSession(BaseModel):
     suit: str = Field(pattern=NAME_PATTERN, max_length=NAME_MAX_LEN, description="suit to record")
     labels: SessionLabels | None = None
 
+
+class StrictLabels(SessionLabels):
+    """The label fields, flat (unknown fields refused)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+
+class WrappedLabels(BaseModel):
+    """``{"labels": {...}}``: the shape ``POST /sessions`` takes (unknown fields refused)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    labels: StrictLabels = Field(description="the labels to set; omitted fields keep their value")
+
+
+LabelChange = Annotated[WrappedLabels | StrictLabels,
+                        Body(description='{"labels": {"subject", "trial", "notes"}} or the same fields flat')]
+
+
+def _given(change: WrappedLabels | StrictLabels) -> SessionLabels:
+    src = change.labels if isinstance(change, WrappedLabels) else change
+    return SessionLabels(subject=src.subject, trial=src.trial, notes=src.notes)
+
+
+# ------------------------------------------------------------------------------------------
+# Rate limit of heavy reads
+# ------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class HeavyRateLimit:
+    """``requests`` heavy reads per ``per_s`` seconds per token (a token bucket, that burst)."""
+
+    requests: int = 20
+    per_s: float = 60.0
+
+
+class _Buckets:
+    """Token buckets by key (a token's hash or a client address); at most ``max_keys`` kept."""
+
+    def __init__(self, limit: HeavyRateLimit, max_keys: int = 10_000):
+        self.limit = limit
+        self.max_keys = max_keys
+        self._buckets: OrderedDict[str, tuple[float, float]] = OrderedDict()  # key → (tokens, time)
+        self._lock = threading.Lock()
+
+    def take(self, key: str) -> float:
+        """0 when a request is allowed now (and counted), else the seconds until one is."""
+        rate = self.limit.requests / self.limit.per_s
+        now = time.monotonic()
+        with self._lock:
+            tokens, then = self._buckets.pop(key, (float(self.limit.requests), now))
+            tokens = min(float(self.limit.requests), tokens + (now - then) * rate)
+            wait = 0.0 if tokens >= 1.0 else (1.0 - tokens) / rate
+            if wait == 0.0:
+                tokens -= 1.0
+            self._buckets[key] = (tokens, now)
+            while len(self._buckets) > self.max_keys:
+                self._buckets.popitem(last=False)
+        return wait
+
+
+def _buckets(request: Request) -> _Buckets:
+    state = request.app.state
+    limit = getattr(state, "heavy_rate_limit", None) or HeavyRateLimit()
+    buckets = getattr(state, "heavy_buckets", None)
+    if buckets is None or buckets.limit != limit:
+        buckets = state.heavy_buckets = _Buckets(limit)
+    return buckets
+
+
+async def heavy_limit(request: Request) -> None:
+    """Dependency of the heavy read endpoints (after auth): 429 with Retry-After over the limit."""
+    token = token_from(request.headers, request.query_params)
+    key = ("token:" + hashlib.sha256(token.encode("utf-8", "surrogateescape")).hexdigest() if token
+           else "addr:" + (request.client.host if request.client else "?"))
+    wait = _buckets(request).take(key)
+    if wait > 0:
+        limit = _buckets(request).limit
+        raise ApiError(429, "too_many_requests",
+                       f"more than {limit.requests} heavy requests (analysis, export, file) in "
+                       f"{limit.per_s:g} s with this token: retry in {math.ceil(wait)} s",
+                       headers={"Retry-After": str(max(1, math.ceil(wait)))})
+
+
+# ------------------------------------------------------------------------------------------
+# Calls into the service
+# ------------------------------------------------------------------------------------------
 
 def _unknown(session_id: str) -> ApiError:
     return ApiError(404, "unknown_session",
@@ -57,9 +167,44 @@ async def call(fn, *args):
         raise _unknown(str(args[0]) if args else "") from None
     except SessionBusy as exc:
         raise ApiError(409, "session_busy", str(exc)) from None
+    except JobsBusy as exc:
+        raise ApiError(503, "busy", str(exc), headers={"Retry-After": str(max(1, math.ceil(exc.retry_after_s)))}) from None
     except (ValueError, OSError) as exc:  # e.g. a file that is not a readable session
         raise ApiError(409, "session_unreadable", f"the session file cannot be read: {exc}") from None
 
+
+async def run_job(request: Request, start, *args, poll_s: float = 0.05):
+    """Start a heavy job, wait for it, kill it when the client disconnects; its result."""
+    job = await call(start, *args)
+    try:
+        while not job.poll():
+            if await request.is_disconnected():
+                job.cancel()
+                log.info("client left %s: its job was cancelled", request.url.path)
+                raise ApiError(499, "client_closed_request", "the client closed the request")
+            await anyio.sleep(poll_s)
+    finally:
+        if not job.poll():  # the request itself was cancelled (server shutdown)
+            job.cancel()
+    try:
+        return await run_in_threadpool(job.result)
+    except MemoryError as exc:
+        raise ApiError(503, "job_memory", str(exc)) from None
+    except (ValueError, OSError, RuntimeError) as exc:
+        raise ApiError(409, "session_unreadable",
+                       f"the session could not be read for {request.url.path.rsplit('/', 1)[-1]}: {exc}") from None
+
+
+async def _finished(s, session_id: str, what: str) -> None:
+    info = await call(s.get_session, session_id)
+    if info.state in ("recording", "stopping"):
+        raise ApiError(409, "session_recording", f"session {session_id} is still recording; "
+                       f"{what} once it has ended (POST /api/v1/sessions/{session_id}/stop)")
+
+
+# ------------------------------------------------------------------------------------------
+# Routes
+# ------------------------------------------------------------------------------------------
 
 @router.get("/sessions", response_model=list[SessionInfo], responses=_ERR_LIST,
             dependencies=[Depends(require_read)], summary="Recorded and recording sessions, newest first")
@@ -70,9 +215,16 @@ async def list_sessions(s: Sessions) -> list[SessionInfo]:
 @router.post("/sessions", response_model=SessionInfo, status_code=201, responses=_ERR_START,
              dependencies=[Depends(require_admin)],
              summary="Start a new session for a suit (ends its current one)")
-async def start_session(body: StartSession, s: Sessions) -> SessionInfo:
+async def start_session(body: StartSession, s: Sessions, view: View) -> SessionInfo:
+    view.suit(body.suit)  # UnknownSuit: 404 unknown_suit
     try:
         return await run_in_threadpool(s.start_session, body.suit, body.labels)
+    except RecordingCapacity as exc:
+        raise ApiError(503, "recording_capacity", str(exc)) from None
+    except RecordingFailed as exc:
+        if exc.no_space:
+            raise ApiError(507, "insufficient_storage", str(exc)) from None
+        raise ApiError(503, "recording_failed", str(exc)) from None
     except ValueError as exc:
         raise ApiError(422, "invalid_suit", str(exc)) from None
 
@@ -85,9 +237,10 @@ async def get_session(session_id: SessionId, s: Sessions) -> SessionInfo:
 
 @router.patch("/sessions/{session_id}", response_model=SessionInfo, responses=_ERR_SESSION_ADMIN,
               dependencies=[Depends(require_admin)],
-              summary="Set labels (subject, trial, notes); omitted fields keep their value")
-async def label_session(session_id: SessionId, labels: SessionLabels, s: Sessions) -> SessionInfo:
-    return await call(s.label_session, session_id, labels)
+              summary="Set labels (subject, trial, notes) as {\"labels\": {...}} or flat; "
+                      "omitted fields keep their value")
+async def label_session(session_id: SessionId, change: LabelChange, s: Sessions) -> SessionInfo:
+    return await call(s.label_session, session_id, _given(change))
 
 
 @router.post("/sessions/{session_id}/stop", response_model=SessionInfo, responses=_ERR_SESSION_ADMIN,
@@ -103,47 +256,30 @@ async def delete_session(session_id: SessionId, s: Sessions) -> Response:
     return Response(status_code=204)
 
 
-@router.get("/sessions/{session_id}/file", responses=_ERR_SESSION_READ,
-            dependencies=[Depends(require_read)], response_class=FileResponse,
+@router.get("/sessions/{session_id}/file", responses=_ERR_HEAVY,
+            dependencies=[Depends(require_read), Depends(heavy_limit)], response_class=FileResponse,
             summary="Download the session's MCAP file")
 async def session_file(session_id: SessionId, s: Sessions) -> FileResponse:
-    info = await call(s.get_session, session_id)
-    if info.state in ("recording", "stopping"):
-        raise ApiError(409, "session_recording",
-                       f"session {session_id} is still recording; stop it first "
-                       f"(POST /api/v1/sessions/{session_id}/stop)")
+    await _finished(s, session_id, "stop it first; the file is available")
     path = await call(s.session_path, session_id)
     return FileResponse(path, media_type="application/octet-stream", filename=path.name)
 
 
-@router.get("/sessions/{session_id}/export", responses=_ERR_SESSION_READ,
-            dependencies=[Depends(require_read)], response_class=FileResponse,
+@router.get("/sessions/{session_id}/export", responses=_ERR_HEAVY,
+            dependencies=[Depends(require_read), Depends(heavy_limit)], response_class=FileResponse,
             summary="The session's segment orientations as BVH, CSV (with joint angles) or OpenSim .sto")
-async def session_export(session_id: SessionId, s: Sessions,
+async def session_export(request: Request, session_id: SessionId, s: Sessions,
                          format: Literal["bvh", "csv", "sto"] = Query(description="bvh | csv | sto")) -> FileResponse:
-    info = await call(s.get_session, session_id)
-    if info.state in ("recording", "stopping"):
-        raise ApiError(409, "session_recording", f"session {session_id} is still recording; "
-                       "exports are available once it has ended")
-    path = await call(s.session_export, session_id, format)
+    await _finished(s, session_id, "exports are available")
+    path = await run_job(request, s.export_job, session_id, format)
     media = {"csv": "text/csv", "bvh": "text/plain", "sto": "text/plain"}[format]
     return FileResponse(path, media_type=media, filename=f"{session_id}.{format}")
 
 
-@router.get("/sessions/{session_id}/analysis", response_model=SessionAnalysis, responses=_ERR_SESSION_READ,
-            dependencies=[Depends(require_read)],
+@router.get("/sessions/{session_id}/analysis", response_model=SessionAnalysis, responses=_ERR_HEAVY,
+            dependencies=[Depends(require_read), Depends(heavy_limit)],
             summary="Analytics: per joint range of motion, per segment data quality")
-async def session_analysis(session_id: SessionId, s: Sessions) -> SessionAnalysis:
-    info = await call(s.get_session, session_id)
-    if info.state in ("recording", "stopping"):
-        raise ApiError(409, "session_recording", f"session {session_id} is still recording; "
-                       "analysis is available once it has ended")
-    try:
-        summary = await call(s.session_analysis, session_id)
-    except ApiError:
-        raise
-    except Exception as exc:  # noqa: BLE001 — a file this analysis cannot read: say so, log why
-        log.exception("analysis of session %s failed", session_id)
-        raise ApiError(409, "session_unreadable",
-                       f"session {session_id} could not be analysed: {type(exc).__name__}: {exc}") from None
+async def session_analysis(request: Request, session_id: SessionId, s: Sessions) -> SessionAnalysis:
+    await _finished(s, session_id, "analysis is available")
+    summary = await run_job(request, s.analysis_job, session_id)
     return SessionAnalysis.model_validate(summary)

@@ -1,8 +1,10 @@
 """The sessions directory: paths of session ids, session info, listing, recover and relabel.
 
 Works on files the recorder (``server.session.recorder``) finished, on files still being written
-and on files a crash left without a summary ("truncated").  Session info is cached per file
-version (:class:`FileVersionCache`).  ``relabel`` and ``recover`` write a complete new file and
+and on files a crash left without a summary ("truncated").  Session info is read once per file
+version (:class:`FileVersionCache`: a finished file's summary, a truncated file's records) and
+served from that cache after; the recorder describes the files it is writing itself, so
+:func:`list_sessions` skips them and never rescans a growing file.  ``relabel`` and ``recover`` write a complete new file and
 only then replace or place it; nothing modifies a file in place.  Loading a session's data for
 offline work is ``server.session.load``.  This module must never talk to zenoh or import the API.
 """
@@ -44,11 +46,16 @@ def session_path(sessions_dir: Path, session_id: str) -> Path:
 # ------------------------------------------------------------------------------------------
 
 class FileVersionCache:
-    """Values computed from a file, kept per file version (size, mtime); thread-safe."""
+    """Values computed from a file, kept per file version (size, mtime); thread-safe.
+
+    ``computed`` counts the values computed (each one a read of the file);
+    :meth:`forget_others` drops the files no longer listed.
+    """
 
     def __init__(self) -> None:
         self._values: dict[Path, tuple[tuple[int, int], Any]] = {}
         self._lock = threading.Lock()
+        self.computed = 0
 
     def get(self, path: Path, compute):
         """The cached value for this version of ``path``, else ``compute(path, size)`` stored."""
@@ -59,17 +66,57 @@ class FileVersionCache:
             hit = self._values.get(path)
             if hit and hit[0] == key:
                 return hit[1]
+            self.computed += 1
         value = compute(path, st.st_size)
         with self._lock:
             self._values[path] = (key, value)
         return value
+
+    @staticmethod
+    def version(path: Path) -> tuple[int, int]:
+        """The version of ``path`` now: (size, mtime in ns)."""
+        st = Path(path).stat()
+        return (st.st_size, st.st_mtime_ns)
+
+    def peek(self, path: Path, version: tuple[int, int]) -> tuple[bool, Any]:
+        """``(True, value)`` when a value of this version of ``path`` is cached, else ``(False, None)``."""
+        with self._lock:
+            hit = self._values.get(Path(path))
+        return (True, hit[1]) if hit and hit[0] == version else (False, None)
+
+    def put(self, path: Path, version: tuple[int, int], value: Any) -> None:
+        """Keep ``value`` for that version of ``path`` (computed elsewhere)."""
+        with self._lock:
+            self._values[Path(path)] = (version, value)
+
+    def forget_others(self, directory: Path, keep) -> None:
+        """Drop the entries of files in ``directory`` that are not in ``keep`` (deleted ones)."""
+        directory = Path(directory)
+        parents = {directory, directory.resolve()}
+        names = {Path(p).name for p in keep}
+        with self._lock:
+            for path in [p for p in self._values if p.parent in parents and p.name not in names]:
+                del self._values[path]
 
 
 _info_cache = FileVersionCache()
 
 
 def read_session_info(path: Path) -> SessionInfo:
+    """The info of a session file, read once per file version (then from the cache)."""
     return _info_cache.get(path, _scan_info).model_copy(deep=True)
+
+
+def remember_info(path: Path, info: SessionInfo) -> None:
+    """Keep ``info`` as the info of the current version of ``path`` (what the recorder knows of
+    a file it has just finished: no read of it needed)."""
+    path = Path(path)
+    _info_cache.put(path, _info_cache.version(path), info.model_copy(deep=True))
+
+
+def info_reads() -> int:
+    """How many times a session file has been read for its info (cache misses) in this process."""
+    return _info_cache.computed
 
 
 def _scan_info(path: Path, size: int) -> SessionInfo:
@@ -114,7 +161,12 @@ def _scan_info(path: Path, size: int) -> SessionInfo:
     labels = meta.get(layout.META_LABELS, {})
     segments = sorted({t.split("/", 2)[2] for t in topics.values() if t.startswith("/raw/")})
     messages = sum(counts.values())
-    raw_samples = sum(n for cid, n in counts.items() if topics.get(cid, "").startswith("/imu/"))
+    if any(t.startswith("/imu/") for t in topics.values()):
+        raw_samples = sum(n for cid, n in counts.items() if topics.get(cid, "").startswith("/imu/"))
+    elif "raw_samples" in session:
+        raw_samples = int(session["raw_samples"])
+    else:  # a layout without per-sample messages: the batches' own counts
+        raw_samples = _raw_sample_count(path)
     return SessionInfo(
         id=stem, suit=suit, state="finished" if complete else "truncated", start_time=t0 / 1e9,
         end_time=None if end_ns is None else end_ns / 1e9,
@@ -125,21 +177,45 @@ def _scan_info(path: Path, size: int) -> SessionInfo:
     )
 
 
-def list_sessions(sessions_dir: Path) -> list[SessionInfo]:
-    """Every ``*.mcap`` in the directory whose stem is a valid id, newest first; unreadable skipped."""
+def _raw_sample_count(path: Path) -> int:
+    """Samples in the ``/raw`` wire batches of a file (each batch header's count)."""
+    from server.protocol import wire
+    from server.session.reader import iter_messages
+
+    total = 0
+    for _topic, msg in iter_messages(path, prefixes=("/raw/",)):
+        if len(msg.data) >= wire.HEADER_SIZE:
+            total += wire.HEADER.unpack_from(msg.data, 0)[3]
+    return total
+
+
+def list_sessions(sessions_dir: Path, skip: set[str] | frozenset[str] = frozenset()) -> list[SessionInfo]:
+    """Every ``*.mcap`` in the directory whose stem is a valid id, newest first; unreadable ones
+    listed as such.  Ids in ``skip`` (sessions being written, which the recorder describes
+    itself) are not opened at all; every other file is read once per version
+    (:func:`read_session_info`)."""
     d = Path(sessions_dir)
     if not d.is_dir():
         return []
     out = []
+    seen = []
     for path in d.glob("*.mcap"):
-        if not valid_session_id(path.stem):
+        if not valid_session_id(path.stem) or path.stem in skip:
             continue
+        seen.append(path)
         try:
             out.append(read_session_info(path))
+        except FileNotFoundError:  # removed while listing
+            continue
         except Exception:  # noqa: BLE001 — e.g. not an MCAP file at all; listed as unreadable
+            try:
+                st = path.stat()
+            except OSError:
+                continue
             out.append(SessionInfo(id=path.stem, suit=path.stem.rsplit("_", 1)[0], state="truncated",
-                                   start_time=path.stat().st_mtime, size_bytes=path.stat().st_size,
+                                   start_time=st.st_mtime, size_bytes=st.st_size,
                                    error="not a readable MCAP file"))
+    _info_cache.forget_others(d, seen)
     return sorted(out, key=lambda i: i.start_time, reverse=True)
 
 

@@ -164,7 +164,7 @@ def test_disk_full_stops_recording_with_a_clear_error_and_keeps_what_was_written
 
 
 def test_a_session_file_removed_while_recording_is_reported_not_silently_lost(tmp_path):
-    rec = Recorder(tmp_path / "s", flush_interval_s=0.05)
+    rec = Recorder(tmp_path / "s", flush_interval_s=0.05, min_stream_s=0)
     try:
         p = make_payload(0, 0, 5)
         rec.raw("gone", "pelvis", p, wire.decode_batch(p), time.time_ns())

@@ -14,7 +14,7 @@ METHODS = ("raw", "orientations", "frame", "event", "set_config")
 
 
 def test_the_recorder_takes_every_call_of_the_protocol_with_its_parameters(tmp_path):
-    with Recorder(tmp_path) as rec:
+    with Recorder(tmp_path, min_stream_s=0) as rec:
         for name in METHODS:
             want = inspect.signature(getattr(RecordingSink, name))
             got = inspect.signature(getattr(rec.__class__, name))
@@ -23,7 +23,7 @@ def test_the_recorder_takes_every_call_of_the_protocol_with_its_parameters(tmp_p
 
 
 def test_bad_input_is_counted_never_raised_into_the_caller(tmp_path):
-    rec = Recorder(tmp_path, idle_timeout_s=60)
+    rec = Recorder(tmp_path, min_stream_s=0, idle_timeout_s=60)
     payload = wire.encode_batch(1, 0, np.arange(5), np.zeros((5, 3)), np.ones((5, 3)))
     rec.raw("s", "pelvis", payload, wire.decode_batch(payload), 1_000_000_000)
     rec.orientations("s", 1.0, 42)            # not a mapping

@@ -20,13 +20,18 @@ ADMIN = {"Authorization": "Bearer admin-secret"}
 
 
 class IdleRuntime:
-    """A runtime view with no suits (the sessions API does not read the runtime)."""
+    """A runtime view whose suits stream nothing (the sessions API only asks whether a suit exists)."""
+
+    def __init__(self, known=("s1", "s2")):
+        self.known = set(known)
 
     def suits(self):
         return []
 
     def suit(self, suit):
-        raise UnknownSuit(suit)
+        if suit not in self.known:
+            raise UnknownSuit(suit)
+        return None
 
     def latest_frame(self, suit):
         raise UnknownSuit(suit)
@@ -49,7 +54,7 @@ class IdleRuntime:
 
 @pytest.fixture
 def served(tmp_path):
-    rec = Recorder(tmp_path / "sessions", idle_timeout_s=60, flush_interval_s=0.1)
+    rec = Recorder(tmp_path / "sessions", idle_timeout_s=60, flush_interval_s=0.1, min_stream_s=0)
     app = create_app(IdleRuntime(), sessions=RecordedSessions(rec, rec.sessions_dir), admin_token="admin-secret")
     server = HttpServer(app, "127.0.0.1", 0).start()
     try:
@@ -143,7 +148,8 @@ def test_exports_are_downloadable_in_each_format(served):
     for fmt, first in (("bvh", "HIERARCHY"), ("csv", "time_s"), ("sto", None)):
         r = http.get(f"/sessions/{path.stem}/export", params={"format": fmt}, timeout=60)
         assert r.status_code == 200, r.text
-        assert first is None or r.text.startswith(first)
+        body = "".join(line for line in r.text.splitlines(keepends=True) if not line.startswith("#"))
+        assert first is None or body.startswith(first)
         assert f'filename="{path.stem}.{fmt}"' in r.headers["content-disposition"]
     assert http.get(f"/sessions/{path.stem}/export", params={"format": "c3d"}).status_code == 422
     assert [i.id for i in rec.list_sessions()] == [path.stem]  # the export cache is not a session

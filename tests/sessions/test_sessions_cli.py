@@ -20,7 +20,7 @@ def _cli(*argv: str) -> int:
 
 
 def test_list_shows_sessions_with_state_samples_and_labels(tmp_path, capsys):
-    with Recorder(tmp_path) as rec:
+    with Recorder(tmp_path, min_stream_s=0) as rec:
         feed(rec, "s1", ["pelvis", "torso"], batches=3)
         sid = wait_for(lambda: rec.list_sessions())[0].id
         rec.label_session(sid, SessionLabels(subject="alice"))
@@ -34,7 +34,7 @@ def test_list_shows_sessions_with_state_samples_and_labels(tmp_path, capsys):
 
 
 def test_recover_prints_what_it_kept_and_fails_clearly(tmp_path, capsys):
-    with Recorder(tmp_path) as rec:
+    with Recorder(tmp_path, min_stream_s=0) as rec:
         feed(rec, "s1", ["pelvis"], batches=4)
     path = next(tmp_path.glob("*.mcap"))
     cut = tmp_path / "cut.mcap"
