@@ -23,7 +23,7 @@
 #include <stddef.h>
 #include <stdint.h>
 
-#define BODYCAP_KERNEL_ABI 4
+#define BODYCAP_KERNEL_ABI 6
 
 /* estimators/frames.py and estimators/common.py constants */
 #define GRAVITY 9.81
@@ -43,7 +43,7 @@
 enum {
     S_Q, S_BIAS, S_P, S_INITIALIZED, S_GYR_LP, S_ACC_LP, S_ACC_EARTH_LP, S_REST_T,
     S_MAG_REF, S_MAG_REF_OK, S_MAG_CAND, S_MAG_CAND_T, S_MAG_CAND_OK, S_MAG_CALM_T, S_SKIPPED,
-    S_MAG_SKIPPED, S_FUSED, S_AT_REST, S_ACC_REJECTED, S_MAG_DISTURBED, S_COUNT
+    S_MAG_SKIPPED, S_FUSED, S_AT_REST, S_ACC_REJECTED, S_MAG_DISTURBED, S_HEADING_AGE, S_HEADING_SEEN, S_COUNT
 };
 
 /* order of the parameter pointers (matched by name to estimators/common.py FLOAT_PARAMS) */
@@ -67,7 +67,8 @@ const char *bodycap_kernel_source_sha(void) { return BODYCAP_KERNEL_SRC_SHA; }
 const char *bodycap_kernel_layout(void)
 {
     return "q,bias,P,initialized,gyr_lp,acc_lp,acc_earth_lp,rest_t,mag_ref,mag_ref_ok,mag_cand,"
-           "mag_cand_t,mag_cand_ok,mag_calm_t,skipped,mag_skipped,fused,at_rest,acc_rejected,mag_disturbed;"
+           "mag_cand_t,mag_cand_ok,mag_calm_t,skipped,mag_skipped,fused,at_rest,acc_rejected,mag_disturbed,"
+           "heading_age,heading_seen;"
            "gyr_noise,bias_walk,bias_sigma0,acc_noise,acc_adapt,acc_reject,mag_noise,mag_norm_tol,acc_tau,"
            "mag_dip_tol,mag_adapt,mag_reject,mag_ref_tau,mag_new_field_s,mag_new_min_gyr,mag_settle_s,rest_gyr,"
            "rest_gyr_max,rest_acc,rest_time,rest_lp_tau,rest_bias_noise,output_lead";
@@ -348,6 +349,8 @@ static int bank_step(int64_t n, int64_t k, const int64_t *idx, const double *gyr
     uint8_t *s_at_rest = (uint8_t *)state[S_AT_REST];
     uint8_t *s_acc_rej = (uint8_t *)state[S_ACC_REJECTED];
     uint8_t *s_mag_dist = (uint8_t *)state[S_MAG_DISTURBED];
+    double *s_heading_age = (double *)state[S_HEADING_AGE];
+    uint8_t *s_heading_seen = (uint8_t *)state[S_HEADING_SEEN];
     const double bias_keep = estimate_bias ? 1.0 : 0.0;
     const double keep1[6] = {1.0, 1.0, 0.0, bias_keep, bias_keep, bias_keep};
     const double keep2[6] = {0.0, 0.0, 1.0, bias_keep, bias_keep, bias_keep};
@@ -429,6 +432,8 @@ static int bank_step(int64_t n, int64_t k, const int64_t *idx, const double *gyr
                 }
             }
             s_calm_t[i] = CALM_AT_START;
+            s_heading_age[i] = 0.0;
+            s_heading_seen[i] = (uint8_t)has_heading;
             s_fused[i] += 1;
             goto out;
         }
@@ -628,6 +633,8 @@ static int bank_step(int64_t n, int64_t k, const int64_t *idx, const double *gyr
             s_cand_t[i] = cand_t;
             s_cand_ok[i] = (uint8_t)(cand_ok && !accept);
             s_calm_t[i] = accept ? PRM(P_MAG_SETTLE_S) : calm_t;
+            s_heading_age[i] = use_mag ? 0.0 : s_heading_age[i] + dt;
+            s_heading_seen[i] = (uint8_t)(s_heading_seen[i] || use_mag);
             s_fused[i] += 1;
         }
     out:
@@ -681,11 +688,13 @@ int bodycap_bank_step_args(const bodycap_step_args *a)
  * recording).  Row t reads gyr, acc (and mag, dt when given) at t·3k (t·k for dt) past the struct's
  * pointers and writes q_out at t·4k: the arrays are (T,k,3), (T,k) and (T,k,4).  After each row it
  * copies, where the pointer is not NULL, the instances' state quaternions to q_state (T,k,4), the
- * attitude block P[0:3,0:3] of their covariances to p_att (T,k,3,3) and their biases to bias (T,k,3).
+ * attitude block P[0:3,0:3] of their covariances to p_att (T,k,3,3), their biases to bias (T,k,3) and
+ * their whole 6x6 covariances to p_full (T,k,6,6; what the fixed-interval smoother needs).
  * Every row gives the numbers of one bodycap_bank_step_args call.  Returns 0, or the step's error
  * code for an index out of range or listed twice (checked on the first row: nothing changed).
  */
-int bodycap_bank_run(const bodycap_step_args *a, int64_t T, double *q_state, double *p_att, double *bias)
+int bodycap_bank_run(const bodycap_step_args *a, int64_t T, double *q_state, double *p_att, double *bias,
+                     double *p_full)
 {
     const int64_t k = a->k;
     int64_t t, j;
@@ -714,6 +723,11 @@ int bodycap_bank_run(const bodycap_step_args *a, int64_t T, double *q_state, dou
                 const double *b = (const double *)a->state[S_BIAS] + 3 * i;
                 for (r = 0; r < 3; r++)
                     bias[3 * (k * t + j) + r] = b[r];
+            }
+            if (p_full) {
+                const double *P = (const double *)a->state[S_P] + 36 * i;
+                for (r = 0; r < 36; r++)
+                    p_full[36 * (k * t + j) + r] = P[r];
             }
         }
     }

@@ -16,11 +16,13 @@ arithmetic and is the fallback when the kernel is not built or does not fit (its
 state/parameter layout differ: :func:`kernel_status` says why).  ``backend="auto"`` (default) takes
 C when it loads, else numpy with one logged warning; a test holds the two (and the scalar
 reference) to 1e-9.  :meth:`FilterBank.run` steps a whole series (a recording) in one kernel call.
+:meth:`FilterBank.bridge` carries instances across a gap without samples (numpy only: it runs
+once per dropout, in place on the arrays the kernel shares).
 
 What the bank shares with the scalar reference (state layout, ranges, Butterworth coefficients,
 initial orientation) is in ``estimators.common``.
 
-Longer than 600 lines for one job: the bank's state and its two steps belong together — the
+Long file: one job in over 600 lines — the bank's state and its two steps belong together — the
 numpy step documents the arithmetic the kernel repeats, and the kernel glue hands exactly these
 arrays over in place; apart, a change of the state would have to be made in two files at once.
 
@@ -60,7 +62,7 @@ __all__ = ["FilterBank", "kernel_status"]
 log = logging.getLogger(__name__)
 
 # ---------------------------------------------------------------- compiled kernel (ctypes)
-_KERNEL_ABI = 4  # must equal BODYCAP_KERNEL_ABI in _kernel.c
+_KERNEL_ABI = 6  # must equal BODYCAP_KERNEL_ABI in _kernel.c
 
 
 def layout_mismatch(state_names, param_names) -> str:
@@ -115,7 +117,7 @@ class _Kernel:
         lib.bodycap_bank_step_args.argtypes = [ctypes.POINTER(_StepArgs)]
         lib.bodycap_bank_run.restype = ctypes.c_int
         lib.bodycap_bank_run.argtypes = [ctypes.POINTER(_StepArgs), ctypes.c_int64, ctypes.c_void_p,
-                                         ctypes.c_void_p, ctypes.c_void_p]
+                                         ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
         return lib, ""
 
 
@@ -212,6 +214,8 @@ class FilterBank:
         self.at_rest = np.zeros(n, dtype=bool)
         self.acc_rejected = np.zeros(n, dtype=bool)
         self.mag_disturbed = np.zeros(n, dtype=bool)
+        self.heading_age = np.zeros(n)  # s since the magnetometer last corrected heading
+        self.heading_seen = np.zeros(n, dtype=bool)  # heading observed at least once
 
     _STATE = STATE_FIELDS
 
@@ -244,6 +248,50 @@ class FilterBank:
                 continue
             getattr(self, name)[idx] = getattr(fresh, name)
 
+    def bridge(self, indices, gap_s) -> None:
+        """Carry instances ``indices`` across ``gap_s`` seconds without samples (scalar or (k,)).
+
+        Orientation, bias, magnetic reference and low-pass states are kept; the covariance takes
+        the time update of a sensor that did not turn (``F`` with ``ω − δ = 0``) plus the process
+        noise of the whole gap; the rest detector starts again and ``heading_age`` grows by the
+        gap.  Uninitialised instances and gaps that are not positive finite numbers are left
+        alone.  A gap up to ``MAX_DT`` needs no bridge: the next sample's ``dt`` covers it.  The
+        same numbers as ``TwoStageEKF.bridge`` (numpy on the arrays the kernel shares in place).
+        """
+        idx = np.atleast_1d(np.asarray(indices, dtype=np.intp))
+        gap = np.broadcast_to(np.asarray(gap_s, dtype=float), idx.shape)
+        ok = self.initialized[idx] & np.isfinite(gap) & (gap > 0.0)
+        if len(set(idx.tolist())) != len(idx):
+            raise ValueError("bridge: an instance listed twice")
+        idx, gap = idx[ok], gap[ok]
+        if len(idx) == 0:
+            return
+        scale = gap / NOMINAL_DT
+        qa = np.asarray(self._param("gyr_noise", idx)) ** 2 * scale
+        qb = np.asarray(self._param("bias_walk", idx)) ** 2 * scale if self.params.estimate_bias else np.zeros(len(idx))
+        G = -quat.to_matrix(self.q[idx]) * gap[:, None, None]
+        self.P[idx] = self._propagate(self.P[idx], G, qa, qb)
+        self.rest_t[idx] = 0.0
+        self.at_rest[idx] = False
+        self.heading_age[idx] += gap
+
+    @staticmethod
+    def _propagate(P, G, qa, qb):
+        """``F P Fᵀ + Q`` per instance, ``F = [[I, G], [0, I]]``, ``Q = diag(qa·I, qb·I)`` (new array)."""
+        A = P[:, :3, :3]
+        B = P[:, :3, 3:]
+        C = P[:, 3:, 3:]
+        GC = G @ C
+        A_new = A + G @ np.swapaxes(B, 1, 2) + B @ np.swapaxes(G, 1, 2) + GC @ np.swapaxes(G, 1, 2)
+        B_new = B + GC
+        eye3 = np.eye(3)
+        out = np.empty(P.shape)
+        out[:, :3, :3] = A_new + np.asarray(qa)[..., None, None] * eye3
+        out[:, :3, 3:] = B_new
+        out[:, 3:, :3] = np.swapaxes(B_new, 1, 2)
+        out[:, 3:, 3:] = C + np.asarray(qb)[..., None, None] * eye3
+        return out
+
     def _param(self, name: str, idx: np.ndarray):
         arr = self._array_params.get(name)
         return getattr(self.params, name) if arr is None else arr[idx]
@@ -275,13 +323,14 @@ class FilterBank:
         Inputs as :meth:`step_series`.  Returns ``{"q": (T,k,4)}`` — what each step reports —
         plus, per name in ``keep``, the instances' values after each row: ``"q_state"`` (T,k,4,
         the filter states, without the output lead), ``"P_att"`` (T,k,3,3, the attitude block
-        of the covariance), ``"bias"`` (T,k,3).  With the compiled kernel the whole series is one
+        of the covariance), ``"bias"`` (T,k,3), ``"P_full"`` (T,k,6,6, the whole covariance; the
+        fixed-interval smoother's input).  With the compiled kernel the whole series is one
         call (``bodycap_bank_run``, no Python per sample, the GIL released); else the numpy step
         runs row by row.  Both give the numbers of T calls of :meth:`step`.
         """
-        unknown = set(keep) - {"q_state", "P_att", "bias"}
+        unknown = set(keep) - {"q_state", "P_att", "bias", "P_full"}
         if unknown:
-            raise ValueError(f"keep: unknown outputs {sorted(unknown)}; choose from q_state, P_att, bias")
+            raise ValueError(f"keep: unknown outputs {sorted(unknown)}; choose from q_state, P_att, bias, P_full")
         idx = np.asarray(indices, dtype=np.intp).reshape(-1)
         k = len(idx)
         gyr = np.ascontiguousarray(gyr, dtype=np.float64).reshape(-1, k, 3)
@@ -289,7 +338,7 @@ class FilterBank:
         acc = np.ascontiguousarray(acc, dtype=np.float64).reshape(T, k, 3)
         mag = None if mag is None else np.ascontiguousarray(mag, dtype=np.float64).reshape(T, k, 3)
         dt = None if dt is None else np.ascontiguousarray(np.broadcast_to(np.asarray(dt, dtype=np.float64), (T, k)))
-        shapes = {"q": (4,), "q_state": (4,), "P_att": (3, 3), "bias": (3,)}
+        shapes = {"q": (4,), "q_state": (4,), "P_att": (3, 3), "bias": (3,), "P_full": (6, 6)}
         out = {name: np.empty((T, k) + shapes[name]) for name in ("q", *keep)}
         if T == 0 or k == 0:
             return out
@@ -306,6 +355,8 @@ class FilterBank:
                 out["P_att"][j] = self.P[idx, :3, :3]
             if "bias" in out:
                 out["bias"][j] = self.bias[idx]
+            if "P_full" in out:
+                out["P_full"][j] = self.P[idx]
         return out
 
     def _run_c(self, idx, gyr, acc, mag, dt, out) -> bool:
@@ -322,7 +373,7 @@ class FilterBank:
         args.idx, args.gyr, args.acc, args.q_out = _ptr(idx64), _ptr(gyr), _ptr(acc), _ptr(out["q"])
         args.mag = None if mag is None else _ptr(mag)
         args.dt = None if dt is None else _ptr(dt)
-        extra = [_ptr(out[name]) if name in out else None for name in ("q_state", "P_att", "bias")]
+        extra = [_ptr(out[name]) if name in out else None for name in ("q_state", "P_att", "bias", "P_full")]
         return self._lib.bodycap_bank_run(ctypes.byref(args), T, *extra) == 0
 
     def __getstate__(self):
@@ -524,6 +575,8 @@ class FilterBank:
         self.acc_earth_lp[idx, 0] = (1.0 - np.asarray(b0))[..., None] * x0
         self.acc_earth_lp[idx, 1] = (np.asarray(b2) - np.asarray(a2))[..., None] * x0
         self.mag_calm_t[idx] = CALM_AT_START
+        self.heading_age[idx] = 0.0
+        self.heading_seen[idx] = has_heading
 
     @staticmethod
     def _scalar_update(P, delta, i, sign, innovation, r, keep, use):
@@ -679,6 +732,8 @@ class FilterBank:
         self.mag_cand_t[idx] = cand_t
         self.mag_cand_ok[idx] = cand_ok & ~accept
         self.mag_calm_t[idx] = np.where(accept, p("mag_settle_s"), calm_t)
+        self.heading_age[idx] = np.where(use_mag, 0.0, self.heading_age[idx] + dt)
+        self.heading_seen[idx] = self.heading_seen[idx] | use_mag
 
 
 # attributes whose change invalidates the pointers handed to the kernel

@@ -37,9 +37,14 @@ CALM_AT_START = 1e9  # s: the field is trusted from the start (it defines the re
 STATE_FIELDS = (
     "q", "bias", "P", "initialized", "gyr_lp", "acc_lp", "acc_earth_lp", "rest_t", "mag_ref",
     "mag_ref_ok", "mag_cand", "mag_cand_t", "mag_cand_ok", "mag_calm_t", "skipped", "mag_skipped", "fused", "at_rest",
-    "acc_rejected", "mag_disturbed",
+    "acc_rejected", "mag_disturbed", "heading_age", "heading_seen",
 )
-"""Everything that evolves with the samples: the fields of ``ekf.State`` and the bank's arrays."""
+"""Everything that evolves with the samples: the fields of ``ekf.State`` and the bank's arrays.
+
+The flags ``at_rest``, ``acc_rejected``, ``mag_disturbed`` describe the last fused sample;
+``heading_age`` is the filter time (s) since the magnetometer last corrected heading (since the
+first sample while it never has), ``heading_seen`` whether it ever has (at the first sample or
+by stage 2): together with ``bias`` and the trace of ``P`` they are the filter's health."""
 
 FLOAT_PARAMS = (
     "gyr_noise", "bias_walk", "bias_sigma0", "acc_noise", "acc_adapt", "acc_reject",

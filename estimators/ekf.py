@@ -20,6 +20,12 @@ The model is the seed paper's (Wang Jun et al. 2015, eqs. 5-20) written as an er
   skipped, and a new field that stays consistent for ``mag_new_field_s`` becomes the reference.
 - At rest (gyro and accelerometer steady for ``rest_time``) the gyro measures its bias:
   ``z = ω − δ``, H = [0, I].
+- A gap without samples (a link dropout) is crossed by :meth:`TwoStageEKF.bridge`: the time
+  update of a sensor that did not turn plus the process noise of the whole gap; orientation,
+  bias and magnetic reference are kept.
+- Health: ``State.at_rest``, ``acc_rejected``, ``mag_disturbed`` describe the last sample;
+  ``heading_age`` counts the time since stage 2 (or the first sample) last set heading,
+  ``heading_seen`` whether it ever did.
 - Gains with zeroed rows are not optimal, so P is updated in Joseph form, which is valid for any
   gain: ``P ← (I − K hᵀ) P (I − K hᵀ)ᵀ + r K Kᵀ``; measurements are processed one scalar at a time.
 
@@ -81,6 +87,8 @@ class State:
     at_rest: bool = False
     acc_rejected: bool = False
     mag_disturbed: bool = False
+    heading_age: float = 0.0
+    heading_seen: bool = False
 
     def copy(self) -> "State":
         return State(
@@ -92,6 +100,7 @@ class State:
             mag_calm_t=self.mag_calm_t, skipped=self.skipped,
             mag_skipped=self.mag_skipped, fused=self.fused, at_rest=self.at_rest,
             acc_rejected=self.acc_rejected, mag_disturbed=self.mag_disturbed,
+            heading_age=self.heading_age, heading_seen=self.heading_seen,
         )
 
 
@@ -155,6 +164,25 @@ def _scalar_update(P, delta, i, sign, innovation, r, keep):
         row = P[a]
         for c in range(6):
             row[c] = row[c] - (sKa * Pi[c] + Pia * sign * K[c]) + S * (Ka * K[c])
+
+
+def _propagate(P, G, qa, qb):
+    """``F P Fᵀ + Q`` with ``F = [[I, G], [0, I]]`` and ``Q = diag(qa·I, qb·I)`` (a new matrix)."""
+    A = [[P[i][j] for j in range(3)] for i in range(3)]
+    B = [[P[i][3 + j] for j in range(3)] for i in range(3)]
+    C = [[P[3 + i][3 + j] for j in range(3)] for i in range(3)]
+    GC = [[sum(G[i][l] * C[l][j] for l in range(3)) for j in range(3)] for i in range(3)]
+    GBt = [[sum(G[i][l] * B[j][l] for l in range(3)) for j in range(3)] for i in range(3)]
+    GCGt = [[sum(GC[i][l] * G[j][l] for l in range(3)) for j in range(3)] for i in range(3)]
+    Pn = [[0.0] * 6 for _ in range(6)]
+    for i in range(3):
+        for j in range(3):
+            Pn[i][j] = A[i][j] + GBt[i][j] + GBt[j][i] + GCGt[i][j] + (qa if i == j else 0.0)
+            bn = B[i][j] + GC[i][j]
+            Pn[i][3 + j] = bn
+            Pn[3 + j][i] = bn
+            Pn[3 + i][3 + j] = C[i][j] + (qb if i == j else 0.0)
+    return Pn
 
 
 _KEEP_ALL = (1.0,) * 6
@@ -282,6 +310,34 @@ class TwoStageEKF:
         x0 = _rotate(s.q, acc)  # the low-pass starts at steady state on the first sample
         s.acc_earth_lp = [[(1.0 - b0) * v for v in x0], [(b2 - a2) * v for v in x0]]
         s.mag_calm_t = CALM_AT_START
+        s.heading_age = 0.0
+        s.heading_seen = bool(has_heading[0])
+
+    def bridge(self, gap_s: float) -> None:
+        """Carry the state across ``gap_s`` seconds without samples (a link dropout).
+
+        Orientation, bias, magnetic reference and low-pass states are kept; the covariance takes
+        the time update of a sensor that did not turn (``F`` with ``ω − δ = 0``) and the process
+        noise of the whole gap, so the next measurements weigh more.  The rest detector starts
+        again and ``heading_age`` grows by the gap.  A gap up to ``MAX_DT`` needs no bridge (the
+        next sample's ``dt`` covers it); an uninitialised filter or a gap that is not a positive
+        finite number is left alone.
+        """
+        if self._bank is not None:
+            self._bank.bridge([0], gap_s)
+            return
+        s = self._state
+        gap = float(gap_s)
+        if not (s.initialized and math.isfinite(gap) and gap > 0.0):
+            return
+        p = self.params
+        R = _rotmat(s.q)
+        G = [[-R[i][j] * gap for j in range(3)] for i in range(3)]
+        scale = gap / NOMINAL_DT
+        s.P = _propagate(s.P, G, p.gyr_noise**2 * scale, p.bias_walk**2 * scale if p.estimate_bias else 0.0)
+        s.rest_t = 0.0
+        s.at_rest = False
+        s.heading_age += gap
 
     def _update(self, gyr, acc, an, mag, dt) -> None:
         s = self._state
@@ -307,24 +363,7 @@ class TwoStageEKF:
         R = _rotmat(q)
         q = _qmul(q, _qexp((gyr[0] - b[0]) * dt, (gyr[1] - b[1]) * dt, (gyr[2] - b[2]) * dt))
         G = [[-R[i][j] * dt for j in range(3)] for i in range(3)]
-        P = s.P
-        A = [[P[i][j] for j in range(3)] for i in range(3)]
-        B = [[P[i][3 + j] for j in range(3)] for i in range(3)]
-        C = [[P[3 + i][3 + j] for j in range(3)] for i in range(3)]
-        GC = [[sum(G[i][l] * C[l][j] for l in range(3)) for j in range(3)] for i in range(3)]
-        GBt = [[sum(G[i][l] * B[j][l] for l in range(3)) for j in range(3)] for i in range(3)]
-        GCGt = [[sum(GC[i][l] * G[j][l] for l in range(3)) for j in range(3)] for i in range(3)]
-        qa = p.gyr_noise**2 * scale_proc
-        qb = p.bias_walk**2 * scale_proc if p.estimate_bias else 0.0
-        Pn = [[0.0] * 6 for _ in range(6)]
-        for i in range(3):
-            for j in range(3):
-                Pn[i][j] = A[i][j] + GBt[i][j] + GBt[j][i] + GCGt[i][j] + (qa if i == j else 0.0)
-                bn = B[i][j] + GC[i][j]
-                Pn[i][3 + j] = bn
-                Pn[3 + j][i] = bn
-                Pn[3 + i][3 + j] = C[i][j] + (qb if i == j else 0.0)
-        P = Pn
+        P = _propagate(s.P, G, p.gyr_noise**2 * scale_proc, p.bias_walk**2 * scale_proc if p.estimate_bias else 0.0)
 
         # stage 1: accelerometer, tilt only, on the earth-frame low-pass of the specific force
         # (2nd-order Butterworth, direct form II transposed; its states z1, z2 follow corrections)
@@ -351,6 +390,7 @@ class TwoStageEKF:
         # stage 2: magnetometer, heading only, adaptive R2
         disturbed = False
         accept = False
+        use_mag = False
         ref = list(s.mag_ref)
         ref_ok = s.mag_ref_ok
         cand = list(s.mag_cand)
@@ -443,3 +483,5 @@ class TwoStageEKF:
         s.mag_cand_t = cand_t
         s.mag_cand_ok = cand_ok
         s.mag_calm_t = p.mag_settle_s if accept else calm_t
+        s.heading_age = 0.0 if use_mag else s.heading_age + dt
+        s.heading_seen = s.heading_seen or use_mag

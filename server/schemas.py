@@ -63,6 +63,25 @@ class SegmentOrientation(BaseModel):
     status: SegmentStatusName
 
 
+class FilterHealth(BaseModel):
+    """What the segment's orientation filter currently trusts (its last fused sample)."""
+
+    at_rest: bool = Field(description="the rest detector holds: the gyroscope measures its bias")
+    acc_rejected: bool = Field(description="the accelerometer was rejected (strong acceleration): tilt coasts")
+    mag_disturbed: bool = Field(description="the magnetic field deviates from the learned reference: "
+                                            "the magnetometer is not used, heading coasts")
+    mag_skipped: int = Field(description="magnetometer samples that were unusable (NaN, zero, absurd) "
+                                         "since the segment appeared")
+    heading_observed: bool = Field(description="the magnetometer has set or corrected heading at least once")
+    heading_age_s: float | None = Field(default=None, description="filter time since the magnetometer last "
+                                                                  "corrected heading (null: never)")
+    heading_unobserved: bool = Field(description="heading has not been corrected for longer than the "
+                                                 "runtime's limit (5 s), or never: it drifts with the gyroscope")
+    gyro_bias: list[float] = Field(min_length=3, max_length=3, description="gyroscope bias estimate, rad/s "
+                                                                           "(sensor frame)")
+    cov_trace: float = Field(description="trace of the 6x6 error covariance (rad² and (rad/s)²)")
+
+
 class SegmentStats(BaseModel):
     """Live statistics of one segment."""
 
@@ -75,6 +94,11 @@ class SegmentStats(BaseModel):
     clock_offset_s: float | None = Field(default=None, description="node clock to server clock offset")
     clock_drift_ppm: float | None = Field(default=None)
     calibrated: bool = False
+    conflict: bool = Field(default=False, description="a second source (another clock id) published on this "
+                                                      "segment in the last seconds; its samples were dropped "
+                                                      "(drops['duplicate_source'])")
+    health: FilterHealth | None = Field(default=None, description="the orientation filter's health; null "
+                                                                  "until the filter has fused a sample")
 
 
 class SuitStatus(BaseModel):
@@ -87,6 +111,9 @@ class SuitStatus(BaseModel):
     frames: int
     calibration: str | None = Field(default=None, description="pose of the last calibration, if any")
     segments: list[SegmentStats]
+    rejected: dict[str, int] = Field(default_factory=dict,
+                                     description="payloads on keys of this suit that were not admitted, by reason "
+                                                 "(unknown_segment, segment_cap, bad_key; recent keys only)")
 
 
 class SegmentCalibrationQuality(BaseModel):
@@ -137,6 +164,28 @@ class SegmentDataQuality(BaseModel):
     mag_episodes: int = Field(description="runs of consecutive disturbed samples")
     frames_ok_pct: float | None = Field(default=None,
                                         description="share of frames showing the segment ok (none without frames)")
+    frame_gaps: int | None = Field(default=None, description="runs of frames of the uniform series without data "
+                                                             "from the segment, after its first data")
+    longest_frame_gap_s: float | None = None
+
+
+class FrameSeriesInfo(BaseModel):
+    """The uniform frame series the joint statistics were computed on, and what it was made from."""
+
+    recorded_frames: int
+    grid_frames: int = Field(description="frames of the uniform series t_k = t_0 + k / rate")
+    rate_hz: float
+    resampled: bool = Field(description="the recorded frames were not on the grid and were resampled onto it")
+    interval_p50_ms: float | None = Field(default=None, description="median interval between recorded frames")
+    interval_p99_ms: float | None = None
+    interval_max_ms: float | None = None
+    repeated_rows: int = Field(default=0, description="recorded frames repeating the previous one while a "
+                                                      "segment claimed data")
+    frame_gaps: int = Field(default=0, description="recorded frame intervals over 3 frame periods")
+    longest_frame_gap_s: float = 0.0
+    first_calibrated_s: float | None = Field(default=None, description="first calibrated frame, s after the first frame")
+    from_raw: bool = Field(default=False, description="irregular frames: the series was rebuilt from the raw "
+                                                     "samples (the live filter re-run on their node-clock times)")
 
 
 class SessionAnalysis(BaseModel):
@@ -152,3 +201,5 @@ class SessionAnalysis(BaseModel):
     segments: list[SegmentDataQuality]
     labels: dict[str, str] = Field(default_factory=dict, description="the session's labels that are set")
     notes: list[str] = Field(default_factory=list, description="caveats of this analysis, in words")
+    frames: FrameSeriesInfo | None = None
+    conventions: dict[str, str] = Field(default_factory=dict, description="joint → the convention of its angles")

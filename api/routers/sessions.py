@@ -267,12 +267,12 @@ async def session_file(session_id: SessionId, s: Sessions) -> FileResponse:
 
 @router.get("/sessions/{session_id}/export", responses=_ERR_HEAVY,
             dependencies=[Depends(require_read), Depends(heavy_limit)], response_class=FileResponse,
-            summary="The session's segment orientations as BVH, CSV (with joint angles) or OpenSim .sto")
+            summary="The session's segment orientations as BVH, CSV (with joint angles), OpenSim .sto or C3D")
 async def session_export(request: Request, session_id: SessionId, s: Sessions,
-                         format: Literal["bvh", "csv", "sto"] = Query(description="bvh | csv | sto")) -> FileResponse:
+                         format: Literal["bvh", "csv", "sto", "c3d"] = Query(description="bvh | csv | sto | c3d")) -> FileResponse:
     await _finished(s, session_id, "exports are available")
     path = await run_job(request, s.export_job, session_id, format)
-    media = {"csv": "text/csv", "bvh": "text/plain", "sto": "text/plain"}[format]
+    media = {"csv": "text/csv", "bvh": "text/plain", "sto": "text/plain", "c3d": "application/octet-stream"}[format]
     return FileResponse(path, media_type=media, filename=f"{session_id}.{format}")
 
 

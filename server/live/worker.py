@@ -5,9 +5,24 @@ One thread runs :meth:`FilterWorker.run`; it is the only thread that steps the s
 :class:`server.live.ingest.WorkQueue` is fused in as few ``bank.step`` calls as possible: the
 samples are grouped by their rank within their segment (each instance at most once per call).
 Node timestamps become server time through a ``server.live.clock.ClockAligner`` per segment;
-a new clock id (node restart) or a node-time gap over ``RESET_GAP_S`` resets the segment's
-filter and clock estimate.  Outputs land in the segment's history (under the registry lock),
-then raw batches and the newest orientation of each go to the recording sink.
+a new clock id (node restart) or a node-time gap over ``BRIDGE_GAP_S`` resets the segment's
+filter and clock estimate.  A shorter gap keeps both — orientation, gyro bias and magnetic
+reference survive a link dropout: beyond ``BRIDGE_FROM_S`` ``FilterBank.bridge`` first carries
+the covariance across the gap (the process noise of the whole gap, orientation held) and the
+next sample is fused as one of the nominal rate.  Stepping that sample with the gap as its
+``dt`` instead would integrate its rate over the whole gap and weigh its measurements (noise
+scaled with ``dt``) as if they averaged the gap.  Shorter gaps are one ``dt`` of the next
+sample.  Outputs land in the segment's history (under the registry lock), then raw batches and
+the newest orientation of each go to the recording sink.
+
+Every ``HEALTH_EVENT_INTERVAL_S`` it reads each walked segment's filter health
+(``server.live.registry.filter_health``); a segment whose flags (at rest, accelerometer
+rejected, magnetometer disturbed, heading unobserved) differ from the last ones sent gets a
+``filter_health`` event on the recording sink — at most one per second per segment.
+
+Every ``SWEEP_INTERVAL_S`` it also runs ``Registry.sweep`` (parks quiet suits, evicts silent
+segments); an item for a suit or segment beyond the registry's caps is dropped and logged
+(rate-limited).
 
 The worker fuses whatever is queued as soon as it wakes: it never waits for more.  Under load
 the queue gathers messages by itself while a drain is being fused, so drains grow with the
@@ -29,10 +44,10 @@ import numpy as np
 
 import estimators
 from server.live.clock import ClockAligner
-from server.live.config import LATENCY_BUCKETS_MS, LEFT_GRACE_S, NOMINAL_RATE_HZ, RATE_WINDOW_S, RESET_GAP_S, \
-    RuntimeConfig
-from server.live.ingest import LivelinessItem, WorkQueue
-from server.live.registry import Registry
+from server.live.config import BRIDGE_FROM_S, BRIDGE_GAP_S, HEALTH_EVENT_INTERVAL_S, LATENCY_BUCKETS_MS, \
+    LEFT_GRACE_S, NOMINAL_RATE_HZ, RATE_WINDOW_S, SWEEP_INTERVAL_S, RuntimeConfig
+from server.live.ingest import LivelinessItem, LogLimiter, WorkQueue
+from server.live.registry import CapacityError, Registry, filter_health, health_flags
 
 if TYPE_CHECKING:
     from server.interface import RecordingSink
@@ -56,9 +71,15 @@ class FilterWorker:
         self.latency_hist = [0] * (len(LATENCY_BUCKETS_MS) + 1)
         self.latency_sum_ms = 0.0
         self.latency_count = 0
+        self.refused = 0  # items beyond the registry's caps
+        self.filter_resets = 0  # segment filters restarted (node restart, gap beyond BRIDGE_GAP_S)
+        self.gaps_bridged = 0  # gaps beyond BRIDGE_FROM_S carried across by FilterBank.bridge
+        self._limited = LogLimiter(log, config.cap_log_interval_s)
 
     def run(self, stop: threading.Event) -> None:
         """Drain and fuse until ``stop`` is set (wake the queue to stop promptly)."""
+        next_sweep = time.monotonic() + SWEEP_INTERVAL_S
+        next_health = time.monotonic() + HEALTH_EVENT_INTERVAL_S
         while not stop.is_set():
             items = self.queue.drain(timeout=0.1)
             if items:
@@ -66,6 +87,23 @@ class FilterWorker:
                     self.process(items)
                 except Exception:  # a bug must not stop the pipeline silently: log and go on
                     log.exception("filter worker failed on %d items", len(items))
+            now = time.monotonic()
+            if now >= next_sweep:
+                next_sweep = now + SWEEP_INTERVAL_S
+                try:
+                    self.registry.sweep(now)
+                except Exception:
+                    log.exception("registry sweep failed")
+            if now >= next_health:
+                next_health = now + HEALTH_EVENT_INTERVAL_S
+                try:
+                    self.check_health()
+                except Exception:
+                    log.exception("filter health check failed")
+
+    def _refuse(self, item, err: CapacityError) -> None:
+        self.refused += 1
+        self._limited.warning(err.reason, "filter worker: %s", err)
 
     def process(self, items: list) -> None:
         """Fuse a list of queued items (liveliness events and sample batches), in order."""
@@ -78,22 +116,32 @@ class FilterWorker:
             if isinstance(item, LivelinessItem):
                 self._on_liveliness(item)
                 continue
-            with registry.lock:
-                suit = registry.suit_state(item.suit)
-                seg = registry.segment_state(suit, item.segment)
+            try:
+                with registry.lock:
+                    suit = registry.suit_state(item.suit)
+                    seg = registry.segment_state(suit, item.segment)
+            except CapacityError as err:
+                self._refuse(item, err)
+                continue
             t_us = item.batch.t_us
             n = len(t_us)
             first = int(t_us[0])
             reset = item.restarted or seg.aligner is None
-            if not reset and seg.last_t_us is not None and (first - seg.last_t_us) * 1e-6 > RESET_GAP_S:
+            gap = 0.0 if seg.last_t_us is None else (first - seg.last_t_us) * 1e-6
+            if not reset and gap > BRIDGE_GAP_S:
                 reset = True
+            if (reset or gap > BRIDGE_FROM_S) and seg.index in ranks:  # its earlier samples pending: fuse them first
+                self._step(pending, ranks)
+                pending, ranks = [], {}
             if reset:
-                if seg.index in ranks:  # samples of the old stream still pending: fuse them first
-                    self._step(pending, ranks)
-                    pending, ranks = [], {}
+                if seg.aligner is not None:
+                    self.filter_resets += 1
                 self.bank.reset([seg.index])
                 seg.aligner = ClockAligner()
                 seg.last_t_us = None
+            elif gap > BRIDGE_FROM_S:  # a dropout: carry the covariance across, keep the state
+                self.bank.bridge([seg.index], gap - 1.0 / NOMINAL_RATE_HZ)
+                self.gaps_bridged += 1
             prev = seg.last_t_us
             last = int(t_us[-1]) if n > 1 else first
             seg.last_t_us = last
@@ -102,12 +150,13 @@ class FilterWorker:
             # no sample was taken after it arrived: a clock estimate still settling (e.g. after a
             # stall at start-up) must not push samples into the future, where frames would show
             # older data as "now"
+            dt0 = 1.0 / NOMINAL_RATE_HZ if prev is None or gap > BRIDGE_FROM_S else gap
             if n == 1:
-                dt = 1.0 / NOMINAL_RATE_HZ if prev is None else (first - prev) * 1e-6
+                dt = dt0
                 times = min(s0, item.recv_time)
             else:
                 dt = np.empty(n)
-                dt[0] = 1.0 / NOMINAL_RATE_HZ if prev is None else (first - prev) * 1e-6
+                dt[0] = dt0
                 dt[1:] = (t_us[1:] - t_us[:-1]) * 1e-6
                 # within one batch the node clock's drift (ppm) is far below a microsecond
                 times = s0 + (t_us - first) * 1e-6
@@ -177,6 +226,25 @@ class FilterWorker:
             orientations(item.suit, newest, {item.segment: out[start + n - 1].copy()})
             start += n
 
+    def check_health(self) -> int:
+        """Send a ``filter_health`` event for each segment of a walked suit whose health flags
+        changed since the last one sent (the first reading counts as a change); returns how many.
+
+        :meth:`run` calls it every ``HEALTH_EVENT_INTERVAL_S``; it reads the bank, so only the
+        thread that steps the bank may call it."""
+        changed = []
+        with self.registry.lock:
+            for suit in self.registry.suits.values():
+                for seg in suit.segments.values():
+                    health = filter_health(self.bank, seg.index, seg.mag_skipped0)
+                    flags = health_flags(health)
+                    if health is not None and flags != seg.health_sent:
+                        seg.health_sent = flags
+                        changed.append((suit.name, seg.name, health))
+        for suit, segment, health in changed:
+            self.sink.event(suit, "filter_health", {"segment": segment, **health.model_dump()})
+        return len(changed)
+
     def _count_latency(self, ms: float) -> None:
         self.latency_hist[bisect.bisect_left(LATENCY_BUCKETS_MS, ms)] += 1
         self.latency_sum_ms += ms
@@ -185,8 +253,12 @@ class FilterWorker:
     def _on_liveliness(self, item: LivelinessItem) -> None:
         registry = self.registry
         with registry.lock:
-            suit = registry.suit_state(item.suit)
-            seg = registry.segment_state(suit, item.segment)
+            try:
+                suit = registry.suit_state(item.suit)
+                seg = registry.segment_state(suit, item.segment)
+            except CapacityError as err:
+                self._refuse(item, err)
+                return
             changed = seg.alive is not item.alive
             seg.alive = item.alive
             if not item.alive:

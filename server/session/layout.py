@@ -7,17 +7,23 @@ docs/sessions.md):
 - ``/raw/<segment>``: the wire payload exactly as received (no schema, encoding
   ``bodycap-wire``), one message per batch, ``log_time`` = server receive time, ``sequence`` =
   the batch's first sample sequence number (mod 2**32).  Replay republishes these bit for bit.
-- ``/imu/<segment>`` (``bodycap.ImuSample``): one message per sample: node timestamp, sequence,
-  server receive time and the values, so Foxglove's Plot panel reads fields.
-- ``/orientation/<segment>`` (``foxglove.PoseInFrame``): fused orientations, frame ``world``.
+- ``/imu/<segment>`` (``bodycap.ImuSample``): one message per sample (node timestamp, sequence,
+  server receive time, values, so Foxglove's Plot panel reads fields) — in files written before
+  the live recording dropped it (``RECORD_IMU``; ``/raw`` holds the same samples exactly) and
+  with ``SessionWriter(imu=True)``.
+- ``/orientation/<segment>`` (``foxglove.PoseInFrame``): fused orientations, frame ``world``; the
+  live recording keeps one per segment every ``ORIENTATION_EVERY_SAMPLES`` samples (25 Hz).
 - ``/skeleton`` (``foxglove.FrameTransforms``): world→root→… transforms of every frame
   (:func:`frame_transforms`, :func:`transforms_series`).
-- ``/pose`` (``bodycap.SkeletonFrame``): the skeleton frame JSON exactly as published.
-- ``/joints`` (``bodycap.JointAngles``), ``/events`` (``bodycap.Event``).
-- Files written offline (reprocess, the block writers of ``server.session.writer``) have no
-  ``/pose`` but ``/status`` (``bodycap.SegmentStatus``, on changes), keep joint conventions in
-  the ``/joints`` channel metadata and write fixed-point numbers (``server.session.numbers``;
-  docs/sessions.md, "Files written offline").
+- ``/joints`` (``bodycap.JointAngles``), ``/status`` (``bodycap.SegmentStatus``, on changes),
+  ``/events`` (``bodycap.Event``).
+- The live recording (the uniform frame series of ``server.live.ticker``) and files written
+  offline (reprocess) have no ``/pose``: ``/skeleton``, ``/joints`` and ``/status`` hold the
+  frames, written by the block writer (``SessionWriter.write_frame_series``) as fixed-point
+  numbers (``server.session.numbers``; ``RECORDED_DECIMALS`` live, 9 and 7 decimals offline),
+  joint conventions in the ``/joints`` channel metadata (docs/sessions.md).  ``/pose``
+  (``bodycap.SkeletonFrame``, the frame JSON as published) is in files recorded before, and in
+  files of frames written as documents (``SessionWriter.write_frame`` of a ``SkeletonFrame``).
 - Metadata ``bodycap.session``, ``bodycap.labels``, ``bodycap.config``: written at the start and
   written again whenever they change (coalesced to one record per flush); the LAST record of a
   name is the valid one.  Values are strings; non-strings are stored as JSON
@@ -38,7 +44,7 @@ import numpy as np
 
 from estimators import quaternion as quat
 
-FORMAT_VERSION = "1"
+FORMAT_VERSION = "2"  # 2: the uniform frame series, no /pose or /imu in live recordings; 1: with them
 PROFILE = "bodycap"
 CHUNK_SIZE = 64 * 1024  # small chunks: a crash loses at most the open one (and ≤ 1 s, see flush)
 
@@ -48,7 +54,16 @@ META_CONFIG = "bodycap.config"
 LABEL_KEYS = ("subject", "trial", "notes")
 
 RAW_ENCODING = "bodycap-wire"
-EVENT_KINDS = ("calibration", "node_join", "node_leave", "session_start", "session_stop", "note")
+# decimals of the live recording's frame channels: quaternion components and metres, degrees
+# (the precision of the published frames: 1e-6 ≈ 1e-4°; docs/sessions.md, "File layout")
+RECORDED_DECIMALS = (6, 3)
+# the live recording's /orientation/<segment>: a batch's filter output when at least this many
+# samples of its segment came since the last one written (4 at 100 Hz: 25 Hz; every batch of
+# 4 samples or more; the frame channels hold every frame)
+ORIENTATION_EVERY_SAMPLES = 4
+# the live recording writes no /imu/<segment> (per-sample JSON of what /raw holds exactly)
+RECORD_IMU = False
+EVENT_KINDS = ("calibration", "node_join", "node_leave", "session_start", "session_stop", "note", "filter_health")
 
 
 # ------------------------------------------------------------------------------------------

@@ -290,7 +290,16 @@ class SuitCard {
     this.$('tbody').innerHTML = segs.map((s) => {
       const d = Object.values(s.drops || {}).reduce((a, b) => a + b, 0);
       const ms = s.latency_ms === null || s.latency_ms === undefined ? '–' : s.latency_ms.toFixed(1);
-      return `<tr><td><span class="dot s-${s.status}"></span></td><td>${s.name}</td><td>${s.status}</td>` +
+      // a second source on the segment: its samples are dropped, the server says so (conflict)
+      const state = s.conflict ? `${s.status} <strong class="conflict" title="another node publishes on this ` +
+        `segment; its samples are dropped">conflict</strong>` : s.status;
+      // filter health: heading not corrected by the magnetometer for seconds (or never): it drifts
+      const h = s.health;
+      const why = h && (h.heading_age_s === null ? 'the magnetometer has never corrected heading'
+        : `the magnetometer has not corrected heading for ${h.heading_age_s.toFixed(0)} s`);
+      const unobserved = h && h.heading_unobserved ? ` <strong class="unobserved" title="${why}; heading ` +
+        `drifts with the gyroscope">heading unobserved</strong>` : '';
+      return `<tr><td><span class="dot s-${s.status}"></span></td><td>${s.name}</td><td>${state}${unobserved}</td>` +
              `<td>${s.sample_rate_hz.toFixed(0)}</td><td>${d}</td><td>${ms}</td></tr>`;
     }).join('');
   }
