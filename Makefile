@@ -33,6 +33,10 @@ test: $(STAMP) web  # web: the viewer's npm packages for the browser test (skipp
 bench: $(STAMP)
 	$(PY) tests/bench/bench_filters.py
 
+.PHONY: reliability
+reliability: $(STAMP)  # the whole reliability suite at full size (docs/reliability.md); `make test` runs its fast subset
+	BODYCAP_RELIABILITY=full $(PY) -m pytest -q -s tests/reliability
+
 clean-venv:
 	rm -rf $(VENV)
 

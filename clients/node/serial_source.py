@@ -181,6 +181,51 @@ class CsvBatcher:
                 "ignored": dict(self.ignored), "clock_restarts": self.epoch}
 
 
+class MultiBatcher:
+    """The multi-segment line protocol (version 2, docs/nodes.md): ``segment,t_us,gx,...`` lines
+    of several segments on one line; each segment's rest of line goes to its own
+    :class:`CsvBatcher` (its own epochs and counts).  ``feed``/``flush`` return
+    ``(segment, SerialChunk)`` pairs; a line naming a segment not in ``segments`` is counted as
+    ``malformed["unknown_segment"]``."""
+
+    def __init__(self, segments: Iterable[str], batch_size: int = 10, max_span_us: int = 100_000):
+        self.segments = {name: CsvBatcher(batch_size=batch_size, max_span_us=max_span_us) for name in segments}
+        if not self.segments:
+            raise ValueError("MultiBatcher needs at least one segment")
+        self.malformed: Counter[str] = Counter()
+        self.ignored: Counter[str] = Counter()
+        self.lines = 0
+
+    def feed(self, line: str | bytes) -> list[tuple[str, SerialChunk]]:
+        if isinstance(line, bytes):
+            try:
+                line = line.decode("utf-8")
+            except UnicodeDecodeError:
+                self.lines += 1
+                self.malformed["encoding"] += 1
+                return []
+        text = line.strip()
+        if not text or text.startswith("#") or text.startswith("segment,"):
+            self.lines += 1
+            self.ignored["comment" if text.startswith("#") else "header" if text else "blank"] += 1
+            return []
+        name, _, rest = text.partition(",")
+        batcher = self.segments.get(name)
+        if batcher is None:
+            self.lines += 1
+            self.malformed["unknown_segment"] += 1
+            return []
+        return [(name, c) for c in batcher.feed(rest)]
+
+    def flush(self) -> list[tuple[str, SerialChunk]]:
+        return [(name, c) for name, b in self.segments.items() for c in b.flush()]
+
+    def stats(self) -> dict:
+        return {"lines": self.lines + sum(b.lines for b in self.segments.values()),
+                "malformed": dict(self.malformed), "ignored": dict(self.ignored),
+                "segments": {name: b.stats() for name, b in self.segments.items()}}
+
+
 def read_chunks(lines: Iterable[str | bytes], batcher: CsvBatcher | None = None) -> Iterator[SerialChunk]:
     """Chunks from any iterable of lines (a text file, a list); the rest is flushed at the end."""
     batcher = batcher or CsvBatcher()
@@ -238,9 +283,10 @@ class SerialSource:
     """
 
     def __init__(self, path: str, baud: int = 115200, *, batch_size: int = 10, max_span_us: int = 100_000,
-                 idle_flush_s: float = 0.2, poll_s: float = 0.05):
+                 idle_flush_s: float = 0.2, poll_s: float = 0.05, batcher: CsvBatcher | MultiBatcher | None = None):
         self.path = path
-        self.batcher = CsvBatcher(batch_size=batch_size, max_span_us=max_span_us)
+        # a MultiBatcher makes chunks() yield (segment, chunk) pairs
+        self.batcher = batcher or CsvBatcher(batch_size=batch_size, max_span_us=max_span_us)
         self.idle_flush_s = float(idle_flush_s)
         self.poll_s = float(poll_s)
         self.end_reason: str | None = None

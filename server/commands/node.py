@@ -51,7 +51,10 @@ def register(subparsers) -> None:
     ser.add_argument("--port", required=True, metavar="DEVICE", help="serial device, e.g. /dev/ttyUSB0")
     ser.add_argument("--baud", type=int, default=115200)
     ser.add_argument("--suit", default="lab", help="suit name (default 'lab')")
-    ser.add_argument("--segment", required=True, help="segment this sensor is worn on")
+    which = ser.add_mutually_exclusive_group(required=True)
+    which.add_argument("--segment", help="segment this sensor is worn on (line protocol 1: t_us,gx,...)")
+    which.add_argument("--segments", metavar="NAME[,NAME…]",
+                       help="segments on this line (line protocol 2: segment,t_us,gx,...; docs/nodes.md)")
     ser.add_argument("--batch", type=int, default=1, metavar="N", help="samples per message (default 1)")
     _common(ser)
     ser.set_defaults(func=_run_serial)
@@ -133,7 +136,11 @@ def _run_serial(args) -> int:
         return 1
     try:
         keys.check_name(args.suit, "suit")
-        keys.check_name(args.segment, "segment")
+        multi = _segments([args.segments]) if args.segments else None
+        if multi is not None and len(set(multi)) != len(multi):
+            raise ValueError(f"duplicate segments in {args.segments!r}")
+        if multi is None:
+            keys.check_name(args.segment, "segment")
         zenoh_config.from_args(args, "node")
     except ValueError as err:
         print(f"bodycap node serial: {err}", file=sys.stderr)
@@ -141,8 +148,14 @@ def _run_serial(args) -> int:
     stop = _stop_event()
     with _session(args) as session:
         try:
-            sent = run_serial(session, args.port, suit=args.suit, segment=args.segment, stop=stop,
-                              baud=args.baud, batch=args.batch)
+            if multi is not None:
+                from clients.node.serial_node import run_serial_multi
+
+                sent = run_serial_multi(session, args.port, suit=args.suit, segments=multi, stop=stop,
+                                        baud=args.baud, batch=args.batch)
+            else:
+                sent = run_serial(session, args.port, suit=args.suit, segment=args.segment, stop=stop,
+                                  baud=args.baud, batch=args.batch)
         except (OSError, ValueError) as err:
             print(f"bodycap node serial: {err}", file=sys.stderr)
             return 1
