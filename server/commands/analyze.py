@@ -1,7 +1,9 @@
 """``bodycap analyze FILE [-o DIR]``: an HTML report (plots embedded) plus CSV of a session.
 
-Per joint range of motion, mean/peak angles and angular velocity; per segment data quality
-(drops, gaps, magnetic disturbance flags).  See server/offline/analyze.py for the definitions.
+Per joint range of motion, mean/peak angles and angular velocity on a uniform frame series
+(irregular recorded frames resampled onto the grid; the report says how); per segment data
+quality (drops, gaps, frame gaps, magnetic disturbance flags).  See server/offline/analyze.py
+and docs/sessions.md for the definitions.
 """
 
 from __future__ import annotations

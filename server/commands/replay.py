@@ -1,7 +1,9 @@
 """``bodycap replay FILE [--speed X]``: republish a recorded session's raw samples over zenoh.
 
-The live server (or any subscriber) then sees the session again, as if its nodes were back.
-Takes the same zenoh options as every zenoh command (``--zenoh-connect`` …).
+The live server (or any subscriber) then sees the session again, as if its nodes were back,
+with the session's calibration.  Each run publishes the node clocks under fresh clock ids, so
+a server takes a replay for restarted nodes (``--same-clock-ids``: the recorded bytes as they
+are).  Takes the same zenoh options as every zenoh command (--zenoh-connect …).
 """
 
 from __future__ import annotations
@@ -22,6 +24,11 @@ def register(subparsers) -> None:
     p.add_argument("--suit", default=None, help="publish under this suit name (default: the recorded one)")
     p.add_argument("--segments", default=None, help="comma-separated segments to replay (default all)")
     p.add_argument("--no-liveliness", action="store_true", help="do not declare node liveliness tokens")
+    p.add_argument("--same-clock-ids", action="store_true",
+                   help="publish the recorded payloads byte for byte (default: fresh clock ids per run, "
+                        "so a server does not take the replay for repeated samples)")
+    p.add_argument("--no-calibration", action="store_true",
+                   help="do not send the recorded calibrations to the server (bodycap/<suit>/calibration)")
     zenoh_config.add_arguments(p)
     p.set_defaults(func=run)
 
@@ -51,12 +58,16 @@ def run(args: argparse.Namespace) -> int:
     with zenoh.open(config) as session:
         try:
             report = replay.replay(args.file, session, speed=args.speed, suit=suit, segments=segments,
-                                   liveliness=not args.no_liveliness, stop=stop, progress=bar)
+                                   liveliness=not args.no_liveliness, fresh_clock_ids=not args.same_clock_ids,
+                                   calibration=not args.no_calibration, stop=stop, progress=bar)
         except ValueError as err:
             print(f"\nbodycap replay: {err}", file=sys.stderr)
             return 2
     bar.done()
+    for problem in report.calibration_errors:
+        print(f"bodycap replay: {problem}", file=sys.stderr)
     print(f"bodycap replay: {report.total} payloads of {len(report.payloads)} segments of suit "
-          f"{report.suit} over {report.duration_s:.1f} s" + (" (interrupted)" if report.stopped else ""),
+          f"{report.suit} over {report.duration_s:.1f} s, {report.calibrations} calibrations"
+          + (" (interrupted)" if report.stopped else ""),
           file=sys.stderr)
     return 130 if report.stopped else 0

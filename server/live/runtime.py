@@ -10,8 +10,8 @@ in its own module:
   hands each frame to the zenoh publishers (:class:`server.live.publish.Publishers`), the
   recording sink and every frame listener (the API);
 - :class:`server.live.calibration.LiveCalibration` calibrates suits on request and, with
-  ``auto_calibrate``, after frame ticks; a calibration document published on
-  ``bodycap/<suit>/calibration`` (``bodycap replay``) is installed as it is;
+  ``auto_calibrate``, after frame ticks; a calibration document sent to the queryable
+  ``bodycap/<suit>/calibration`` (by ``bodycap replay``) is installed as it is, and answered;
 - :class:`server.live.registry.Registry` holds the suit and segment state they share.
 
 Segment life: a segment appears on its node's liveliness PUT or first valid sample; it is
@@ -68,10 +68,11 @@ class Runtime:
             raise ValueError(f"frame rate must be positive, got {self.config.frame_rate_hz}")
         self.session = session
         sink = recorder if recorder is not None else NULL_SINK
-        self.queue = WorkQueue()
-        self.ingest = Ingest(self.queue, suits=self.config.suits)
+        self.queue = WorkQueue(max_bytes=self.config.max_queue_bytes)
+        self.ingest = Ingest(self.queue, suits=self.config.suits, config=self.config)
         self.bank = estimators.FilterBank(NOMINAL_RATE_HZ, 0, **self.config.filter_params)
         self.registry = Registry(self.config, self.bank, sink)
+        self.registry.attach(self.ingest)
         self.worker = FilterWorker(self.config, self.queue, self.bank, self.registry, sink)
         self.ticker = FrameTicker(self.config, self.registry, sink)
         self.calibration = LiveCalibration(self.config, self.registry, sink)
@@ -87,7 +88,7 @@ class Runtime:
 
             self.ticker.publishers = Publishers(self.session, self, suits=self.config.suits)
             self.ingest.declare(self.session)
-            self._subscribers.append(self.session.declare_subscriber(
+            self._subscribers.append(self.session.declare_queryable(
                 keys.calibration_pattern(self.config.suits), self.on_calibration))
         tick = self.tick
         for target, name in ((lambda: self.worker.run(self._stop), "bodycap-filter"),
@@ -115,15 +116,21 @@ class Runtime:
         if publishers is not None:
             publishers.close()
 
-    def on_calibration(self, sample: zenoh.Sample) -> None:
-        """Zenoh callback: install the calibration document ``{"calibration": …, "pose": …}``."""
+    def on_calibration(self, query: zenoh.Query) -> None:
+        """Zenoh queryable callback: install the calibration document ``{"calibration": …,
+        "pose": …}`` of the query's payload; the reply says it was installed, or why not."""
         try:
-            suit = keys.parse(str(sample.key_expr))[0]
-            doc = json.loads(sample.payload.to_bytes())
+            suit = keys.parse(str(query.key_expr))[0]
+            doc = json.loads(query.payload.to_bytes() if query.payload is not None else b"null")
             self.calibration.install(suit, doc["calibration"], doc.get("pose"))
-            log.info("suit %s: calibration installed from %s", suit, sample.key_expr)
+            log.info("suit %s: calibration installed from %s", suit, query.key_expr)
+            query.reply(keys.calibration(suit), json.dumps({"installed": True}).encode())
         except Exception as err:  # never raise into zenoh
-            log.warning("calibration on %s refused: %s", sample.key_expr, err)
+            log.warning("calibration on %s refused: %s", query.key_expr, err)
+            try:
+                query.reply_err(json.dumps({"error": f"calibration refused: {err}"}).encode())
+            except Exception:  # the querier is gone
+                pass
 
     def __enter__(self) -> Runtime:
         return self.start()
@@ -199,4 +206,5 @@ class Runtime:
             "fuse_latency_ms_bucket": hist,
             "fuse_latency_ms_sum": float(worker.latency_sum_ms),
             "fuse_latency_ms_count": float(worker.latency_count),
+            **self.registry.bounds_metrics(),
         }

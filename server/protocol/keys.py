@@ -50,6 +50,16 @@ def status(suit: str) -> str:
     return f"{PREFIX}/{check_name(suit, 'suit')}/status"
 
 
+def calibration(suit: str) -> str:
+    """Queryable of the server: installs the calibration document (JSON) of a query, e.g. the
+    recorded one ``bodycap replay`` sends, and answers once it is installed."""
+    return f"{PREFIX}/{check_name(suit, 'suit')}/calibration"
+
+
+def calibration_pattern(suits: str = "*") -> str:
+    return f"{PREFIX}/{suits}/calibration"
+
+
 def imu_pattern(suits: str = "*") -> str:
     """Subscription pattern for raw samples of the suits matched by ``suits`` (a chunk expression)."""
     return f"{PREFIX}/{suits}/imu/*"

@@ -177,7 +177,7 @@ def test_the_real_runtime_writes_foxglove_channels_and_events(recorded):
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
     assert schema_of["/skeleton"] == "foxglove.FrameTransforms"
     assert schema_of["/orientation/pelvis"] == "foxglove.PoseInFrame"
-    assert schema_of["/imu/pelvis"] == "bodycap.ImuSample"
+    assert "/imu/pelvis" not in schema_of  # the samples are in /raw only (docs/sessions.md)
     assert {"node_join", "calibration"} <= set(events)
     by_child = {t["child_frame_id"]: t for t in tf["transforms"]}
     assert by_child["pelvis"]["parent_frame_id"] == "world"
@@ -275,7 +275,11 @@ def test_analysis_of_a_live_recording_uses_its_frames(recorded):
 
     path, *_ = recorded
     result = analyze.summary(path)
-    assert result["source"] == "recorded frames"
+    frames = result["frames"]
+    assert frames["recorded_frames"] > 0
+    # frames on the grid are used as recorded; irregular ones are rebuilt from the raw samples
+    assert result["source"] == ("reprocessed" if frames["resampled"] else "recorded frames")
+    assert frames["grid_frames"] > 0.9 * frames["recorded_frames"]
     assert len(result["segments"]) == 15 and all(s["dropped"] == 0 for s in result["segments"])
     assert all(s["frames_ok_pct"] > 10 for s in result["segments"])  # auto-calibrated during the N-pose
     knee = next(j for j in result["joints"] if j["joint"] == "knee_l" and j["angle"] == "flexion")
