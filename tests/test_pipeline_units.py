@@ -19,6 +19,7 @@ from server.live.config import RuntimeConfig
 from server.live.runtime import Runtime
 from server.schemas import SkeletonFrame
 from skeleton.simulate import simulate_suit
+from pipeline_helpers import wait_until
 
 
 def _batch(seq, t_us, n=1, clock=1):
@@ -397,4 +398,206 @@ def test_ingest_from_many_threads_counts_every_accepted_batch_and_sample():
     assert refused == []
     assert ing.counters.accepted_batches == threads * batches == len(q)
     assert ing.counters.accepted_samples == 2 * threads * batches
+    assert ing.counters.snapshot() == {}
+
+
+# -- admission, bounds and source ownership (docs/architecture.md, "Admission and eviction") -----
+
+class _EventSink:
+    """A recording sink keeping the events it is handed (the rest is dropped, like the null sink)."""
+
+    def __init__(self):
+        from server.live.sink import NullSink
+
+        self._null = NullSink()
+        self.events: list[tuple[str, str, dict]] = []
+        self.raw = self._null.raw
+        self.orientations = self._null.orientations
+        self.frame = self._null.frame
+        self.set_config = self._null.set_config
+
+    def event(self, suit, kind, data=None, time_ns=None):
+        self.events.append((suit, kind, dict(data or {})))
+
+
+def _sample(ing, suit, segment, seq, t_us, recv, clock=1):
+    return ing.handle_payload(f"bodycap/{suit}/imu/{segment}", _batch(seq, [t_us], clock=clock), recv)
+
+
+def test_keys_a_server_does_not_expect_are_counted_and_dropped_without_creating_any_state():
+    rt = Runtime(None, RuntimeConfig(preset="arm", max_suits=2, allowed_suits=("s1", "s2", "s3")))
+    ing = rt.ingest
+    assert _sample(ing, "s1", "torso", 0, 10, 100.0)                  # a segment of the arm model
+    assert not _sample(ing, "s1", "thigh_l", 0, 10, 100.0)            # not in the suit's body model
+    assert not _sample(ing, "evil", "torso", 0, 10, 100.0)            # not on the allow-list
+    assert _sample(ing, "s2", "hand_r", 0, 10, 100.0)
+    assert not _sample(ing, "s3", "torso", 0, 10, 100.0)              # a third suit: over the cap
+    assert not ing.handle_liveliness("bodycap/s3/node/torso", True, 100.0)
+    assert len(rt.queue) == 2
+    rt.process(rt.queue.drain(0.0))
+    assert rt.registry.names() == ["s1", "s2"] and rt.bank.n == 2
+    assert set(rt.registry.require("s1").segments) == {"torso"}
+    drops = ing.counters.snapshot()
+    assert drops[("s1", "thigh_l")] == {"unknown_segment": 1}
+    assert drops[("evil", "torso")] == {"unknown_suit": 1}
+    assert drops[("s3", "torso")] == {"suit_cap": 2}
+    assert ing.counters.rejected_by_reason() == {"unknown_segment": 1, "unknown_suit": 1, "suit_cap": 2}
+    assert rt.suit("s1").rejected == {"unknown_segment": 1}
+    metrics = rt.metrics()
+    assert metrics["rejected_total"] == {"reason=suit_cap": 2.0, "reason=unknown_segment": 1.0,
+                                         "reason=unknown_suit": 1.0}
+
+
+def test_a_server_owning_some_suits_admits_only_those_and_a_body_model_change_admits_its_segments():
+    rt = Runtime(None, RuntimeConfig(suits="lab-$*", preset="arm"))
+    ing = rt.ingest
+    assert not _sample(ing, "other", "torso", 0, 10, 1.0)
+    assert _sample(ing, "lab-1", "torso", 0, 10, 1.0)
+    rt.process(rt.queue.drain(0.0))
+    assert not _sample(ing, "lab-1", "pelvis", 0, 10, 1.0)           # the arm model has no pelvis
+    rt.set_body("lab-1", "full_body", 1.8)
+    assert _sample(ing, "lab-1", "pelvis", 0, 10, 1.0)
+    assert ing.counters.snapshot()[("other", "torso")] == {"unknown_suit": 1}
+
+
+def test_counts_of_refused_keys_stay_bounded_and_their_sum_stays_exact():
+    rt = Runtime(None, RuntimeConfig(max_suits=1))
+    ing = rt.ingest
+    for k in range(3000):
+        _sample(ing, "s1", f"bogus-{k}", 0, 10, 1.0)
+        _sample(ing, f"spoof-{k}", "pelvis", 0, 10, 1.0)
+    drops = ing.counters.snapshot()
+    assert len(drops) <= ing.counters.keep_keys + 2
+    total = sum(n for per in drops.values() for n in per.values())
+    assert total == 6000 - 1  # the first spoof suit was admitted (the cap is one suit)
+    assert ing.counters.rejected_by_reason() == {"unknown_segment": 3000, "suit_cap": 2999}
+    assert ing.admitted() == (1, 1) and len(rt.queue) == 1
+
+
+def test_the_queue_is_bounded_in_bytes_and_overload_is_counted():
+    q = WorkQueue(max_bytes=20_000)
+    ing = Ingest(q)
+    accepted = sum(ing.handle_payload("bodycap/s1/imu/pelvis", _batch(i, [10 * i + 10]), 0.0) for i in range(100))
+    assert 0 < accepted < 100 and q.bytes <= 20_000
+    assert ing.counters.snapshot()[("s1", "pelvis")] == {"overload": 100 - accepted}
+    assert len(q.drain(0.0)) == accepted and q.bytes == 0
+
+
+def test_silent_segments_are_evicted_their_filter_reused_and_quiet_suits_are_no_longer_walked():
+    sink = _EventSink()
+    rt = Runtime(None, RuntimeConfig(preset="arm", evict_after_s=30.0, stale_after_s=0.05), recorder=sink)
+    ing = rt.ingest
+    t0 = time.time()
+    for i in range(120):  # past probation: an established stream
+        assert _sample(ing, "s1", "torso", i, 10_000 * i, t0 + 0.01 * i)
+    assert _sample(ing, "s2", "torso", 0, 10, t0)  # one stray message
+    rt.process(rt.queue.drain(0.0))
+    assert rt.bank.n == 2
+    now = time.monotonic()
+    assert len(rt.tick(time.time())) == 2  # frames while fresh
+    rt.registry.sweep(now)
+    assert set(rt.registry.suits) == {"s1", "s2"}
+
+    def last_frames_sent():  # both stale: one last frame each shows it
+        rt.tick(time.time())
+        return not any(s.last_had_fresh for s in rt.registry.suits.values())
+
+    assert wait_until(last_frames_sent, 5.0)
+    rt.registry.sweep(time.monotonic())  # then the frame thread no longer walks them
+    assert set(rt.registry.parked) == {"s1", "s2"} and rt.registry.suits == {}
+    assert rt.tick(time.time()) == []
+    assert rt.suit("s1").segments[0].status == "stale"   # still in the status while parked
+    rt.registry.sweep(now + 6.0)  # the stray message is forgotten after the probation time
+    assert rt.registry.names() == ["s1"] and ing.admitted() == (1, 1)
+    assert sink.events == [("s2", "node_leave", {"segment": "torso", "reason": "evicted"})]
+    rt.registry.sweep(now + 31.0)  # the established one after evict_after_s, then its suit
+    assert rt.registry.names() == [] and ing.admitted() == (0, 0)
+    assert rt.registry.evicted_segments == 2 and rt.registry.evicted_suits == 2
+    with pytest.raises(Exception):
+        rt.suit("s1")
+    # a new stream gets a freed filter instance (reset): the bank does not grow
+    assert _sample(ing, "s3", "hand_r", 0, 10, time.time())
+    rt.process(rt.queue.drain(0.0))
+    assert rt.bank.n == 2 and rt.suit("s3").segments[-1].samples == 1
+    assert rt.metrics()["segments_evicted_total"] == 2.0
+
+
+def test_a_second_source_on_a_held_segment_is_dropped_and_flagged_and_the_holder_keeps_its_filter():
+    rt = Runtime(None, RuntimeConfig(preset="arm"))
+    ing = rt.ingest
+    t0 = time.time()
+    assert _sample(ing, "s1", "torso", 0, 1_000, t0, clock=1)
+    rt.process(rt.queue.drain(0.0))
+    seg = rt.registry.require("s1").segments["torso"]
+    aligner = seg.aligner
+    for i in range(1, 20):  # the holder and a second node (another clock id) interleaved
+        assert _sample(ing, "s1", "torso", i, 1_000 + 10_000 * i, t0 + 0.01 * i, clock=1)
+        assert not _sample(ing, "s1", "torso", i, 5_000_000 + 10_000 * i, t0 + 0.01 * i, clock=2)
+    # held back for a moment (the holder's token could be on its way out), then dropped
+    assert _sample(ing, "s1", "torso", 20, 1_000 + 10_000 * 20, t0 + 0.45, clock=1)
+    rt.process(rt.queue.drain(0.0))
+    assert seg.aligner is aligner and seg.samples == 21  # never reset, never fused the other one
+    stats = next(g for g in rt.suit("s1").segments if g.name == "torso")
+    assert stats.conflict and stats.drops == {"duplicate_source": 19}
+    assert not next(g for g in rt.suit("s1").segments if g.name == "hand_r").conflict
+    # the holder silent past the stale time: the other source takes the segment over (a reset)
+    late = t0 + 0.45 + rt.config.stale_after_s + 0.01
+    assert _sample(ing, "s1", "torso", 100, 9_000_000, late, clock=2)
+    (item,) = rt.queue.drain(0.0)
+    assert item.restarted
+    rt.process([item])
+    assert seg.aligner is not aligner
+    # a third source held back, then the holder's token vanishes: the held batch comes first
+    assert not _sample(ing, "s1", "torso", 0, 10, late + 0.01, clock=3)
+    assert ing.handle_liveliness("bodycap/s1/node/torso", False, late + 0.02)
+    assert _sample(ing, "s1", "torso", 1, 10_010, late + 0.03, clock=3)
+    taken = [i for i in rt.queue.drain(0.0) if hasattr(i, "batch")]
+    assert [(i.batch.seq, i.restarted) for i in taken] == [(0, True), (1, False)]
+    assert not ing.conflicts("s1", now=late + 3.0)
+
+
+def test_the_clock_aligner_re_anchors_within_a_second_after_either_clock_steps():
+    from server.live.clock import ClockAligner
+
+    rng = np.random.default_rng(4)
+    server0, node0 = 1_765_000_000.0, 50_000_000
+    true_s = server0 + np.arange(0.0, 16.0, 0.01)
+    delay = 0.0003 + rng.exponential(0.003, len(true_s))
+    after = true_s >= server0 + 8.0
+    for clock, step in (("server", 0.05), ("server", 0.4), ("server", -0.2), ("node", 0.3), ("node", -0.3),
+                        ("node", -0.05)):
+        node_us = np.round(node0 + (true_s - server0) * 1e6).astype(np.int64)
+        truth = true_s.copy()
+        arrival = true_s + delay
+        if clock == "server":  # the server clock steps: arrivals and the right answer move with it
+            arrival[after] += step
+            truth[after] += step
+        else:                  # the node clock steps: its stamps move, the right answer does not
+            node_us[after] += int(step * 1e6)
+        aligner = ClockAligner()
+        err = np.empty(len(true_s))
+        for i, (n, a) in enumerate(zip(node_us.tolist(), arrival.tolist())):
+            aligner.observe(n, a)
+            err[i] = abs(aligner.to_server(n) - truth[i]) * 1e3
+        since = true_s - (server0 + 8.0)
+        assert aligner.steps == 1 and aligner.resets == 0, (clock, step)
+        assert err[(since > -7.0) & (since < 0)].max() < 2.0, (clock, step)
+        assert err[since >= 1.05].max() < 2.0, (clock, step, err[since >= 1.05].max())
+
+
+def test_a_source_that_follows_a_holder_without_its_token_leaving_gets_every_batch_once_it_is_stale():
+    rt = Runtime(None, RuntimeConfig(preset="arm"))
+    ing = rt.ingest
+    t0 = time.time()
+    for i in range(10):  # the holder streams, then stops (its token's DELETE never seen)
+        assert _sample(ing, "s1", "torso", i, 10_000 * i, t0 + 0.01 * i, clock=1)
+    for i in range(30):  # a successor (e.g. the same file replayed again): held back
+        assert not _sample(ing, "s1", "torso", i, 10_000 * i, t0 + 0.1 + 0.001 * i, clock=2)
+    assert len(rt.queue) == 10
+    ing.settle(t0 + 0.09 + rt.config.stale_after_s / 2)  # the holder may still be there
+    assert len(rt.queue) == 10
+    ing.settle(t0 + 0.1 + rt.config.stale_after_s)  # silent past the stale time: handed over
+    taken = rt.queue.drain(0.0)[10:]
+    assert [(i.batch.clock_id, i.batch.seq, i.restarted) for i in taken] == \
+        [(2, 0, True)] + [(2, k, False) for k in range(1, 30)]
     assert ing.counters.snapshot() == {}

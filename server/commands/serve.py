@@ -32,6 +32,12 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("serve", help="run the server: zenoh ingest, fusion, frames, HTTP API, recording",
                               description="Run the bodycap server until Ctrl-C/SIGTERM.")
     add_server_arguments(p)
+    p.add_argument("--config", default=None, metavar="FILE",
+                   help="TOML file of settings (keys and BODYCAP_* variables: docs/configuration.md); "
+                        "options given here override the environment, which overrides the file")
+    from server.commands import settings
+
+    settings.defer_defaults(p)  # options left off come from BODYCAP_*, then --config, then defaults
     p.set_defaults(func=main)
 
 
@@ -51,6 +57,17 @@ def add_server_arguments(p: argparse.ArgumentParser, *, demo: bool = False) -> N
     p.add_argument("--suit-preset", action="append", default=[], metavar="SUIT=PRESET",
                    help="body model of one suit (repeatable), e.g. broad=arm")
     p.add_argument("--height", type=float, default=1.75, metavar="M", help="subject height (default 1.75)")
+    p.add_argument("--allow-suit", action="append", default=None, metavar="SUIT",
+                   help="admit only these suits (repeatable; default: every suit matching --suits)")
+    p.add_argument("--max-suits", type=int, default=32, metavar="N",
+                   help="suits held at once; samples of further new suits are dropped (default 32)")
+    p.add_argument("--max-segments", type=int, default=32, metavar="N",
+                   help="segments held per suit (default 32; only the body model's segments are admitted)")
+    p.add_argument("--max-queue-mb", type=float, default=64.0, metavar="MB",
+                   help="memory of samples waiting for the filter (default 64); beyond it they are dropped")
+    p.add_argument("--evict-after", type=float, default=60.0, metavar="S",
+                   help="forget a segment silent this long, then its suit with its calibration "
+                        "(default 60; 0: never)")
     p.add_argument("--auto-calibrate", choices=("n-pose", "t-pose"), default="n-pose" if demo else None,
                    help="calibrate each suit once, as soon as it has streamed long enough while still"
                         + (" (demo default n-pose)" if demo else " (default: off; use the API)"))
@@ -61,7 +78,30 @@ def add_server_arguments(p: argparse.ArgumentParser, *, demo: bool = False) -> N
     if not demo:
         p.add_argument("--cors-origin", action="append", default=[], metavar="ORIGIN",
                        help="browser origin allowed to call the API (repeatable; none by default)")
+    add_tuning_arguments(p)
     p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+
+
+def add_tuning_arguments(p: argparse.ArgumentParser) -> None:
+    """Filter, staleness, calibration, history and recording settings (defaults of the runtime)."""
+    from server.live.config import RuntimeConfig
+
+    d = RuntimeConfig()
+    p.add_argument("--stale-after", type=float, default=d.stale_after_s, metavar="S",
+                   help=f"a segment without a sample for this long is stale (default {d.stale_after_s:g})")
+    p.add_argument("--calibration-window", type=float, default=d.calibration_window_s, metavar="S",
+                   help=f"live window a calibration averages (default {d.calibration_window_s:g})")
+    p.add_argument("--history", type=int, default=d.history_capacity, metavar="N",
+                   help=f"filter outputs kept per segment (default {d.history_capacity})")
+    p.add_argument("--filter-param", action="append", default=[], metavar="NAME=VALUE",
+                   help="override one parameter of the filter (repeatable), e.g. acc_tau=2; "
+                        "names: estimators/params.py Params")
+    p.add_argument("--idle-timeout", type=float, default=5.0, metavar="S",
+                   help="a recording ends after this long without raw data (default 5)")
+    p.add_argument("--min-stream", type=float, default=1.0, metavar="S",
+                   help="a suit's session file opens once it has streamed this long (default 1)")
+    p.add_argument("--max-recording-suits", type=int, default=64, metavar="N",
+                   help="suits recorded at once (default 64)")
 
 
 def parse_http(value: str) -> tuple[str, int] | None:
@@ -86,6 +126,60 @@ def parse_suit_presets(values: list[str]) -> dict[str, str]:
             raise ValueError(f"--suit-preset {value!r}: unknown preset {preset!r} (known: {', '.join(skeleton.PRESETS)})")
         out[keys.check_name(suit, "suit")] = preset
     return out
+
+
+def admission_config(args: argparse.Namespace) -> dict:
+    """The admission and bounds fields of ``RuntimeConfig`` from the options (ValueError if invalid)."""
+    for name in ("max_suits", "max_segments", "max_queue_mb"):
+        if getattr(args, name) <= 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    if args.evict_after < 0:
+        raise ValueError(f"--evict-after must be 0 (never) or positive, got {args.evict_after}")
+    allowed = None if args.allow_suit is None else tuple(keys.check_name(s, "suit") for s in args.allow_suit)
+    return {"allowed_suits": allowed, "max_suits": args.max_suits, "max_segments_per_suit": args.max_segments,
+            "max_queue_bytes": int(args.max_queue_mb * 1024 * 1024),
+            "evict_after_s": args.evict_after or None}
+
+
+def parse_filter_params(values: list[str]) -> dict[str, float | bool]:
+    """``["acc_tau=2", …]`` → ``{"acc_tau": 2.0}``, names checked against the filter's parameters."""
+    from estimators.params import Params
+
+    known = Params.names()
+    out: dict[str, float | bool] = {}
+    for value in values:
+        name, sep, text = value.partition("=")
+        name = name.strip()
+        if not sep or name not in known:
+            raise ValueError(f"--filter-param must be NAME=VALUE with NAME one of {', '.join(known)}; got {value!r}")
+        if isinstance(getattr(Params(), name), bool):
+            if text.strip().lower() not in ("true", "false", "1", "0"):
+                raise ValueError(f"--filter-param {name} takes true or false, got {text!r}")
+            out[name] = text.strip().lower() in ("true", "1")
+        else:
+            try:
+                out[name] = float(text)
+            except ValueError:
+                raise ValueError(f"--filter-param {name} takes a number, got {text!r}") from None
+    return out
+
+
+def tuning_config(args: argparse.Namespace) -> dict:
+    """The filter, staleness, calibration and history fields of ``RuntimeConfig`` (ValueError if invalid)."""
+    for name in ("stale_after", "calibration_window", "history"):
+        if getattr(args, name) <= 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    return {"stale_after_s": args.stale_after, "calibration_window_s": args.calibration_window,
+            "history_capacity": args.history, "filter_params": parse_filter_params(args.filter_param)}
+
+
+def recorder_options(args: argparse.Namespace) -> dict:
+    """Keyword arguments of ``Recorder`` from the options (ValueError if invalid)."""
+    for name in ("idle_timeout", "min_stream", "max_recording_suits"):
+        if getattr(args, name) <= 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    return {"idle_timeout_s": args.idle_timeout, "min_stream_s": args.min_stream,
+            "max_recording_suits": args.max_recording_suits}
 
 
 def check_suits(expr: str) -> str:
@@ -152,7 +246,9 @@ def run_server(args: argparse.Namespace, *, demo: bool = False,
         config = RuntimeConfig(suits=args.suits, frame_rate_hz=args.rate, frame_delay_s=args.frame_delay,
                                orientation_rate_hz=args.orientation_rate, preset=args.preset,
                                height_m=args.height, auto_calibrate=args.auto_calibrate,
-                               suit_presets=parse_suit_presets(args.suit_preset))
+                               suit_presets=parse_suit_presets(args.suit_preset),
+                               **admission_config(args), **tuning_config(args))
+        recorder_kwargs = recorder_options(args)
     except ValueError as err:
         print(f"bodycap: {err}", file=sys.stderr)
         return 2
@@ -167,7 +263,7 @@ def run_server(args: argparse.Namespace, *, demo: bool = False,
             from server.offline.service import RecordedSessions
             from server.session.recorder import Recorder
 
-            recorder = Recorder(args.sessions)
+            recorder = Recorder(args.sessions, **recorder_kwargs)
             stack.callback(recorder.close)
             sessions = RecordedSessions(recorder, recorder.sessions_dir)
         try:
@@ -224,4 +320,11 @@ def _wait(runtime, stop: threading.Event, interval: float) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    from server.commands import settings
+
+    try:
+        settings.resolve(args, settings.serve_model(), getattr(args, "config", None))
+    except settings.SettingsError as err:
+        print(f"bodycap: {err}", file=sys.stderr)
+        return 2
     return run_server(args)

@@ -8,6 +8,17 @@ sliding ``window_s``; it fits a line through those minima with the Theil–Sen e
 pairwise slopes, median intercept), so late arrivals, jitter bursts and a few bad buckets do not
 move it.  ``to_server(t)`` = server time of node time ``t`` (offset + drift).
 
+Clock steps (either clock jumping by tens or hundreds of milliseconds: NTP, a node's time set)
+would hold the fit wrong until half the window had passed, so each observation is compared with
+the fit first.  Arrivals *earlier* than the fit by over ``step_below_s`` are impossible without a
+step (a delay is never negative): ``step_count`` such in a row, spanning ``step_below_span_s``,
+re-anchor the aligner on them.  Arrivals *later* by over ``step_above_s`` are a step only when
+they persist: all of them over ``step_above_span_s`` of node time (a network stall shorter than
+that leaves the fit alone; a longer one is taken as a step, and when it ends the then-early
+arrivals re-anchor it back), or at once (``step_count`` in a row) when the run began with the
+node time going backwards (a node clock stepped back by less than ``reset_backwards_s``).  Re-anchoring keeps
+the drift and starts the envelope over from the observations of the step (``steps`` counts it).
+
 What it cannot know: the minimum one-way transport delay is folded into the offset (without a
 round trip nobody can separate them); on loopback that is tens of microseconds.
 
@@ -38,17 +49,30 @@ class ClockAligner:
 
     ``drift_ppm`` = (server seconds per node second − 1) × 10⁶: positive when the node clock is
     slow.  ``offset_s`` = server time − node time (seconds) at the newest observation.
+
+    Step detection (see the module docstring): ``step_below_s``/``step_below_span_s`` for
+    arrivals earlier than the fit, ``step_above_s``/``step_above_span_s`` for later ones,
+    ``step_count`` observations at least; ``steps`` counts re-anchorings.
     """
 
     def __init__(self, window_s: float = 30.0, bucket_s: float = 0.5, min_drift_buckets: int = 3,
-                 reset_backwards_s: float = 1.0):
+                 reset_backwards_s: float = 1.0, *, step_below_s: float = 0.01, step_below_span_s: float = 0.04,
+                 step_above_s: float = 0.02, step_above_span_s: float = 1.0, step_count: int = 5):
         if not (bucket_s > 0 and window_s >= 2 * bucket_s):
             raise ValueError("need bucket_s > 0 and window_s >= 2 * bucket_s")
         self.window_s = float(window_s)
         self.bucket_s = float(bucket_s)
         self.min_drift_buckets = int(min_drift_buckets)
         self.reset_backwards_us = int(reset_backwards_s * 1e6)
+        self.step_below_s = float(step_below_s)
+        self.step_below_span_us = int(step_below_span_s * 1e6)
+        self.step_above_s = float(step_above_s)
+        self.step_above_span_us = int(step_above_span_s * 1e6)
+        self.step_count = int(step_count)
         self.resets = 0
+        self.steps = 0
+        self._prior_b = 0.0  # drift kept over a re-anchoring
+        self._warm_buckets = self.min_drift_buckets
         self._lock = threading.Lock()
         self._clear()
 
@@ -62,6 +86,9 @@ class ClockAligner:
         self._dirty = False
         self._opened = 0  # buckets opened since the start (monotonic)
         self._fitted_at = -1  # value of _opened at the last fit
+        self._run: list[tuple[int, float]] = []  # observations off the fit in one direction, in a row
+        self._run_sign = 0  # +1 later than the fit, -1 earlier
+        self._run_behind = False  # the run began with a node time before the newest
 
     @property
     def ready(self) -> bool:
@@ -77,14 +104,17 @@ class ClockAligner:
         with self._lock:
             self._observe(node_t_us, server_t)
 
-    def _observe(self, node_t_us: int, server_t: float) -> None:
+    def _observe(self, node_t_us: int, server_t: float, detect: bool = True) -> None:
         if self._newest_us is not None and node_t_us < self._newest_us - self.reset_backwards_us:
             self.resets += 1  # the node clock restarted
             self._clear()
+            self._prior_b, self._warm_buckets = 0.0, self.min_drift_buckets
         if self._node0_us is None:
             self._node0_us, self._server0 = node_t_us, server_t
         x = (node_t_us - self._node0_us) * 1e-6
         y = (server_t - self._server0) - x
+        if detect and self._buckets and self._step(node_t_us, server_t, x, y):
+            return
         k = math.floor(x / self.bucket_s)
         buckets = self._buckets
         if not buckets or k > buckets[-1][0]:
@@ -106,15 +136,50 @@ class ClockAligner:
         if self._newest_us is None or node_t_us > self._newest_us:
             self._newest_us = node_t_us
 
+    def _step(self, node_t_us: int, server_t: float, x: float, y: float) -> bool:
+        """Track arrivals off the fit; on a step, re-anchor on them (True: the observation is taken)."""
+        self._fit()
+        r = y - (self._a + self._b * x)
+        warm_up = len(self._buckets) - 1 < self._warm_buckets
+        sign = 1 if r > self.step_above_s else -1 if (r < -self.step_below_s and not warm_up) else 0
+        if sign == 0:
+            if self._run:
+                self._run.clear()
+            self._run_sign = 0
+            return False
+        if sign != self._run_sign or not self._run:
+            self._run.clear()
+            self._run_sign = sign
+            self._run_behind = node_t_us < self._newest_us  # the run began with node time going back
+        self._run.append((node_t_us, server_t))
+        if len(self._run) < self.step_count:
+            return False
+        span = self._run[-1][0] - self._run[0][0]
+        need = self.step_below_span_us if sign < 0 or self._run_behind else self.step_above_span_us
+        if span < need:
+            if len(self._run) > 4096:  # far more than a span needs: keep the memory bounded
+                del self._run[:2048]
+            return False
+        run = self._run
+        prior = self._b
+        self._clear()
+        self.steps += 1
+        self._prior_b = prior
+        self._warm_buckets = max(self.min_drift_buckets, 10)
+        for n, t in run:
+            self._observe(n, t, detect=False)
+        return True
+
     def _fit(self) -> None:
         closed = len(self._buckets) - 1
-        warm_up = closed < self.min_drift_buckets
+        warm_up = closed < self._warm_buckets
         if not self._dirty or (self._opened == self._fitted_at and not warm_up):
             return  # refit when a bucket closes; during warm-up on every change
         self._dirty = False
         self._fitted_at = self._opened
         if warm_up:
-            self._a, self._b = min(b[2] for b in self._buckets), 0.0
+            b = self._prior_b
+            self._a, self._b = min(bk[2] - b * bk[1] for bk in self._buckets), b
             return
         pts = np.array([b[1:] for b in list(self._buckets)[:-1]])  # closed buckets only
         x, y = pts[:, 0], pts[:, 1]

@@ -5,8 +5,10 @@ Pieces, each usable on its own (tests, benchmarks, offline tools):
 - :class:`SegmentHistory` — the recent filter outputs of one segment (server time, sensor
   orientation, gyroscope), a contiguous time-sorted window with O(1) amortised appends;
   :meth:`SegmentHistory.at` gives the orientation at any time by slerp between the two
-  bracketing outputs (held at the ends), :meth:`SegmentHistory.resample` a window on a grid
-  (the live calibration window).
+  bracketing outputs (held at the ends), :meth:`SegmentHistory.around` /
+  :meth:`SegmentHistory.around_many` the same with what it is (data, held, none yet: the
+  recorded frames), :meth:`SegmentHistory.resample` a window on a grid (the live calibration
+  window).
 - :class:`MountMap` — a calibration turned into one 4×4 matrix per segment, so applying it to
   every segment of every suit is one ``einsum`` (falls back to ``Calibration.apply`` when the
   calibration is not of the linear form ``q ↦ h ⊗ q ⊗ m``).
@@ -14,7 +16,8 @@ Pieces, each usable on its own (tests, benchmarks, offline tools):
   kinematics and joint angles in one batched call, then each frame's JSON bytes filled into a
   template (:class:`FrameEncoder`, equal to the :class:`server.schemas.SkeletonFrame` encoding)
   and a :class:`LazySkeletonFrame` over them, encoded once per frame and shared by every
-  consumer; no pydantic model is built per frame unless a consumer reads its segments.
+  consumer; no pydantic model is built per frame unless a consumer reads its segments;
+  :meth:`FrameAssembler.grid_frames` gives the recorded frames as arrays (:class:`GridFrame`).
 
 This module does arithmetic only: it must never touch zenoh, threads, the filter bank or ``api``.
 """
@@ -40,6 +43,9 @@ Q_DECIMALS = 6
 POS_DECIMALS = 5
 ANGLE_DECIMALS = 3
 
+# what SegmentHistory.sample says of an orientation at a time
+DATA, NO_DATA_YET, HELD = 0, 1, 2
+
 
 class SegmentHistory:
     """Recent ``(time, q_sensor, gyr)`` of one segment; times are kept non-decreasing."""
@@ -51,6 +57,7 @@ class SegmentHistory:
         self._g = np.zeros((2 * self.capacity, 3))
         self._start = 0
         self._end = 0
+        self.appended = 0  # outputs ever appended (more than len(self): older ones fell out)
         # the newest output as a Python float and a row view (the frame thread's fast path);
         # +inf while empty so that path is never taken then
         self.last_t = float("inf")
@@ -103,6 +110,7 @@ class SegmentHistory:
         self._q[self._end:self._end + n] = q
         self._g[self._end:self._end + n] = gyr
         self._end += n
+        self.appended += n
         if len(self) > self.capacity:
             self._start = self._end - self.capacity
         self.last_t = float(self._t[self._end - 1])
@@ -124,6 +132,7 @@ class SegmentHistory:
         self._q[end] = q
         self._g[end] = gyr
         self._end = end = end + 1
+        self.appended += 1
         if end - self._start > self.capacity:
             self._start = end - self.capacity
         self.last_t = float(t)
@@ -149,6 +158,55 @@ class SegmentHistory:
     def at(self, t: float) -> np.ndarray:
         q0, q1, u = self.bracket(t)
         return q0.copy() if u == 0.0 else qt.slerp(q0, q1, u)
+
+    def around(self, t: float, max_gap_s: float) -> tuple[np.ndarray, np.ndarray, float, int]:
+        """``(q0, q1, u, state)`` at one time ``t``: the orientation is slerp(q0, q1, u) (``q0``,
+        ``q1`` copies).  ``state`` is :data:`DATA` where ``t`` lies between two outputs at most
+        ``max_gap_s`` apart or on an output; :data:`NO_DATA_YET` before the first output ever
+        appended; :data:`HELD` elsewhere (after the newest output, inside a longer gap, before the
+        oldest output kept when older ones fell out): the output before ``t`` is held."""
+        start, end = self._start, self._end
+        if end == start:
+            nan = np.full(4, np.nan)
+            return nan, nan, 0.0, NO_DATA_YET
+        if t >= self.last_t:  # past the newest output: held (on it exactly: data)
+            q = self.last_q.copy()
+            return q, q, 0.0, DATA if t == self.last_t else HELD
+        i = int(np.searchsorted(self._t[start:end], t, side="right"))
+        if i == 0:
+            q = self._q[start].copy()
+            return q, q, 0.0, HELD if self.appended > end - start else NO_DATA_YET
+        t0, t1 = float(self._t[start + i - 1]), float(self._t[start + i])
+        q0 = self._q[start + i - 1].copy()
+        if t == t0:
+            return q0, q0, 0.0, DATA
+        if t1 - t0 > max_gap_s:
+            return q0, q0, 0.0, HELD
+        return q0, self._q[start + i].copy(), (t - t0) / (t1 - t0), DATA
+
+    def around_many(self, grid: np.ndarray, max_gap_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`around` of many increasing times: ``(q0 (n,4), q1 (n,4), u (n,), state (n,))``."""
+        grid = np.asarray(grid, dtype=np.float64)
+        n, times = len(grid), self.times
+        m = len(times)
+        if m == 0:
+            nan = np.full((n, 4), np.nan)
+            return nan, nan.copy(), np.zeros(n), np.full(n, NO_DATA_YET, dtype=np.int8)
+        i = np.searchsorted(times, grid, side="right")  # outputs at or before each t
+        has_prev = i > 0
+        prev = np.maximum(i - 1, 0)
+        nxt = np.minimum(i, m - 1)
+        t0, t1 = times[prev], times[nxt]
+        on = has_prev & (grid == t0)
+        bracket = has_prev & (i < m) & (t1 - t0 <= max_gap_s) & ~on
+        state = np.where(bracket | on, DATA, np.where(has_prev | (self.appended > m), HELD, NO_DATA_YET))
+        quats = self.quats
+        q0 = quats[prev]  # copies (fancy indexing): the output before t (the oldest kept one)
+        q1 = q0.copy()
+        q1[bracket] = quats[nxt[bracket]]
+        u = np.zeros(n)
+        u[bracket] = (grid[bracket] - t0[bracket]) / (t1[bracket] - t0[bracket])
+        return q0, q1, u, state.astype(np.int8)
 
     def resample(self, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Orientations (slerp) and gyroscope (linear) at the times ``grid`` (held at the ends)."""
@@ -299,6 +357,28 @@ class LazySkeletonFrame(SkeletonFrame):
 
 
 @dataclass
+class GridFrame:
+    """A recorded frame at a grid time, as arrays (read by ``SessionWriter.write_frame``): ``seq``
+    the grid index, ``time_ns`` the exact grid time, ``names`` every segment of the body model
+    (frame order) with ``orientation`` (S,4) w,x,y,z, ``position`` (S,3) (earth frame) and
+    ``status`` (S,); ``joints`` ``((name, convention, angle names), …)`` present, ``degrees`` flat."""
+
+    suit: str
+    seq: int
+    time_ns: int
+    names: list[str]
+    orientation: np.ndarray
+    position: np.ndarray
+    status: tuple[str, ...]
+    joints: tuple
+    degrees: np.ndarray
+
+    @property
+    def time(self) -> float:
+        return self.time_ns / 1e9
+
+
+@dataclass
 class AssembledFrame:
     frame: SkeletonFrame
     json: bytes
@@ -384,26 +464,7 @@ class FrameAssembler:
         if not suits:
             return []
         n, names = len(suits), self.names
-        # calibrated orientation per suit and segment; segments without data inherit their parent's
-        q_all = np.empty((n, len(names), 4))
-        have = np.zeros((n, len(names)), dtype=bool)
-        complete = True
-        for k, s in enumerate(suits):
-            if not s.names:
-                complete = False
-                continue
-            cols = self._columns(s.names)
-            q = s.q_sensor if s.mounts is None else s.mounts.apply_rows(s.names, s.q_sensor)
-            q_all[k, cols] = q
-            have[k, cols] = True
-            complete = complete and len(cols) == len(names)
-        q_kin = q_all[:, self._to_kin]
-        if not complete:  # segments without data inherit their parent's orientation
-            q_all = self.kinematics.fill_missing(q_kin, have[:, self._to_kin])[:, self._from_kin]
-        q_kin = unit_or_nan(q_kin)
-        root = suits[0].root_position
-        positions = self.kinematics.positions(q_kin, root)[:, self._from_kin]
-        deg = self.kinematics.angles(q_kin)  # (n, J, 3), joints in self._jnames order
+        q_all, positions, deg = self._arrays(suits)
         qr = np.round(q_all, Q_DECIMALS)
         pr = np.round(positions, POS_DECIMALS)
         deg = np.round(deg.reshape(n, -1), ANGLE_DECIMALS)
@@ -428,6 +489,62 @@ class FrameAssembler:
                 frame, data = self._pydantic_frame(s, k, qr, pr, deg, allowed)
             out.append(AssembledFrame(frame, data, s.names, qr[k, rows].tolist(), s.status))
         return out
+
+    def grid_frames(self, suits: list[SuitInput], t_ns: list[int]) -> list[GridFrame]:
+        """The recorded form of the same frames: arrays, unrounded, no JSON (``t_ns``: each
+        frame's time in integer ns, exact on the recording grid)."""
+        if not suits:
+            return []
+        q_all, positions, deg = self._arrays(suits)
+        deg = deg.reshape(len(suits), -1)
+        out = []
+        for k, s in enumerate(suits):
+            joints, dcols = self._joint_table(self._allowed_joints(frozenset(s.names)))
+            out.append(GridFrame(s.suit, int(s.seq), int(t_ns[k]), self.names, q_all[k], positions[k],
+                                 tuple(s.status.get(name, "missing") for name in self.names), joints,
+                                 deg[k, dcols]))
+        return out
+
+    def _arrays(self, suits: list[SuitInput]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Orientations (n,S,4) and positions (n,S,3) in frame order, joint angles (n,J,3)."""
+        n, names = len(suits), self.names
+        # calibrated orientation per suit and segment; segments without data inherit their parent's
+        q_all = np.empty((n, len(names), 4))
+        have = np.zeros((n, len(names)), dtype=bool)
+        complete = True
+        for k, s in enumerate(suits):
+            if not s.names:
+                complete = False
+                continue
+            cols = self._columns(s.names)
+            q = s.q_sensor if s.mounts is None else s.mounts.apply_rows(s.names, s.q_sensor)
+            q_all[k, cols] = q
+            have[k, cols] = True
+            complete = complete and len(cols) == len(names)
+        q_kin = q_all[:, self._to_kin]
+        if not complete:  # segments without data inherit their parent's orientation
+            q_all = self.kinematics.fill_missing(q_kin, have[:, self._to_kin])[:, self._from_kin]
+        q_kin = unit_or_nan(q_kin)
+        root = suits[0].root_position
+        positions = self.kinematics.positions(q_kin, root)[:, self._from_kin]
+        deg = self.kinematics.angles(q_kin)  # (n, J, 3), joints in self._jnames order
+        return q_all, positions, deg
+
+    def _joint_table(self, allowed: frozenset) -> tuple[tuple, np.ndarray]:
+        """``((name, convention, angle names), …)`` of the allowed joints and their angle columns."""
+        key = ("grid", allowed)
+        plan = self._plans.get(key)
+        if plan is None:
+            chosen, cols, start = [], [], 0
+            for j, w in zip(self._joints, self._widths):
+                if j.name in allowed:
+                    chosen.append((j.name, j.convention, tuple(j.names)))
+                    cols.extend(range(start, start + w))
+                start += w
+            plan = (tuple(chosen), np.array(cols, dtype=np.intp))
+            if len(self._plans) < 512:
+                self._plans[key] = plan
+        return plan
 
     def _columns(self, names: list[str]) -> list[int]:
         key = tuple(names)

@@ -7,9 +7,27 @@ frame time (slerp between filter outputs, held at the newest), applies the calib
 builds the frames of all suits sharing a body model in one batched
 :class:`server.live.frames.FrameAssembler` call; each frame's JSON is encoded once and handed
 to the zenoh publishers (pose every frame, per-segment orientations at
-``orientation_rate_hz``), the recording sink and every frame listener (the API).
+``orientation_rate_hz``) and every frame listener (the API).
 
 A suit gets frames while any segment is fresh, plus one frame showing everything stale.
+
+**Recorded frames** (:meth:`FrameTicker.record`, run after each tick's live frames) are another
+series made by the same assembler: one frame per suit at every time ``t_k = t_0 + k / rate`` of
+the recording grid (:class:`RecordingGrid`, integer ns of the server clock), computed once and
+in order as soon as every streaming segment (of every suit) has a filter output at or after
+``t_k`` — so its orientation is interpolated there, not held — and at the latest
+``RECORDING_MAX_DELAY_S`` after ``t_k``.  A tick that ran late computes the grid times it is due
+for (``t_k``, not its own time); after a stall every grid time missed is computed from the
+segment histories in one batched call, up to ``MAX_RECORDED_PER_TICK`` per tick (the next tick,
+run at once, takes the rest).  A segment with no output after ``t_k`` (it stopped, or its
+samples are later than the longest delay), or inside a gap of more than ``stale_after_s``
+between outputs, is ``stale`` at ``t_k`` (its last value held); before its first output it is
+``missing``.  A suit gets recorded frames while a segment has data at ``t_k`` or still streams
+(samples within ``RECORDING_MAX_DELAY_S``, its token not gone), plus one frame showing
+everything stale; a calibration applies to the grid times after the
+tick that first saw it.  The recording sink gets these frames as
+:class:`server.live.frames.GridFrame` arrays (no JSON); the live frames are not recorded.
+
 This module must never touch the filter bank or ``api``; listeners only hand frames on.
 """
 
@@ -19,20 +37,60 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
+from fractions import Fraction
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from server.interface import FrameListener
-from server.live.config import FRAME_BACKLOG_S, RuntimeConfig
-from server.live.frames import SuitInput, slerp_many
+from server.live.config import FRAME_BACKLOG_S, RECORDING_MAX_DELAY_S, RuntimeConfig
+from server.live.frames import DATA, HELD, NO_DATA_YET, SuitInput, slerp_many
 from server.live.registry import Registry, Suit
+from server.live.sink import NullSink
 
 if TYPE_CHECKING:
     from server.interface import RecordingSink
     from server.live.publish import Publishers
 
 log = logging.getLogger(__name__)
+
+MAX_RECORDED_PER_TICK = 500  # grid times computed by one tick at most (catching up after a stall)
+_STATUS_OF_STATE = {HELD: "stale", NO_DATA_YET: "missing"}
+
+
+class RecordingGrid:
+    """The times ``t_k = t0_ns + k / rate`` (integer ns, exact for rates dividing 10⁹ ns)."""
+
+    def __init__(self, rate_hz: float, t0_ns: int):
+        rate = Fraction(rate_hz).limit_denominator(10**6)
+        self._num, self._den = rate.numerator, rate.denominator
+        self.rate_hz = float(rate_hz)
+        self.t0_ns = int(t0_ns)
+
+    def time_ns(self, k: int) -> int:
+        return self.t0_ns + (k * 1_000_000_000 * self._den) // self._num
+
+    def index_at(self, t_ns: int) -> int:
+        """The last ``k`` whose time is at or before ``t_ns``."""
+        return ((int(t_ns) - self.t0_ns) * self._num) // (1_000_000_000 * self._den)
+
+
+@dataclass
+class _SuitRecording:
+    """The recording state of one suit: its last frame's freshness and calibrations by time."""
+
+    had_fresh: bool = False
+    # (first grid time, ns, it applies to; mounts; calibrated segments), oldest first
+    calibrations: list = field(default_factory=list)
+
+    def calibration_at(self, t_ns: int):
+        cal = self.calibrations[0]
+        for c in self.calibrations:
+            if c[0] > t_ns:
+                break
+            cal = c
+        return cal
 
 
 class FrameTicker:
@@ -48,6 +106,15 @@ class FrameTicker:
         self.frames_out = 0
         self.frames_late = 0
         self.frame_time_s = 0.0
+        # the recorded series (see the module doc); nothing is computed for a sink that drops it
+        self.records = not isinstance(sink, NullSink)
+        self.recording_max_delay_s = RECORDING_MAX_DELAY_S
+        self.grid: RecordingGrid | None = None
+        self.next_k = 0
+        self.frames_recorded = 0
+        self.recorded_late = 0  # (segment, grid time) stale only because its samples came later than the delay
+        self.record_time_s = 0.0
+        self._recording: dict[str, _SuitRecording] = {}
 
     def add_listener(self, listener: FrameListener) -> Callable[[], None]:
         """Call ``listener(frame, json)`` on every frame; returns the function removing it."""
@@ -79,6 +146,11 @@ class FrameTicker:
                 tick(time.time())
             except Exception:
                 log.exception("frame assembly failed")
+        if self.records:  # the recorded series up to now (segments without data since: stale)
+            try:
+                self.record(time.time(), final=True)
+            except Exception:
+                log.exception("recording the last frames failed")
 
     def tick(self, now_wall: float) -> list:
         """Assemble and emit one frame for every suit with news; returns the frames made."""
@@ -137,6 +209,126 @@ class FrameTicker:
                 self._emit(suit, assembled, now_wall)
                 made.append(assembled)
         self.frame_time_s += time.perf_counter() - t0
+        if self.records:
+            self.record(now_wall)
+        return made
+
+    def record(self, now_wall: float, final: bool = False) -> list:
+        """Compute the recorded frames due at ``now_wall`` (see the module doc; ``final``: every
+        grid time up to ``now_wall``, waiting for nothing) and hand them to the sink; returns them."""
+        t_start = time.perf_counter()
+        now_ns = int(now_wall * 1e9)
+        max_gap = self.config.stale_after_s
+        # a segment streams while its samples came within the longest delay (a stalled worker
+        # leaves them queued: the grid waits for them) and its node's token is not gone
+        streaming_since = time.monotonic() - max(max_gap, self.recording_max_delay_s)
+        with self.registry.lock:
+            for suit in self.registry.suits.values():
+                rec = self._recording.get(suit.name)
+                if rec is None:
+                    rec = self._recording[suit.name] = _SuitRecording(calibrations=[(-1, suit.mounts, suit.calibrated)])
+                elif suit.mounts is not rec.calibrations[-1][1]:  # calibrated since the last tick
+                    rec.calibrations.append((now_ns, suit.mounts, suit.calibrated))
+            ready_ns = now_ns
+            if not final:  # the newest time every streaming segment has an output for
+                for suit in self.registry.suits.values():
+                    for seg in suit.segments.values():
+                        h = seg.history
+                        if (len(h) and seg.alive is not False and seg.last_recv is not None
+                                and seg.last_recv >= streaming_since):
+                            ready_ns = min(ready_ns, int(h.last_t * 1e9) - 1000)  # 1 µs: float rounding
+                ready_ns = max(ready_ns, now_ns - int(self.recording_max_delay_s * 1e9))
+            if self.grid is None:  # the grid starts on a whole second of the server clock
+                self.grid = RecordingGrid(self.config.frame_rate_hz, (ready_ns // 1_000_000_000) * 1_000_000_000)
+                self.next_k = self.grid.index_at(ready_ns)
+            grid = self.grid
+            last = min(grid.index_at(ready_ns), self.next_k + MAX_RECORDED_PER_TICK - 1)
+            if last < self.next_k:
+                return []
+            per_suit = self._gather(grid, last, max_gap, streaming_since)
+        return self._emit_recorded(per_suit, t_start)
+
+    def _gather(self, grid: RecordingGrid, last: int, max_gap: float, streaming_since: float) -> list:
+        """Per suit, what its segments hold at the grid times ``next_k…last`` (registry lock held)."""
+        ks = range(self.next_k, last + 1)
+        t_ns = [grid.time_ns(k) for k in ks]
+        t_s = np.array(t_ns, dtype=np.float64) / 1e9
+        n_t = len(t_ns)
+        per_suit = []
+        for suit in self.registry.suits.values():
+            rec = self._recording[suit.name]
+            names, q0s, q1s, us, states, streaming = [], [], [], [], [], []
+            t_one = float(t_s[0])
+            for name in suit.assembler.names:
+                seg = suit.segments.get(name)
+                if seg is None or len(seg.history) == 0:
+                    continue
+                h = seg.history
+                live = seg.alive is not False and seg.last_recv is not None and seg.last_recv >= streaming_since
+                if n_t == 1:  # the usual tick: one grid time, scalars (no array per segment)
+                    q0, q1, u, st = h.around(t_one, max_gap)
+                    if live and st == HELD and t_one > h.last_t:
+                        self.recorded_late += 1
+                else:
+                    q0, q1, u, st = h.around_many(t_s, max_gap)
+                    if live:
+                        self.recorded_late += int(np.count_nonzero((st == HELD) & (t_s > h.last_t)))
+                names.append(name)
+                q0s.append(q0)
+                q1s.append(q1)
+                us.append(u)
+                states.append(st)
+                streaming.append(live)
+            if n_t == 1 and names:
+                q0s, q1s = [np.stack(q0s)], [np.stack(q1s)]
+                us, states = [np.array(us)], np.array(states, dtype=np.int8)[:, None]
+            per_suit.append((suit, rec, ks, t_ns, names, q0s, q1s, us, states, streaming))
+        self.next_k = last + 1
+        return per_suit
+
+    def _emit_recorded(self, per_suit: list, t_start: float) -> list:
+        """Assemble the gathered grid times (outside the lock) and hand the frames to the sink."""
+        groups: dict[int, tuple] = {}
+        for suit, rec, ks, t_ns, names, q0s, q1s, us, states, streaming in per_suit:
+            n_t = len(t_ns)
+            assembler = suit.assembler
+            if names:
+                q = slerp_many(np.concatenate(q0s), np.concatenate(q1s), np.concatenate(us)).reshape(len(names), n_t, 4)
+                state = np.stack(states) if isinstance(states, list) else states  # (segments, grid times)
+                # a suit has a frame where a segment has data, or streams with its samples late
+                live = (state == DATA) | ((state == HELD) & np.array(streaming)[:, None])
+                live_any = live.any(axis=0)
+            for j, k in enumerate(ks):
+                any_fresh = bool(live_any[j]) if names else False
+                if not (any_fresh or rec.had_fresh):
+                    continue
+                rec.had_fresh = any_fresh
+                col = state[:, j] if names else None
+                _since, mounts, calibrated = rec.calibration_at(t_ns[j])
+                status = {}
+                present = []
+                for i, (name, st) in enumerate(zip(names, col.tolist() if names else ())):
+                    if st == DATA:
+                        status[name] = "ok" if name in calibrated else "uncalibrated"
+                    else:
+                        status[name] = _STATUS_OF_STATE[st]
+                    if st != NO_DATA_YET:
+                        present.append(i)
+                rows = (q[:, j] if len(present) == len(names) else q[present, j]) if present else np.zeros((0, 4))
+                entry = groups.setdefault(id(assembler), (assembler, [], []))
+                entry[1].append(SuitInput(suit.name, k, t_ns[j] / 1e9, [names[i] for i in present], rows, status,
+                                          mounts))
+                entry[2].append(t_ns[j])
+            while len(rec.calibrations) > 1 and rec.calibrations[1][0] <= t_ns[-1]:
+                rec.calibrations.pop(0)
+        made = []
+        for assembler, inputs, times in groups.values():
+            made.extend(assembler.grid_frames(inputs, times))
+        made.sort(key=lambda f: f.seq)  # per suit, in grid order
+        for frame in made:
+            self.sink.frame(frame, None)
+        self.frames_recorded += len(made)
+        self.record_time_s += time.perf_counter() - t_start
         return made
 
     def _emit(self, suit: Suit, assembled, now_wall: float) -> None:
@@ -151,7 +343,6 @@ class FrameTicker:
                 suit.last_orientation_time = now_wall
                 publishers.orientations(suit.name, frame.time, assembled.names, assembled.orientations,
                                         assembled.status)
-        self.sink.frame(frame, data)
         for listener in self._listeners:
             try:
                 listener(frame, data)
