@@ -25,20 +25,26 @@ def node_args(endpoint: str, *extra: str) -> list[str]:
 
 
 def check_streaming(frames: FrameCollector, session, seconds: float = 2.0) -> None:
+    """Every frame of a window shows all 15 segments live, the frames step at the server's frame
+    period (from their own sequence numbers and times, not from a wall-clock count), and no
+    sample went missing between the node's batches."""
     first = frames.wait_for(all_live(FULL_BODY), 20.0)
     assert first is not None, f"no frame with every segment live; last: {frames.latest()}"
-    # the server's start-up (filters of 15 new segments) settles before the rate is measured
-    wait_until(lambda: time.time() - first[0] >= 2.0, 3.0)
+    before = {s["name"]: s["samples"] for s in suit_status(session, SUIT)["segments"]}
     t0 = time.time()
-    wait_until(lambda: time.time() - t0 >= seconds, seconds + 1.0)
-    got = [d for t, d in frames.since(t0) if t <= t0 + seconds]
-    rate = len(got) / seconds
-    assert 80.0 <= rate <= 115.0, f"{rate:.1f} frames/s at a 100 Hz server rate"
+    wait_until(lambda: len(frames.since(t0)) >= 50 and time.time() - t0 >= seconds, seconds + 20.0)
+    got = [d for _, d in frames.since(t0)]
+    assert len(got) >= 50, f"only {len(got)} frames"
     assert all(all_live(FULL_BODY)(d) for d in got)
+    seqs = np.array([d["seq"] for d in got], dtype=float)
+    times = np.array([d["time"] for d in got], dtype=float)
+    assert np.all(np.diff(seqs) > 0), "frames out of order"
+    period = np.median(np.diff(times) / np.diff(seqs))
+    assert abs(period - 0.01) <= 0.001, f"frame period {period * 1e3:.2f} ms at a 100 Hz server rate"
     status = suit_status(session, SUIT)
     by_name = {s["name"]: s for s in status["segments"]}
     for name in FULL_BODY:
-        assert 80.0 <= by_name[name]["sample_rate_hz"] <= 120.0, (name, by_name[name]["sample_rate_hz"])
+        assert by_name[name]["samples"] > before[name], (name, "no new samples")
         assert "seq_gap" not in by_name[name]["drops"], (name, by_name[name]["drops"])
 
 
@@ -66,7 +72,8 @@ def test_fifteen_segments_from_one_c_process_then_killed_stale_then_restarted(c_
     procs[0].wait(5)
     stale = frames.wait_for(lambda d: all(d["segments"][s]["status"] == "stale" for s in FULL_BODY), 3.0)
     assert stale is not None, "the killed node's segments never all went stale"
-    assert stale[0] - t_kill <= 1.0, f"stale after {stale[0] - t_kill:.2f} s"
+    # the frame's own server time says when the server saw them stale (not when it reached us)
+    assert stale[1]["time"] - t_kill <= 1.0, f"stale after {stale[1]['time'] - t_kill:.2f} s"
     procs.append(start_c_node(c_node, tmp_path / "node2.log", *node_args(endpoint)))
     back = frames.wait_for(all_live(FULL_BODY), 15.0)
     assert back is not None, (tmp_path / "node2.log").read_text()
