@@ -16,6 +16,7 @@ import sys
 # (module, help) — each module defines register(subparsers) adding its own sub-parser(s)
 COMMAND_MODULES: list[str] = [
     "server.commands.serve",
+    "server.commands.router",
     "server.commands.node",
     "server.commands.demo",
     "server.commands.bench",

@@ -3,16 +3,19 @@ name real ``bodycap`` sub-commands and flags, the container runs ``bodycap serve
 
 The routing tests open real zenoh sessions from the shipped JSON5 files, with only their
 endpoints replaced by free loopback ports (as ``--zenoh-listen``/``--zenoh-connect`` do), and
-always close them.  Nothing here may bind anything but 127.0.0.1, nor need zenohd, systemd or a
-container engine.
+always close them.  The units are checked statically (and by ``systemd-analyze verify`` where it
+is installed), an instance unit's environment through the real parser and settings.  Nothing here
+may bind anything but 127.0.0.1, nor need zenohd, a running systemd or a container engine.
 """
 
 from __future__ import annotations
 
 import ipaddress
 import json
+import os
 import re
 import shlex
+import shutil
 import socket
 import subprocess
 import sys
@@ -231,8 +234,9 @@ def expand(args: list[str]) -> list[str]:
     return out
 
 
-def test_deploy_ships_the_three_units():
-    assert {p.name for p in UNITS} == {"bodycap-server.service", "bodycap-node@.service", "zenohd.service"}
+def test_deploy_ships_the_units():
+    assert {p.name for p in UNITS} == {"bodycap-server.service", "bodycap-server@.service", "bodycap-node@.service",
+                                       "bodycap-router.service", "zenohd.service"}
 
 
 @pytest.mark.parametrize("path", UNITS, ids=lambda p: p.name)
@@ -247,7 +251,8 @@ def test_unit_parses_restarts_on_failure_and_is_hardened(path):
     assert values(unit, "Service", "ProtectSystem") == ["strict"]
 
 
-@pytest.mark.parametrize("name", ["bodycap-server.service", "bodycap-node@.service"])
+@pytest.mark.parametrize("name", ["bodycap-server.service", "bodycap-server@.service", "bodycap-node@.service",
+                                  "bodycap-router.service"])
 def test_bodycap_unit_runs_a_real_subcommand_with_existing_flags(name):
     command, args = bodycap_subcommand(exec_start(DEPLOY / "systemd" / name))
     flags = {a.split("=", 1)[0] for a in args if a.startswith("--")}
@@ -269,6 +274,90 @@ def test_server_unit_reads_tokens_from_a_file_and_may_write_its_sessions_dir():
     assert any(sessions == w or w in sessions.parents for w in writable), (sessions, writable)
 
 
+def systemd_environment(unit: dict, env_file: Path | None) -> dict[str, str]:
+    """The environment systemd gives the service: ``Environment=`` lines, then the file's lines."""
+    env: dict[str, str] = {}
+    for value in values(unit, "Service", "Environment"):
+        for word in shlex.split(value):
+            key, _, val = word.partition("=")
+            env[key] = val
+    if env_file is not None:
+        for line in env_file.read_text().splitlines():
+            if line.strip() and not line.lstrip().startswith("#"):
+                (word,) = shlex.split(line)
+                key, _, val = word.partition("=")
+                env[key] = val
+    return env
+
+
+def test_instance_units_own_their_env_file_sessions_and_ports(monkeypatch):
+    # bodycap-server@a with the example environment file: its suits, ports and sessions come
+    # through the real parser and the settings (BODYCAP_* variables), as systemd would pass them
+    from server.commands import settings
+
+    path = DEPLOY / "systemd" / "bodycap-server@.service"
+    unit = parse_unit(path)
+    assert values(unit, "Service", "EnvironmentFile") == ["/etc/bodycap/%i.env"]
+    for name in list(os.environ):
+        if name.startswith("BODYCAP_"):
+            monkeypatch.delenv(name)
+    env = systemd_environment(unit, DEPLOY / "systemd" / "bodycap-instance.env.example")
+    for key, val in env.items():
+        monkeypatch.setenv(key, val)
+    command, args = bodycap_subcommand([a.replace("%i", "a") for a in exec_start(path)])
+    parsed = build_parser().parse_args([*command, *args])
+    settings.resolve(parsed, settings.serve_model(), parsed.config)
+    assert parsed.suits == "lab-a-$*"
+    assert parsed.http == "0.0.0.0:8001" and parsed.zenoh_listen == ["tcp/192.0.2.10:7448"]
+    assert parsed.zenoh_connect == ["tcp/192.0.2.1:7447"]
+    assert parsed.zenoh_config == "/etc/bodycap/server-peer.json5"
+    assert parsed.sessions == "/var/lib/bodycap/a/sessions"
+    writable = [p.replace("%i", "a") for v in values(unit, "Service", "ReadWritePaths") for p in v.split()]
+    assert any(parsed.sessions.startswith(w + "/") for w in writable), (parsed.sessions, writable)
+    assert values(unit, "Service", "StateDirectory") == ["bodycap/%i"]
+
+
+def test_every_bodycap_variable_in_deploy_is_read_by_something():
+    # BODYCAP_SUITS & co. are serve settings; the tokens and the web dir are read by serve/api;
+    # node units pass theirs in ExecStart (${BODYCAP_SUIT})
+    from server.commands import settings
+
+    known = {settings.env_var(k) for k in settings.serve_model().model_fields} | set(settings.ENV_ONLY)
+    known.add(settings.CONFIG_ENV)
+    files = [p for p in DEPLOY.rglob("*") if p.is_file() and p.suffix != ".md"]
+    in_exec = {v for u in UNITS for v in re.findall(r"\$\{(BODYCAP_\w+)\}", " ".join(exec_start(u)))}
+    named = {(p.name, v) for p in files for v in re.findall(r"\b(BODYCAP_[A-Z_]+)\b", p.read_text())}
+    unread = sorted((f, v) for f, v in named if v not in known | in_exec)
+    assert not unread, f"variables nothing reads: {unread}"
+
+
+def test_units_pass_systemd_analyze_verify(tmp_path):
+    # executables replaced by /bin/true (bodycap and zenohd are not installed here); templates
+    # verified as an instance
+    if not shutil.which("systemd-analyze"):
+        pytest.skip("systemd-analyze is not installed")
+    copies = []
+    for path in UNITS:
+        text = path.read_text().replace("/opt/bodycap/venv/bin/bodycap", "/bin/true")
+        text = text.replace("/usr/local/bin/zenohd", "/bin/true")
+        copy = tmp_path / path.name.replace("@.", "@a.")
+        copy.write_text(text)
+        copies.append(copy)
+    for copy in copies:
+        out = subprocess.run(["systemd-analyze", "verify", str(copy)], capture_output=True, text=True,
+                             timeout=60, cwd=tmp_path)
+        assert out.returncode == 0, f"{copy.name}: {out.stdout}{out.stderr}"
+        assert copy.name not in out.stderr, f"{copy.name}: {out.stderr}"
+
+
+def test_router_unit_runs_bodycap_router_on_the_shipped_router_config_and_excludes_zenohd():
+    argv = exec_start(DEPLOY / "systemd" / "bodycap-router.service")
+    assert bodycap_subcommand(argv) == (["router"], ["--config", "/etc/bodycap/router.json5"])
+    unit = parse_unit(DEPLOY / "systemd" / "bodycap-router.service")
+    assert values(unit, "Unit", "Conflicts") == ["zenohd.service"]
+    assert "/etc/bodycap/router.json5" in (DEPLOY / "README.md").read_text()
+
+
 def test_zenohd_unit_runs_the_router_config():
     argv = exec_start(DEPLOY / "systemd" / "zenohd.service")
     assert Path(argv[0]).name == "zenohd"
@@ -276,6 +365,10 @@ def test_zenohd_unit_runs_the_router_config():
 
 
 # --- container -------------------------------------------------------------------------------------
+
+def test_container_files_say_they_are_untested():
+    for name in ("Containerfile", "compose.yaml"):
+        assert "UNTESTED" in (DEPLOY / "container" / name).read_text().split("\n", 1)[0], name
 
 def test_container_entrypoint_is_bodycap_serve_with_existing_flags():
     text = (DEPLOY / "container" / "Containerfile").read_text()

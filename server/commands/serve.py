@@ -5,7 +5,9 @@ wires :class:`server.live.runtime.Runtime` to a zenoh session, the recorder and 
 runs until SIGINT/SIGTERM and then stops everything in reverse order, always closing the zenoh
 session (an open session with callback subscribers hangs interpreter exit).
 
-:func:`run_server` is shared with ``bodycap demo``.
+:func:`run_server` is shared with ``bodycap demo``.  ``serve`` options left off the command line
+come from ``BODYCAP_*`` environment variables, then from ``--config FILE`` (TOML), then from the
+defaults (:mod:`server.commands.settings`; ``demo`` takes its options from the command line only).
 """
 
 from __future__ import annotations
@@ -72,6 +74,11 @@ def add_server_arguments(p: argparse.ArgumentParser, *, demo: bool = False) -> N
                    help="calibrate each suit once, as soon as it has streamed long enough while still"
                         + (" (demo default n-pose)" if demo else " (default: off; use the API)"))
     p.add_argument("--sessions", default="sessions", metavar="DIR", help="recording directory (default ./sessions)")
+    p.add_argument("--server-id", default=None, metavar="NAME",
+                   help="this server's id on the zenoh network, in owner tokens, status and session ids "
+                        "(default: generated once and kept in DIR/server-id of --sessions)")
+    p.add_argument("--advertise-url", default=None, metavar="URL",
+                   help="API URL other servers' directories link to (default: the --http address)")
     p.add_argument("--no-record", action="store_true", help="do not record sessions")
     p.add_argument("--status-interval", type=float, default=1.0 if demo else 0.0, metavar="S",
                    help="print a one-line live status every S seconds (0: never)")
@@ -249,6 +256,9 @@ def run_server(args: argparse.Namespace, *, demo: bool = False,
                                suit_presets=parse_suit_presets(args.suit_preset),
                                **admission_config(args), **tuning_config(args))
         recorder_kwargs = recorder_options(args)
+        from server.live.ownership import resolve_server_id
+
+        server_id = resolve_server_id(getattr(args, "server_id", None), args.sessions)
     except ValueError as err:
         print(f"bodycap: {err}", file=sys.stderr)
         return 2
@@ -263,7 +273,7 @@ def run_server(args: argparse.Namespace, *, demo: bool = False,
             from server.offline.service import RecordedSessions
             from server.session.recorder import Recorder
 
-            recorder = Recorder(args.sessions, **recorder_kwargs)
+            recorder = Recorder(args.sessions, server_id=server_id, **recorder_kwargs)
             stack.callback(recorder.close)
             sessions = RecordedSessions(recorder, recorder.sessions_dir)
         try:
@@ -273,7 +283,7 @@ def run_server(args: argparse.Namespace, *, demo: bool = False,
                   f"use --zenoh-listen", file=sys.stderr)
             return 1
         stack.callback(session.close)
-        runtime = Runtime(session, config, recorder=recorder)
+        runtime = Runtime(session, config, recorder=recorder, server_id=server_id)
         stack.callback(runtime.close)
         # the HTTP app first (importing and starting it takes the GIL for a while), then the
         # zenoh subscriptions and threads, so the first samples do not queue behind start-up
@@ -292,8 +302,16 @@ def run_server(args: argparse.Namespace, *, demo: bool = False,
                 print(f"bodycap: {err}", file=sys.stderr)
                 return 1
             stack.callback(server.stop)
+            runtime.ownership.api_url = getattr(args, "advertise_url", None) or server.url
             print(f"bodycap: HTTP API on {server.url}", flush=True)
-        runtime.start()
+        from server.live.ownership import ServerIdTaken
+
+        try:
+            runtime.start()
+        except ServerIdTaken as err:
+            print(f"bodycap: {err}", file=sys.stderr)
+            return 1
+        print(f"bodycap: server id {runtime.server_id}", flush=True)
         listen = args.zenoh_listen or ([zenoh_config.DEFAULT_ENDPOINT] if not args.zenoh_config else ["(config)"])
         print(f"bodycap: serving suits '{args.suits}' on zenoh {', '.join(listen)}", flush=True)
         if stopping is not None:
