@@ -1,8 +1,9 @@
 """Loading a session for offline work (replay, reprocess, analyze, export): :func:`load_session`.
 
-Raw samples are decoded from the exact wire bytes; frames are the ``/pose`` documents, or, in
-files written offline (docs/sessions.md, "Files written offline"), rebuilt from ``/skeleton``,
-``/status`` and ``/joints``.  This module must never talk to zenoh or import the API.
+Raw samples are decoded from the exact wire bytes; frames are the ``/pose`` documents of files
+that have them (recorded before the uniform frame series, or written as documents), else —
+live recordings and files written offline (docs/sessions.md, "File layout") — rebuilt from
+``/skeleton``, ``/status`` and ``/joints``.  This module must never talk to zenoh or import the API.
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ class SessionData:
     path: Path
     metadata: dict[str, dict[str, str]]
     segments: dict[str, SegmentData]
-    frames: list[dict]                      # /pose JSON frames
+    frames: list[dict]                      # the /pose documents (or rebuilt: see the module doc)
     events: list[dict]                      # /events messages (with log time)
     orientations: dict[str, tuple[np.ndarray, np.ndarray]]  # segment → (time_s (n,), q (n,4))
     complete: bool = True
@@ -112,7 +113,7 @@ def load_session(path: Path, *, frames: bool = True, orientations: bool = True, 
 
 def _offline_frames(path: Path, frames: list[dict], metadata: Mapping[str, Mapping[str, str]]) -> list[dict]:
     """The frames of a file whose ``/pose`` frames lack joint angles or that has no ``/pose``
-    (files written offline, docs/sessions.md "Files written offline"): rebuilt from
+    (live recordings and files written offline, docs/sessions.md "File layout"): rebuilt from
     ``/skeleton`` and ``/status`` when there is no ``/pose``, joint angles from ``/joints``.
     A second read of the file, for those channels only."""
     joint_msgs: dict[int, bytes] = {}

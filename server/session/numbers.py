@@ -1,13 +1,13 @@
 """Fixed-width JSON numbers: the text of many messages at once (numpy, no Python object per value).
 
-Offline writers (reprocess, ``server.session.writer.SessionWriter``'s block writers) encode
+The block writers (``server.session.writer.SessionWriter``: reprocess, the live recording's frames) encode
 thousands of messages of one channel in one go: every row has the same width, so a block of rows
 is one ``(n, width)`` uint8 array filled column by column from a :class:`RowTemplate`.  Numbers
 have fixed widths and their digits are exact (the same as Python's correctly rounded
 ``%``-formatting of the float64, whatever the platform's ``long double``):
 
 - :func:`fixed_fields`: fixed-point text of ``FIXED_WIDTH`` (12) bytes, a sign (space or ``-``) in
-  front, the frame values of files written offline (docs/sessions.md, "Files written offline"):
+  front, the frame values of files written offline (docs/sessions.md, "File layout"):
   ``UNIT_DECIMALS`` (9) decimals, ``±d.ddddddddd``, for |x| < 10 (quaternion components,
   positions and translations in metres, error ≤ 5e-10), or ``ANGLE_DECIMALS`` (7) decimals,
   ``±ddd.ddddddd`` (integer part right-aligned, padded with spaces), for |x| < 1000 (joint angles
@@ -17,6 +17,8 @@ have fixed widths and their digits are exact (the same as Python's correctly rou
   (17 significant digits, correctly rounded, so parsing gives back the very same float64, like
   ``repr``), a space for ``+``, a three-digit exponent; for other values and for a block of
   frame values with one out of the fixed-point range (:func:`compact_fields`).
+- :func:`short_fields`: narrower fixed-point text of any number of decimals (the live
+  recording's frames: 6 decimals for unit values, 3 for degrees), the digits of ``'%*.*f'``.
 - ``null`` (space-padded) when not finite; an integer is right-aligned, padded with spaces
   (:func:`int_fields`); a string is a JSON string padded with spaces (:func:`string_fields`).
 
@@ -131,9 +133,65 @@ def fixed_fields(x: Any, decimals: int = UNIT_DECIMALS) -> np.ndarray | None:
     return out.view(np.uint8)
 
 
-def compact_fields(x: Any, decimals: int = UNIT_DECIMALS) -> np.ndarray:
-    """:func:`fixed_fields` when every value fits, else :func:`float_fields` (exact, 24 bytes)."""
-    out = fixed_fields(x, decimals)
+def compact_fields(x: Any, decimals: int = UNIT_DECIMALS, int_digits: int | None = None) -> np.ndarray:
+    """:func:`fixed_fields` when every value fits, else :func:`float_fields` (exact, 24 bytes).
+
+    With ``int_digits`` (or ``decimals`` other than 9 and 7): :func:`short_fields` of that many
+    integer digits (default 1, or 3 with 7 decimals), else :func:`float_fields`.
+    """
+    if int_digits is None and decimals in (UNIT_DECIMALS, ANGLE_DECIMALS):
+        out = fixed_fields(x, decimals)
+    elif (decimals, int_digits) in ((UNIT_DECIMALS, 1), (ANGLE_DECIMALS, 3)):
+        out = fixed_fields(x, decimals)
+    else:
+        out = short_fields(x, decimals, 1 if int_digits is None else int_digits)
+    return float_fields(x) if out is None else out
+
+
+def short_fields(x: Any, decimals: int, int_digits: int = 1) -> np.ndarray | None:
+    """``(n, 2 + int_digits + decimals)`` uint8: each value of ``x`` (flattened) as the digits of
+    ``'%*.*f' % (width, decimals, x)`` (sign next to the first digit, integer part right-aligned,
+    padded with spaces; a negative zero without its sign), for |x| < 10**int_digits;
+    ``null`` when not finite; None when a finite value does not fit.  The narrower fields of the live recording's frames (docs/sessions.md,
+    "File layout"); :func:`fixed_fields` is the 12-byte case, faster."""
+    if not (0 <= decimals and 1 <= int_digits and decimals + int_digits <= 15):
+        raise ValueError(f"short_fields writes up to 15 digits, not {int_digits} + {decimals}")
+    x = np.asarray(x, dtype=np.float64).ravel()
+    n = len(x)
+    width = 2 + int_digits + decimals
+    finite = np.isfinite(x)
+    a = np.where(finite, np.abs(x), 0.0)
+    limit = 10 ** (int_digits + decimals)
+    if n and a.max() >= 2.0 * 10.0 ** int_digits:   # far out of range (keeps the scaled values < 2**52)
+        return None
+    m = scaled_integers(a, decimals)
+    if n and m.max() >= limit:
+        return None
+    out = np.full((n, width), ord(" "), np.uint8)
+    r = m
+    for j in range(decimals):
+        r, d = np.divmod(r, 10)
+        out[:, width - 1 - j] = d + 48
+    if decimals:
+        out[:, width - 1 - decimals] = ord(".")
+    col = width - (2 + decimals if decimals else 1)   # the units digit
+    neg = x < 0
+    out[:, col] = r % 10 + 48
+    sign_at = np.full(n, col - 1)
+    for j in range(1, int_digits):
+        r = r // 10
+        more = r > 0
+        out[more, col - j] = (r[more] % 10) + 48
+        sign_at[more] = col - j - 1
+    out[np.flatnonzero(neg), sign_at[neg]] = ord("-")
+    if not finite.all():
+        out[~finite] = np.frombuffer(b"null".rjust(width), np.uint8)
+    return out
+
+
+def compact_short_fields(x: Any, decimals: int, int_digits: int = 1) -> np.ndarray:
+    """:func:`short_fields` when every value fits, else :func:`float_fields` (exact, 24 bytes)."""
+    out = short_fields(x, decimals, int_digits)
     return float_fields(x) if out is None else out
 
 

@@ -1,15 +1,16 @@
 """The synchronous writer of a session file (the layout: ``server.session.layout``).
 
 :class:`SessionWriter` is single-threaded and raises ``OSError`` on I/O failure; the recorder's
-thread (``server.session.recorder``) writes message by message, offline reprocessing writes blocks
-of frames at once (:meth:`SessionWriter.write_orientation_series` /
+thread (``server.session.recorder``) writes raw batches and orientations message by message and
+the live recording's frames (``GridFrame`` arrays) a block at a time, offline reprocessing writes
+blocks of frames at once (:meth:`SessionWriter.write_orientation_series` /
 :meth:`SessionWriter.write_frame_series`: fixed-width JSON rows built with numpy,
-``server.session.numbers``).  The block writers give the per-frame documents in the offline
-layout: fixed-point numbers, no ``/pose`` (``/status`` for the statuses), conventions in the
-``/joints`` channel metadata (docs/sessions.md, "Files written offline");
-``server.session.load.load_session`` reads both alike.  The live and the offline writers share
-one class because they share the file: its channels, schemas, metadata and counters.  This
-module must never touch zenoh, the API or the filters.
+``server.session.numbers``).  The block writers give the per-frame documents with fixed-point
+numbers, no ``/pose`` (``/status`` for the statuses), conventions in the ``/joints`` channel
+metadata (docs/sessions.md, "File layout"); ``server.session.load.load_session`` reads them and
+the ``/pose`` documents of older files alike.  The live and the offline writers share one class
+because they share the file: its channels, schemas, metadata and counters.  This module must
+never touch zenoh, the API or the filters.
 """
 
 from __future__ import annotations
@@ -24,8 +25,9 @@ import numpy as np
 
 from server.session.body import body_parents
 from server.session.layout import (
-    CHUNK_SIZE, FORMAT_VERSION, LABEL_KEYS, META_CONFIG, META_LABELS, META_SESSION, PROFILE,
-    RAW_ENCODING, SCHEMAS, dumps, frame_transforms_json, meta_strings, stamp, transforms_series,
+    CHUNK_SIZE, FORMAT_VERSION, LABEL_KEYS, META_CONFIG, META_LABELS, META_SESSION,
+    ORIENTATION_EVERY_SAMPLES, PROFILE, RAW_ENCODING, RECORD_IMU, RECORDED_DECIMALS, SCHEMAS, dumps, frame_transforms_json, meta_strings, stamp,
+    transforms_series,
 )
 from server.session.mcap_writer import LeanWriter, message_block
 from server.session.numbers import (
@@ -43,7 +45,8 @@ _IMU_FMT = ('{"timestamp":{"sec":%d,"nsec":%d},"t_us":%d,"seq":%d,"clock_id":%d,
             '"gyr":{"x":%.9g,"y":%.9g,"z":%.9g},"acc":{"x":%.9g,"y":%.9g,"z":%.9g},')
 _MAG_FMT = '"mag":{"x":%.9g,"y":%.9g,"z":%.9g}}'
 _POSE_FMT = ('{"timestamp":{"sec":%d,"nsec":%d},"frame_id":"world","pose":{"position":{"x":0.0,"y":0.0,"z":0.0},'
-             '"orientation":{"x":%r,"y":%r,"z":%r,"w":%r}}}')
+             '"orientation":{"x":%.9f,"y":%.9f,"z":%.9f,"w":%.9f}}}')
+GRID_FRAMES_PER_BLOCK = 100  # frames of arrays written together (at the latest at each flush)
 
 
 class SessionWriter:
@@ -57,7 +60,8 @@ class SessionWriter:
                  labels: Mapping[str, Any] | None = None, config: Mapping[str, Any] | None = None,
                  chunk_size: int = CHUNK_SIZE, versions: Mapping[str, str] | None = None,
                  zstd_level: int = 3, compress_in_thread: bool = False,
-                 zstd_params: Mapping[str, int] | None = None):
+                 zstd_params: Mapping[str, int] | None = None, imu: bool = RECORD_IMU,
+                 orientation_every: int = ORIENTATION_EVERY_SAMPLES):
         self.path = Path(path)
         self.suit = suit
         self.session_id = session_id
@@ -71,6 +75,10 @@ class SessionWriter:
         self._parents: dict[str, str | None] = body_parents(self.config)
         self._joint_conventions: dict[str, str] = {}  # of /joints, when written by write_frame_series
         self._status_last: tuple[list[str], list[str]] | None = None  # write_frame_series' last statuses
+        self._grid: list = []  # frames of arrays not written yet (write_frame)
+        self.imu = bool(imu)  # write_raw also writes /imu/<segment>, one JSON message per sample
+        self.orientation_every = int(orientation_every)
+        self._since_orientation: dict[str, int] = {}  # segment → samples since its last /orientation
         self._file = open(self.path, "xb", buffering=256 * 1024)
         try:
             self._writer = LeanWriter(self._file, chunk_size=chunk_size, zstd_level=zstd_level,
@@ -116,7 +124,8 @@ class SessionWriter:
 
     # -- records ---------------------------------------------------------------------------
     def write_raw(self, segment: str, payload: bytes, batch: Any, recv_ns: int) -> None:
-        """One wire batch: the exact bytes on ``/raw/<segment>``, each sample on ``/imu/<segment>``.
+        """One wire batch: the exact bytes on ``/raw/<segment>`` and, with ``imu``, each sample on
+        ``/imu/<segment>``.
 
         Plain Python per sample (no numpy call per batch): batches are small and many.
         """
@@ -125,19 +134,23 @@ class SessionWriter:
         if raw_cid is None:
             meta = {"suit": self.suit, "segment": segment}
             raw_cid = self._channel(topic, None, {**meta, "format": "docs/wire-format.md"})
-            self._channel("/imu/" + segment, "bodycap.ImuSample", meta)
+            if self.imu:
+                self._channel("/imu/" + segment, "bodycap.ImuSample", meta)
             self.segments.add(segment)
-        imu_cid = self._channels["/imu/" + segment]
         recv_ns = int(recv_ns)
         seq0 = int(batch.seq)
         self._add(raw_cid, recv_ns, bytes(payload), seq0)
         t_list = batch.t_us.tolist()
         n = len(t_list)
-        if n == 0:
+        self.raw_samples += n
+        self._since_orientation[segment] = self._since_orientation.get(segment, 0) + n
+        if n == 0 or not self.imu:
             return
+        imu_cid = self._channels["/imu/" + segment]
         g, a = batch.gyr.tolist(), batch.acc.tolist()
         m = None if batch.mag is None else batch.mag.tolist()
-        seqs = sample_seqs(batch, payload).tolist() if getattr(batch, "dropped", 0) else None
+        wraps = seq0 + n > 1 << 64
+        seqs = sample_seqs(batch, payload).view(np.uint64).tolist() if getattr(batch, "dropped", 0) or wraps else None
         clock_id = int(batch.clock_id)
         t_last = t_list[-1]
         isfinite = math.isfinite
@@ -161,26 +174,47 @@ class SessionWriter:
                     "recv_time_ns": recv_ns, "gyr": _xyz(gi), "acc": _xyz(ai),
                     "mag": _xyz(mi) if mag_ok else None}).encode()
             add(imu_cid, s_ns, data, seq, recv_ns)
-        self.raw_samples += n
 
     def write_orientations(self, time_s: float, orientations: Mapping[str, Any]) -> None:
-        """``foxglove.PoseInFrame`` per segment (frame ``world``, position 0), full float precision."""
+        """``foxglove.PoseInFrame`` per segment (frame ``world``, position 0), components with 9
+        decimals (error ≤ 5e-10): a segment's first, then one whenever ``orientation_every``
+        samples of it came (:meth:`write_raw`) since the last written; the others are dropped
+        (every output is reproduced from ``/raw`` by ``bodycap reprocess``; the frame channels
+        hold every frame).  ``orientation_every`` 0: every one."""
         t_ns = int(round(float(time_s) * 1e9))
         sec, nsec = divmod(max(t_ns, 0), 1_000_000_000)
         bad = []
+        since, every = self._since_orientation, self.orientation_every
         for segment, q in orientations.items():
             w, x, y, z = (float(v) for v in (q.tolist() if isinstance(q, np.ndarray) else q))
             if not (math.isfinite(w) and math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
                 bad.append(segment)  # never a NaN in a file (the filter contract excludes it anyway)
                 continue
-            cid = self._channels.get(f"/orientation/{segment}") or self._channel(
-                f"/orientation/{segment}", "foxglove.PoseInFrame", {"suit": self.suit, "segment": segment})
+            cid = self._channels.get(f"/orientation/{segment}")
+            if cid is not None and since.get(segment, 0) < every:
+                continue
+            since[segment] = 0
+            cid = cid or self._channel(f"/orientation/{segment}", "foxglove.PoseInFrame",
+                                       {"suit": self.suit, "segment": segment})
             self._add(cid, t_ns, (_POSE_FMT % (sec, nsec, x, y, z, w)).encode())
         if bad:
             raise ValueError(f"non-finite orientation of {', '.join(bad)} not recorded")
 
     def write_frame(self, frame: Any, json_bytes: bytes | None = None) -> None:
-        """A skeleton frame: ``/pose`` (as published), ``/skeleton`` and ``/joints``."""
+        """A skeleton frame.
+
+        A frame of arrays (the live recording's frames, ``server.live.frames.GridFrame``: it has
+        ``time_ns``) is kept and written with the next ``GRID_FRAMES_PER_BLOCK`` of them, at the
+        latest at :meth:`flush`, by the block writer (:meth:`write_frame_series`: ``/skeleton``,
+        ``/joints``, ``/status`` on changes, fixed-point numbers, no ``/pose``).  A frame
+        document (``server.schemas.SkeletonFrame``) is written at once as ``/pose`` (the JSON as
+        published), ``/skeleton`` and ``/joints`` (shortest exact numbers).
+        """
+        if hasattr(frame, "time_ns"):
+            self._grid.append(frame)
+            if len(self._grid) >= GRID_FRAMES_PER_BLOCK:
+                self._write_grid()
+            return
         if json_bytes is None:
             json_bytes = frame.model_dump_json().encode()
         joints = {name: {"convention": j.convention, "names": list(j.names),
@@ -198,6 +232,30 @@ class SessionWriter:
         if joints:
             self._add(self._channel("/joints", "bodycap.JointAngles", {"suit": self.suit}), t_ns,
                       dumps({"timestamp": stamp(t_ns), "seq": seq, "joints": joints}), seq)
+
+    def _write_grid(self) -> None:
+        """The kept frames of arrays, as blocks of frames with the same segments and joints."""
+        frames, self._grid = self._grid, []
+        start = 0
+        while start < len(frames):
+            first = frames[start]
+            end = start + 1
+            while end < len(frames) and frames[end].names == first.names and frames[end].joints == first.joints:
+                end += 1
+            run = frames[start:end]
+            start = end
+            t_ns = np.fromiter((f.time_ns for f in run), dtype=np.int64, count=len(run))
+            seq = np.fromiter((f.seq for f in run), dtype=np.int64, count=len(run))
+            q = np.stack([f.orientation for f in run])
+            p = np.stack([f.position for f in run])
+            status = np.array([f.status for f in run], dtype=str).reshape(len(run), len(first.names))
+            segments = {name: (q[:, i], p[:, i], status[:, i]) for i, name in enumerate(first.names)}
+            degrees = np.stack([np.asarray(f.degrees, dtype=np.float64) for f in run]).reshape(len(run), -1)
+            joints, col = [], 0
+            for name, convention, angle_names in first.joints:
+                joints.append((name, convention, list(angle_names), degrees[:, col:col + len(angle_names)]))
+                col += len(angle_names)
+            self.write_frame_series(None, seq, segments, joints, t_ns=t_ns, decimals=RECORDED_DECIMALS)
 
     # -- many records at once (offline writers) ----------------------------------------------
     def _block(self, cid: int, template: RowTemplate, values: list[np.ndarray], t_ns: np.ndarray,
@@ -244,13 +302,17 @@ class SessionWriter:
             raise ValueError(f"non-finite orientation of {', '.join(bad)} not recorded")
 
     def write_frame_series(self, time_s: Any, seq: Any, segments: Mapping[str, tuple[Any, Any, Any]],
-                           joints: list[tuple[str, str, list[str], Any]]) -> None:
+                           joints: list[tuple[str, str, list[str], Any]], *, t_ns: Any = None,
+                           decimals: tuple[int, int] = (UNIT_DECIMALS, ANGLE_DECIMALS)) -> None:
         """Skeleton frames of many instants in the offline layout: ``/skeleton`` and ``/joints``
         blocks, ``/status`` when a segment's status changes.
 
-        ``time_s`` (T,) server time; ``seq`` (T,) frame numbers; ``segments``: name →
+        ``time_s`` (T,) server time (or ``t_ns`` (T,) in integer ns, exact; then ``time_s`` is
+        not used); ``seq`` (T,) frame numbers; ``segments``: name →
         ``(orientation (T,4) w,x,y,z, position (T,3), status (T,) str)``; ``joints``:
-        ``[(name, convention, angle names, degrees (T,k))]``.  What :meth:`write_frame` writes
+        ``[(name, convention, angle names, degrees (T,k))]``; ``decimals``: of the unit values
+        (quaternion components, metres; |x| < 10) and of the angles (degrees; |x| < 1000), the
+        offline layout's 9 and 7 by default.  What :meth:`write_frame` writes
         of the same frames, laid out for files written offline (docs/sessions.md, "Files written
         offline"): no ``/pose`` (its segments are those of ``/skeleton``, its angles those of
         ``/joints``; ``server.session.load.load_session`` rebuilds the frames); ``/status``
@@ -260,18 +322,20 @@ class SessionWriter:
         ``degrees``, its convention being in the channel's metadata ``conventions`` (JSON, joint
         → convention), written in the message only for a joint whose convention differs.
         """
-        time_s = np.asarray(time_s, dtype=np.float64).ravel()
-        T = len(time_s)
+        if t_ns is None:
+            t_ns = np.rint(np.asarray(time_s, dtype=np.float64).ravel() * 1e9).astype(np.int64)
+        t_ns = np.maximum(np.asarray(t_ns, dtype=np.int64).ravel(), 0)
+        T = len(t_ns)
         if T == 0:
             return
-        t_ns = np.maximum(np.rint(time_s * 1e9).astype(np.int64), 0)
         seq = np.asarray(seq, dtype=np.int64).ravel()
         names = list(segments)
         q = np.stack([np.asarray(segments[s][0], dtype=np.float64).reshape(T, 4) for s in names], axis=1)
         p = np.stack([np.asarray(segments[s][1], dtype=np.float64).reshape(T, 3) for s in names], axis=1)
         tf_parents, d, r = transforms_series(names, q, p, self._parents)
         # one fixed-point group for the transforms (metres, quaternion components), one for degrees
-        U = compact_fields(np.concatenate([d, r[..., 1:], r[..., :1]], axis=2), UNIT_DECIMALS)
+        unit_decimals, angle_decimals = decimals
+        U = compact_fields(np.concatenate([d, r[..., 1:], r[..., :1]], axis=2), unit_decimals, 1)
         W = U.shape[1]
         U = U.reshape(T, len(names) * 7, W)
         tf_cols = [[U[:, 7 * k + i] for i in range(7)] for k in range(len(names))]
@@ -280,7 +344,7 @@ class SessionWriter:
         WA = FIXED_WIDTH
         if degs and sum(deg.shape[1] for deg in degs):
             A = np.concatenate(degs, axis=1)
-            AF = compact_fields(A, ANGLE_DECIMALS)
+            AF = compact_fields(A, angle_decimals, 3)
             WA = AF.shape[1]
             AF = AF.reshape(T, A.shape[1], WA)
             start = 0
@@ -396,6 +460,8 @@ class SessionWriter:
     # -- durability ------------------------------------------------------------------------
     def flush(self) -> None:
         """Close the open chunk and hand everything to the OS (survives SIGKILL, not power loss)."""
+        if self._grid:
+            self._write_grid()
         self.write_metadata()
         self._writer.flush()
 
@@ -405,6 +471,8 @@ class SessionWriter:
             return
         self._closed = True
         try:
+            if self._grid:
+                self._write_grid()
             self.write_metadata()
             self._writer.finish()
         finally:
@@ -430,21 +498,23 @@ class SessionWriter:
 
 
 def sample_seqs(batch: Any, payload: bytes | None = None) -> np.ndarray:
-    """Sequence number of each sample kept in ``batch`` (``seq`` + its index on the wire).
+    """Sequence number of each sample kept in ``batch`` (``seq`` + its index on the wire, modulo
+    2**64 like the wire's), as int64 holding the uint64 bits (``wire.decode_batches``'
+    ``sample_seq`` convention; ``.view(np.uint64)`` gives the numbers).
 
     When the decoder removed non-finite samples (``batch.dropped``), the indices of the kept
     ones are found again from the payload.
     """
     n = len(batch.t_us)
-    seq0 = int(batch.seq)
+    seq0 = np.uint64(int(batch.seq))  # uint64 on the wire: ≥ 2**63 fits, wraps like the wire
     if not getattr(batch, "dropped", 0) or payload is None:
-        return seq0 + np.arange(n, dtype=np.int64)
+        return (seq0 + np.arange(n, dtype=np.uint64)).view(np.int64)
     from server.protocol import wire
 
     dtype = wire.DTYPE_MAG if batch.mag is not None else wire.DTYPE_NO_MAG
     samples = np.frombuffer(payload, dtype=dtype, count=int(batch.count), offset=wire.HEADER_SIZE)
     good = np.isfinite(samples["gyr"].astype(float)).all(axis=1) & np.isfinite(samples["acc"].astype(float)).all(axis=1)
-    return seq0 + np.flatnonzero(good).astype(np.int64)
+    return (seq0 + np.flatnonzero(good).astype(np.uint64)).view(np.int64)
 
 
 def _xyz(v) -> dict:

@@ -1,34 +1,57 @@
-"""Benchmark of the recorder: how many raw samples per second its thread writes, by batch size.
+"""Benchmark of the recorder: file size per suit and recording cost, before and after, and the
+recorder thread's throughput by batch size.
 
-Run: ``.venv/bin/python tests/bench/bench_recorder.py [--seconds 3]``.
+Run: ``.venv/bin/python tests/bench/bench_recorder.py [--seconds 3] [--suit-seconds 20]``.
 
-Feeds pre-encoded 15-segment batches into a real ``Recorder`` from the calling thread as fast as
-the queue takes them (as the runtime would), and measures until the queue is drained and the
-file closed: samples/s written, the mean ``raw()`` call time seen by the caller, and the file
-size per sample.  Beside it, the live-pipeline scale target of 30 000 samples/s (20 suits × 15
-segments × 100 Hz).  Prints figures only; asserts nothing.
+**One suit** (what a session costs): a simulated 15-segment suit (``full_body``, walk, 100 Hz)
+goes through a real ``Runtime`` — its ingest, the filter worker's ``process``, the frame tick
+run by hand on simulated time — into a sink that keeps what the runtime records; that stream is
+then written by a ``SessionWriter`` on one thread, flushing every second of data as the
+recorder does:
+
+- *before*: the writer of the format-1 layout (``git show REV:server/session/writer.py``,
+  ``--before-rev``, default ``ee537b0``, the last commit before the uniform series) fed what
+  the runtime recorded then: every published frame
+  (document and JSON; ``/pose``, ``/skeleton``, ``/joints`` at shortest exact digits),
+  ``/imu`` per sample and every orientation;
+- *after*: this checkout's writer fed the recorded series (``GridFrame`` arrays on the 100 Hz
+  grid: ``/skeleton``, ``/joints`` fixed-point, ``/status``), no ``/imu``, ``/orientation`` at
+  25 Hz per segment.
+
+Printed per node batch size (samples per message): kB/s, MB per minute and GB per hour of one
+suit, the writer's CPU per second of recording and per 1 000 samples/s, and the frame thread's
+cost per tick of the live frame and of the recorded one.  **Throughput**: pre-encoded batches fed
+into a real ``Recorder`` as fast as its queue takes them: samples/s written, the ``raw()`` call
+time, bytes per sample.  Prints figures only; asserts nothing.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
+SUIT = "bench"
+BEFORE_REV = "ee537b0"  # the last commit whose recorder wrote /pose, /imu and every orientation
 
-def run(batch: int, seconds: float) -> tuple[float, float, float, int]:
+
+def throughput(batch: int, seconds: float) -> tuple[float, float, float, int]:
     from server.protocol import wire
     from server.session.recorder import Recorder
     from tests.sessions.helpers import SEGMENTS15, make_payload
 
     base = [wire.decode_batch(make_payload(i, 0, batch)) for i in range(15)]
     with tempfile.TemporaryDirectory() as tmp:
-        rec = Recorder(tmp, max_queue=10**7)
+        rec = Recorder(tmp, max_queue=10**7, min_stream_s=0)
         n_calls, k = 0, 0
         t0 = time.perf_counter()
         put = 0.0
@@ -50,13 +73,146 @@ def run(batch: int, seconds: float) -> tuple[float, float, float, int]:
     return samples / total, put / n_calls * 1e6, size / samples, dropped
 
 
+class Keep:
+    """A recording sink that keeps every call (what the recorder's queue would carry)."""
+
+    def __init__(self):
+        self.items: list[tuple] = []
+
+    def raw(self, suit, segment, payload, batch, recv_time_ns):
+        self.items.append(("raw", segment, payload, batch, recv_time_ns))
+
+    def orientations(self, suit, time_s, orientations):
+        self.items.append(("orientations", time_s, dict(orientations)))
+
+    def frame(self, frame, json_bytes=None):
+        self.items.append(("frame", frame, json_bytes))
+
+    def event(self, suit, kind, data=None, time_ns=None):
+        pass
+
+    def set_config(self, suit, config):
+        pass
+
+
+def simulate(batch: int, seconds: float):
+    """The runtime's recorded stream of one simulated suit: (kept items, published frames, config,
+    samples, ticker)."""
+    import skeleton
+    from server.live.config import RuntimeConfig
+    from server.live.runtime import Runtime
+    from server.protocol import wire
+    from skeleton.simulate import simulate_suit
+
+    chunks = simulate_suit(skeleton.load_preset("full_body"), "walk", seconds, rate_hz=100.0, seed=1)
+    keep = Keep()
+    rt = Runtime(None, RuntimeConfig(), recorder=keep)
+    names = list(chunks)
+    n = len(chunks[names[0]].t)
+    t0 = 1_800_000_000.0
+    published = []
+    for k in range(n):
+        if (k + 1) % batch == 0 or k == n - 1:
+            lo = k + 1 - batch if (k + 1) % batch == 0 else k - k % batch
+            for i, name in enumerate(names):
+                c = chunks[name]
+                sl = slice(lo, k + 1)
+                t_us = np.round(c.t[sl] * 1e6).astype(np.int64) + 3_000_000 * (i + 1)
+                p = wire.encode_batch(10 + i, lo, t_us, c.gyr[sl], c.acc[sl], c.mag[sl])
+                rt.ingest.handle_payload(f"bodycap/{SUIT}/imu/{name}", p, t0 + c.t[k] + 0.002)
+            rt.process(rt.queue.drain(0))
+        published.extend(rt.tick(t0 + k / 100.0 + 0.003))
+    config = rt.registry.suit_config(rt.registry.suits[SUIT])
+    return keep.items, published, config, n * len(names), rt.ticker
+
+
+def load_writer(rev: str):
+    """``SessionWriter`` of ``rev``'s ``server/session/writer.py`` (None when git cannot show it)."""
+    try:
+        source = subprocess.run(["git", "show", f"{rev}:server/session/writer.py"], cwd=REPO, check=True,
+                                capture_output=True, text=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    path = Path(tempfile.mkdtemp()) / "writer_before.py"
+    path.write_text(source)
+    spec = importlib.util.spec_from_file_location("bench_writer_before", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.SessionWriter
+
+
+def write(writer_cls, items, frames, config, seconds: float) -> tuple[int, float]:
+    """Write the stream as the recorder thread does (flush every second of data): (bytes, CPU s).
+
+    ``frames``: None to write the frames among ``items``, else these (frame, JSON) instead."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "s.mcap"
+        w = writer_cls(path, suit=SUIT, session_id="s", start_ns=1_800_000_000 * 10**9, config=config)
+        frame_iter = iter(frames or ())
+        pending_frame = next(frame_iter, None)
+        last_flush = None
+        c0 = time.process_time()
+        for item in items:
+            kind = item[0]
+            if kind == "raw":
+                recv_ns = item[4]
+                while pending_frame is not None and pending_frame.frame.time * 1e9 <= recv_ns:
+                    w.write_frame(pending_frame.frame, pending_frame.json)
+                    pending_frame = next(frame_iter, None)
+                w.write_raw(item[1], item[2], item[3], recv_ns)
+                if last_flush is None:
+                    last_flush = recv_ns
+                elif recv_ns - last_flush >= 10**9:
+                    w.flush()
+                    last_flush = recv_ns
+            elif kind == "orientations":
+                w.write_orientations(item[1], item[2])
+            elif kind == "frame" and frames is None:
+                w.write_frame(item[1], item[2])
+        while pending_frame is not None:
+            w.write_frame(pending_frame.frame, pending_frame.json)
+            pending_frame = next(frame_iter, None)
+        w.close()
+        cpu = time.process_time() - c0
+        return path.stat().st_size, cpu
+
+
+def suit_figures(batch: int, seconds: float, before_cls) -> None:
+    from server.session.writer import SessionWriter
+
+    items, published, config, samples, ticker = simulate(batch, seconds)
+    rate = samples / seconds
+    ticks = len(published)
+    rows = []
+    if before_cls is not None:
+        rows.append(("before", *write(before_cls, items, published, config, seconds)))
+    rows.append(("after", *write(SessionWriter, items, None, config, seconds)))
+    for label, size, cpu in rows:
+        kbs = size / seconds / 1e3
+        print(f"{batch:5d} {label:>6s} {kbs:8.1f} {kbs * 60 / 1e3:7.2f} {kbs * 3600 / 1e6:6.3f} "
+              f"{cpu / seconds * 1e3:9.2f} {cpu / seconds * 1e3 / (rate / 1000):14.2f}")
+    print(f"{'':5s} frame thread per tick: live frame {ticker.frame_time_s / ticks * 1e6:6.0f} µs, "
+          f"recorded frame {ticker.record_time_s / ticks * 1e6:6.0f} µs "
+          f"({ticker.frames_recorded} recorded, {ticks} ticks)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--seconds", type=float, default=3.0)
+    ap.add_argument("--seconds", type=float, default=3.0, help="throughput run per batch size")
+    ap.add_argument("--suit-seconds", type=float, default=20.0, help="simulated session length per batch size")
+    ap.add_argument("--before-rev", default=BEFORE_REV, help="git revision of the 'before' writer")
     args = ap.parse_args()
+    before = load_writer(args.before_rev)
+    print(f"one 15-segment suit at 100 Hz, {args.suit_seconds:g} s simulated walk "
+          f"(before: writer of {args.before_rev}{'' if before else ' — not available'})")
+    print(f"{'batch':>5s} {'':>6s} {'kB/s':>8s} {'MB/min':>7s} {'GB/h':>6s} {'CPU ms/s':>9s} {'ms/s per 1k/s':>14s}")
+    for batch in (1, 5, 10):
+        suit_figures(batch, args.suit_seconds, before)
+    print()
+    print("recorder thread throughput (raw batches only)")
     print(f"{'batch':>5s} {'samples/s':>10s} {'vs 30k target':>14s} {'raw() us':>9s} {'bytes/sample':>13s} {'dropped':>8s}")
     for batch in (1, 5, 10):
-        rate, call_us, per_sample, dropped = run(batch, args.seconds)
+        rate, call_us, per_sample, dropped = throughput(batch, args.seconds)
         print(f"{batch:5d} {rate:10.0f} {rate / 30000:13.1f}x {call_us:9.1f} {per_sample:13.1f} {dropped:8d}")
 
 

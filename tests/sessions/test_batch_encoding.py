@@ -97,7 +97,8 @@ def test_block_writer_gives_the_documents_of_the_per_frame_writer(tmp_path):
     joints = [("knee_l", 'knee "convention"', ["flexion", "adduction", "rotation"], rng.normal(0, 40, (T, 3))),
               ("hip_l", "hip", ["flexion"], rng.normal(0, 40, (T, 1)))]
 
-    a = writer.SessionWriter(tmp_path / "a.mcap", suit="s", session_id="a", start_ns=1, config=config)
+    a = writer.SessionWriter(tmp_path / "a.mcap", suit="s", session_id="a", start_ns=1, config=config,
+                             orientation_every=0)  # every orientation (the recorder's: every 4 samples)
     for k in range(T):
         a.write_orientations(t_s[k], {s: q_sensor[s][k] for s in names})
         segs = {s: _Seg(q_seg[s][k].tolist(), pos[s][k].tolist()) for s in names}
@@ -221,5 +222,5 @@ def test_load_session_keep_raw_reads_the_same_and_the_raw_messages_in_one_pass(t
     assert [(t, m.data) for t, m in raw] == [(t, m.data) for t, m in session_reader.iter_messages(path, prefixes=("/raw/",))]
     with_imu = load.load_session(path, frames=False, orientations=False, keep_raw=True,
                                      keep_imu=True).raw_messages
-    assert sum(t.startswith("/imu/") for t, _ in with_imu) == sum(len(s.t_us) for s in ref.segments.values())
+    assert [(t, m.data) for t, m in with_imu] == [(t, m.data) for t, m in raw]  # recorded without /imu
     assert len(raw) == sum(s.batches for s in ref.segments.values())

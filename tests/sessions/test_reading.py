@@ -92,4 +92,4 @@ def test_a_recovered_file_written_by_the_mcap_package_is_read_through_its_indexe
     fixed = sessions.recover(cut).output
     _uses_indexes(fixed)
     indexed, scanned = _both(fixed, {"/events"}, ("/raw/",))
-    assert indexed == scanned and len(indexed[0]) > 50
+    assert indexed == scanned and len(indexed[0]) > 30  # the first of the file's raw chunks at least

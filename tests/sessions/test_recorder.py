@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from server.session import reader
+from server.session import load, reader
 from server.protocol import wire
 from server.interface import SessionBusy, SessionLabels, UnknownSession
 from server.session.recorder import Recorder
@@ -33,7 +33,7 @@ def _frame(suit: str, seq: int, t: float) -> SkeletonFrame:
 
 
 def test_every_raw_sample_is_recorded_with_its_sequence_number_and_exact_bytes(tmp_path):
-    with Recorder(tmp_path, flush_interval_s=0.2) as rec:
+    with Recorder(tmp_path, min_stream_s=0, flush_interval_s=0.2) as rec:
         sent_a = feed(rec, "suit-a", SEGMENTS15, batches=20, per_batch=5)
         sent_b = feed(rec, "suit_b", ["pelvis", "thigh_l"], batches=7, per_batch=3)
     files = sorted(tmp_path.glob("*.mcap"))
@@ -44,18 +44,17 @@ def test_every_raw_sample_is_recorded_with_its_sequence_number_and_exact_bytes(t
         for seg in {s for s, _ in sent}:
             raw = [m.data for _, m in msgs[f"/raw/{seg}"]]
             assert raw == [p for s, p in sent if s == seg]  # bit for bit, in order
-            imu = [json.loads(m.data) for _, m in msgs[f"/imu/{seg}"]]
+            samples = load.load_session(path, frames=False, orientations=False).segments[seg]
             n_sent = per * sum(1 for s, _ in sent if s == seg)
-            assert [m["seq"] for m in imu] == list(range(n_sent))
+            assert samples.seq.tolist() == list(range(n_sent))
             first = wire.decode_batch(raw[0])
-            assert imu[0]["t_us"] == int(first.t_us[0])
-            assert imu[0]["gyr"]["x"] == pytest.approx(first.gyr[0, 0], rel=1e-7)
-            assert imu[0]["mag"]["z"] == pytest.approx(first.mag[0, 2], rel=1e-7)
-            assert all(m["recv_time_ns"] > 0 for m in imu)
+            assert samples.t_us[0] == int(first.t_us[0])
+            assert samples.gyr[0, 0] == first.gyr[0, 0] and samples.mag[0, 2] == first.mag[0, 2]
+            assert (samples.time_s > 0).all()
 
 
 def test_file_is_named_by_suit_and_utc_start_time(tmp_path):
-    with Recorder(tmp_path) as rec:
+    with Recorder(tmp_path, min_stream_s=0) as rec:
         feed(rec, "s1", ["pelvis"], batches=1)
         info = wait_for(lambda: rec.list_sessions())[0]
     start = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(info.start_time))
@@ -65,7 +64,7 @@ def test_file_is_named_by_suit_and_utc_start_time(tmp_path):
 
 def test_foxglove_channels_have_schema_names_and_required_fields(tmp_path):
     t0 = time.time()
-    with Recorder(tmp_path) as rec:
+    with Recorder(tmp_path, min_stream_s=0) as rec:
         rec.set_config("s1", {"body_model": "test", "segment_parents": {"pelvis": None, "thigh_l": "pelvis",
                                                                          "shank_l": "thigh_l"}})
         feed(rec, "s1", ["pelvis", "thigh_l"], batches=2)
@@ -77,7 +76,7 @@ def test_foxglove_channels_have_schema_names_and_required_fields(tmp_path):
     msgs = messages(path)
     assert {n for n, _ in msgs["/orientation/thigh_l"]} == {"foxglove.PoseInFrame"}
     assert {n for n, _ in msgs["/skeleton"]} == {"foxglove.FrameTransforms"}
-    assert {n for n, _ in msgs["/imu/pelvis"]} == {"bodycap.ImuSample"}
+    assert "/imu/pelvis" not in msgs  # the samples are in /raw only (docs/sessions.md, "File layout")
     pose = json.loads(msgs["/orientation/thigh_l"][0][1].data)
     assert set(pose) >= {"timestamp", "frame_id", "pose"}
     assert pose["pose"]["orientation"] == {"x": 0.8, "y": 0.0, "z": 0.0, "w": 0.6}
@@ -113,7 +112,7 @@ def test_foxglove_channels_have_schema_names_and_required_fields(tmp_path):
 
 
 def test_events_and_configuration_are_recorded(tmp_path):
-    with Recorder(tmp_path) as rec:
+    with Recorder(tmp_path, min_stream_s=0) as rec:
         rec.event("s1", "node_join", {"segment": "pelvis"})  # before the session: kept for it
         feed(rec, "s1", ["pelvis"], batches=1)
         rec.event("s1", "calibration", {"pose": "n-pose", "window_start": 1.0, "window_end": 3.0})
@@ -130,7 +129,7 @@ def test_events_and_configuration_are_recorded(tmp_path):
 
 
 def test_labels_set_while_recording_and_after_are_kept(tmp_path):
-    rec = Recorder(tmp_path, flush_interval_s=0.1)
+    rec = Recorder(tmp_path, min_stream_s=0, flush_interval_s=0.1)
     try:
         feed(rec, "s1", ["pelvis"], batches=1)
         sid = wait_for(lambda: rec.list_sessions())[0].id
@@ -159,7 +158,7 @@ def test_labels_set_while_recording_and_after_are_kept(tmp_path):
 
 
 def test_session_ends_after_idle_timeout_and_a_new_one_starts_on_return(tmp_path):
-    with Recorder(tmp_path, idle_timeout_s=0.3, flush_interval_s=0.05) as rec:
+    with Recorder(tmp_path, min_stream_s=0, idle_timeout_s=0.3, flush_interval_s=0.05) as rec:
         feed(rec, "s1", ["pelvis"], batches=2)
         first = wait_for(lambda: rec.list_sessions())[0].id
         assert wait_for(lambda: rec.get_session(first).state == "finished", 5)
@@ -171,7 +170,7 @@ def test_session_ends_after_idle_timeout_and_a_new_one_starts_on_return(tmp_path
 
 
 def test_stop_pauses_the_suit_and_start_opens_a_new_session(tmp_path):
-    with Recorder(tmp_path, idle_timeout_s=30, flush_interval_s=0.05) as rec:
+    with Recorder(tmp_path, min_stream_s=0, idle_timeout_s=30, flush_interval_s=0.05) as rec:
         feed(rec, "s1", ["pelvis"], batches=1)
         sid = wait_for(lambda: rec.list_sessions())[0].id
         with pytest.raises(SessionBusy):
@@ -194,7 +193,7 @@ def test_stop_pauses_the_suit_and_start_opens_a_new_session(tmp_path):
 @pytest.mark.parametrize("bad", ["../etc/passwd", "..", "a/b", "", ".hidden", "x" * 300, "s1_x.mcap/.."])
 def test_invalid_or_traversing_ids_are_unknown_sessions(tmp_path, bad):
     (tmp_path.parent / "passwd.mcap").write_bytes(b"x")
-    with Recorder(tmp_path) as rec:
+    with Recorder(tmp_path, min_stream_s=0) as rec:
         with pytest.raises(UnknownSession):
             rec.session_path(bad)
         with pytest.raises(UnknownSession):
@@ -202,7 +201,7 @@ def test_invalid_or_traversing_ids_are_unknown_sessions(tmp_path, bad):
 
 
 def test_a_full_queue_drops_loudly_and_never_blocks_the_caller(tmp_path):
-    rec = Recorder(tmp_path, max_queue=50)
+    rec = Recorder(tmp_path, min_stream_s=0, max_queue=50)
     try:
         payload = wire.encode_batch(1, 0, np.arange(5), np.zeros((5, 3)), np.ones((5, 3)))
         batch = wire.decode_batch(payload)
@@ -221,7 +220,7 @@ def test_a_full_queue_drops_loudly_and_never_blocks_the_caller(tmp_path):
 def test_unwritable_sessions_directory_is_an_error_in_status_not_an_exception(tmp_path):
     blocker = tmp_path / "not-a-dir"
     blocker.write_text("a file where the sessions directory should be")
-    with Recorder(blocker / "sessions") as rec:
+    with Recorder(blocker / "sessions", min_stream_s=0) as rec:
         feed(rec, "s1", ["pelvis"], batches=3)
         assert wait_for(lambda: rec.status()["error"])
         st = rec.status()
@@ -231,7 +230,7 @@ def test_unwritable_sessions_directory_is_an_error_in_status_not_an_exception(tm
 
 
 def test_bad_input_is_counted_and_the_recorder_keeps_recording(tmp_path):
-    with Recorder(tmp_path, flush_interval_s=0.05) as rec:
+    with Recorder(tmp_path, min_stream_s=0, flush_interval_s=0.05) as rec:
         feed(rec, "s1", ["pelvis"], batches=1)
         rec.raw("s1", "pelvis", b"junk", None, time.time_ns())                   # no batch
         rec.raw("Bad Suit!", "pelvis", b"x", object(), time.time_ns())         # invalid suit name
