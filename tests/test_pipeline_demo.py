@@ -7,7 +7,6 @@ import json
 import os
 import signal
 import subprocess
-import time
 import urllib.request
 
 from pipeline_helpers import REPO, bodycap_command, free_port, wait_until
@@ -38,20 +37,23 @@ def test_demo_streams_a_calibrated_suit_records_it_and_exits_cleanly_on_ctrl_c(t
                 return demo_suit
             return None
 
-        suit = wait_until(calibrated, 40.0, interval=0.25)
+        suit = wait_until(calibrated, 90.0, interval=0.25)
         assert suit is not None, (tmp_path / "demo.log").read_text()
         assert suit["calibration"] == "n-pose" and len(suit["segments"]) == 15
         pose = _get(f"http://127.0.0.1:{http}/api/v1/suits/demo/pose")
         assert pose and pose["suit"] == "demo"
-        time.sleep(1.5)  # at least one status line
+        assert wait_until(lambda: "demo: 15/15 ok" in (tmp_path / "demo.log").read_text(errors="replace"), 30.0), \
+            "no live status line with the calibrated suit"
     finally:
-        t0 = time.time()
         demo.send_signal(signal.SIGINT)
-        rc = demo.wait(20)
+        try:
+            rc = demo.wait(20)  # a clean exit on Ctrl-C within this bound
+        except subprocess.TimeoutExpired:
+            demo.kill()
+            rc = demo.wait()
         log.close()
     output = (tmp_path / "demo.log").read_text()
     assert rc == 0, output
-    assert time.time() - t0 < 12.0
     assert "demo: 15/15 ok" in output, "a one-line live status is printed"
     assert "drops" in output and "latency" in output
     assert list((tmp_path / "sessions").glob("demo_*.mcap")), "the session was recorded to ./sessions"

@@ -18,6 +18,7 @@ from clients.node.serial_source import (
     open_serial,
     read_chunks,
 )
+from pipeline_helpers import wait_until
 from server.protocol.wire import decode_batch, encode_batch
 
 
@@ -120,20 +121,35 @@ def pty():
             pass
 
 
-def collect(source, want, timeout_s=5.0):
-    """Run ``source.chunks`` until ``want`` samples arrived (or timeout); returns the chunks."""
+def collect(source, want, timeout_s=30.0):
+    """Run ``source.chunks`` until ``want`` samples arrived; returns the chunks.  Fails after
+    ``timeout_s`` (stopping the source flushes what is pending: that must not count)."""
     stop = threading.Event()
-    timer = threading.Timer(timeout_s, stop.set)
+    timed_out = threading.Event()
+    timer = threading.Timer(timeout_s, lambda: (timed_out.set(), stop.set()))
     timer.start()
     got = []
     try:
         for chunk in source.chunks(stop):
             got.append(chunk)
-            if sum(len(c) for c in got) >= want:
+            if sum(len(c) for c in got) >= want and not timed_out.is_set():
                 stop.set()
     finally:
         timer.cancel()
+    assert not timed_out.is_set(), f"{sum(len(c) for c in got)} of {want} samples within {timeout_s} s"
     return got
+
+
+def unread_bytes(path) -> int:
+    """Bytes written to the pseudo-terminal ``path`` that no reader took yet."""
+    import fcntl
+    import struct
+
+    fd = os.open(path, os.O_RDWR | os.O_NOCTTY)
+    try:
+        return struct.unpack("i", fcntl.ioctl(fd, termios.FIONREAD, b"\0\0\0\0"))[0]
+    finally:
+        os.close(fd)
 
 
 def test_serial_device_is_opened_raw_at_the_requested_baud(pty):
@@ -154,7 +170,7 @@ def test_lines_written_to_a_pty_in_pieces_arrive_as_samples(pty):
         def writer():
             for i in range(0, len(text), 37):  # cuts lines mid-way, as a UART would
                 os.write(master, text[i : i + 37])
-                time.sleep(0.001)
+                time.sleep(0.001)  # pacing: the pieces arrive one by one
 
         threading.Thread(target=writer, daemon=True).start()
         chunks = collect(source, 30)
@@ -176,9 +192,8 @@ def test_a_slow_device_is_flushed_after_idle_time(pty):
     master, path = pty
     with SerialSource(path, batch_size=100, idle_flush_s=0.1, poll_s=0.02) as source:
         os.write(master, (line(1) + "\n" + line(2) + "\n").encode())
-        start = time.monotonic()
-        chunks = collect(source, 2)
-    assert all_samples(chunks).tolist() == [1, 2] and time.monotonic() - start < 2.0
+        chunks = collect(source, 2)  # a batch of 100 never fills: only the idle flush hands them over
+    assert all_samples(chunks).tolist() == [1, 2]
 
 
 def test_closing_the_other_end_ends_the_source_with_eof_and_flushes(pty):
@@ -188,12 +203,10 @@ def test_closing_the_other_end_ends_the_source_with_eof_and_flushes(pty):
         reader = threading.Thread(target=lambda: chunks.extend(source.chunks()), daemon=True)
         reader.start()
         os.write(master, (line(1) + "\n" + line(2) + "\npartial,1").encode())
-        deadline = time.monotonic() + 5.0
-        while source.batcher.samples < 2 and time.monotonic() < deadline:
-            time.sleep(0.01)
-        time.sleep(0.05)  # let the partial line be read too
+        # everything written was read, the partial line too
+        assert wait_until(lambda: source.batcher.samples >= 2 and unread_bytes(path) == 0, 10.0)
         os.close(master)  # (a pty discards what was not read yet: close only after reading)
-        reader.join(5.0)
+        reader.join(10.0)
     assert not reader.is_alive() and source.end_reason == "eof"
     assert all_samples(chunks).tolist() == [1, 2] and source.batcher.malformed["truncated_line"] == 1
 

@@ -70,16 +70,24 @@ def test_sync_frames_are_typed_in_order_and_selected(view, serve):
 
 def test_slow_sync_consumer_with_window_1_gets_fresh_frames(view, serve):
     server = serve(view, demo=True)
-    lags = []
+    pairs = []  # (the view's newest seq when the next frame was asked for, that frame's seq)
+    newest = None
     with Client(server.url) as client:
-        for frame in client.frames("s1", window=1, limit=8):
-            lags.append(view.latest_frame("s1").time - frame.time)
-            time.sleep(0.2)
-    assert max(lags[1:]) <= 0.25, lags
+        for frame in client.frames("s1", window=1, limit=8):  # acknowledged when the next is asked for
+            if newest is not None:
+                pairs.append((newest, frame.seq))
+            time.sleep(0.2)  # 5 frames/s of "work": the slowness under test
+            newest = view.latest_frame("s1").seq
+    # each frame is the newest when asked for (one frame of slack: the view's latest may not have
+    # reached the hub yet), never one held back during the work
+    assert len(pairs) == 7 and all(seq >= n - 1 for n, seq in pairs), pairs
 
 
 def test_async_frames_and_helpers(view, serve):
     server = serve(view, demo=True)
+
+    produced: dict[int, float] = {}
+    remove = view.add_frame_listener(lambda frame, data: produced.__setitem__(frame.seq, frame.time))
 
     async def run():
         async with AsyncClient(server.url) as client:
@@ -87,10 +95,17 @@ def test_async_frames_and_helpers(view, serve):
             frames = [f async for f in client.frames("s1", rate=50, limit=20)]
             return suits, frames
 
-    suits, frames = asyncio.run(run())
+    try:
+        suits, frames = asyncio.run(run())
+    finally:
+        remove()
     assert suits[0]["suit"] == "s1" and len(frames) == 20
-    span = frames[-1].time - frames[0].time
-    assert 0.3 < span < 0.6  # 50 Hz: 19 intervals of 20 ms
+    seqs = [f.seq for f in frames]
+    assert seqs == sorted(set(seqs))
+    # rate=50 on a 100 Hz view: frame times step by at least 20 ms (10 % tolerance); a frame held
+    # back by the window may come later, never earlier
+    assert all(b.time - a.time >= 0.9 / 50 for a, b in zip(frames, frames[1:])), [f.time for f in frames]
+    assert all(s in produced for s in seqs)
 
 
 def test_stream_refusal_raises_bodycap_error(view, serve):

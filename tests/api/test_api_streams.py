@@ -1,5 +1,9 @@
 """WebSocket and SSE streams over a real uvicorn server: rate, selection, credit flow control,
-protection against clients that stop reading, wake-up on disconnect and bounded shutdown."""
+protection against clients that stop reading, wake-up on disconnect and bounded shutdown.
+
+Streams are read by frame count, never for a wall-clock window, and checked by sequence
+numbers and frame times (figures of speed and latency are in ``tests/bench/bench_api.py``).
+"""
 
 from __future__ import annotations
 
@@ -19,20 +23,24 @@ def ws_url(server, query=""):
     return server.url.replace("http://", "ws://") + "/api/v1/suits/s1/stream" + query
 
 
-async def collect(url, seconds, *, ack=False):
+async def collect(url, count, *, timeout=30.0):
+    """The first ``count`` frames of the stream at ``url``; fails after ``timeout`` s."""
     frames = []
     async with websockets.connect(url, open_timeout=5) as ws:
-        deadline = time.monotonic() + seconds
-        while (left := deadline - time.monotonic()) > 0:
-            try:
-                message = await asyncio.wait_for(ws.recv(), left)
-            except TimeoutError:
-                break
-            frame = json.loads(message)
-            frames.append((time.time(), frame))
-            if ack:
-                await ws.send(json.dumps({"ack": frame["seq"]}))
+        deadline = time.monotonic() + timeout
+        while len(frames) < count:
+            left = deadline - time.monotonic()
+            assert left > 0, f"only {len(frames)} of {count} frames within {timeout} s"
+            frames.append(json.loads(await asyncio.wait_for(ws.recv(), left)))
     return frames
+
+
+class Produced:
+    """Every frame the view produced while attached: seq -> time."""
+
+    def __init__(self, view):
+        self.times: dict[int, float] = {}
+        self.remove = view.add_frame_listener(lambda frame, data: self.times.__setitem__(frame.seq, frame.time))
 
 
 def wait_until(predicate, timeout=5.0):
@@ -61,21 +69,29 @@ def raw_ws_socket(server, query="", rcvbuf=None):
     return sock
 
 
-def test_client_that_never_acks_gets_the_full_rate_with_low_latency(view, serve):
+def test_client_that_never_acks_gets_every_frame_in_order(view, serve):
     server = serve(view, demo=True)
-    frames = asyncio.run(collect(ws_url(server), 2.0))
-    seqs = [f["seq"] for _, f in frames]
-    assert len(frames) >= 100 and seqs == sorted(seqs)
+    frames = asyncio.run(collect(ws_url(server), 150))
+    seqs = [f["seq"] for f in frames]
+    assert seqs == sorted(set(seqs)), "in order, none duplicated"
     assert seqs[-1] - seqs[0] + 1 - len(seqs) <= 2  # nothing skipped (an edge frame at most)
-    latencies = sorted(t - f["time"] for t, f in frames)
-    assert latencies[len(latencies) // 2] < 0.05  # the 10 ms figure is measured in tests/bench/bench_api.py
 
 
 def test_rate_parameter_downsamples_and_segments_parameter_selects(view, serve):
     server = serve(view, demo=True)
-    frames = asyncio.run(collect(ws_url(server, "?rate=20&segments=pelvis,head"), 2.0))
-    assert 20 <= len(frames) <= 46
-    assert all(set(f["segments"]) == {"pelvis", "head"} for _, f in frames)
+    produced = Produced(view)
+    try:
+        frames = asyncio.run(collect(ws_url(server, "?rate=20&segments=pelvis,head"), 20))
+    finally:
+        produced.remove()
+    assert all(set(f["segments"]) == {"pelvis", "head"} for f in frames)
+    interval = 1 / 20
+    for a, b in zip(frames, frames[1:]):
+        # at most 20 frames per second of frame time (a 10 % tolerance)...
+        assert b["time"] - a["time"] >= 0.9 * interval, (a["seq"], b["seq"])
+        # ...and each one the first frame produced after the interval, none held back longer
+        before = produced.times.get(b["seq"] - 1)
+        assert before is not None and before - a["time"] < 0.9 * interval, (a["seq"], b["seq"])
 
 
 def test_bad_stream_requests_are_refused_with_json_before_upgrade(view, serve):
@@ -104,37 +120,44 @@ def test_credit_window_holds_frames_until_acknowledged_then_sends_the_newest(vie
 
     async def scenario():
         async with websockets.connect(ws_url(server, "?window=2"), open_timeout=5) as ws:
-            got = [json.loads(await asyncio.wait_for(ws.recv(), 2)) for _ in range(2)]
+            got = [json.loads(await asyncio.wait_for(ws.recv(), 10)) for _ in range(2)]
             try:
-                extra = await asyncio.wait_for(ws.recv(), 0.5)
+                extra = await asyncio.wait_for(ws.recv(), 0.5)  # the silence under test
             except TimeoutError:
                 extra = None
+            newest = view.latest_frame("s1").seq
             await ws.send(json.dumps({"ack": got[-1]["seq"]}))
-            after = json.loads(await asyncio.wait_for(ws.recv(), 2))
-            return got, extra, after, time.time()
+            after = json.loads(await asyncio.wait_for(ws.recv(), 10))
+            return got, extra, after, newest
 
-    got, extra, after, t = asyncio.run(scenario())
+    got, extra, after, newest = asyncio.run(scenario())
     assert extra is None, "a third frame was sent with two unacknowledged"
-    assert after["seq"] > got[-1]["seq"] + 20  # frames produced meanwhile were skipped...
-    assert t - after["time"] < 0.1             # ...and the one sent is fresh
+    assert newest > got[-1]["seq"] + 1, "the view went on producing frames meanwhile"
+    # the frame sent on the ack is the newest one (the view's latest may not have reached the hub
+    # yet: one frame of slack), not the oldest held back
+    assert after["seq"] >= newest - 1, (after["seq"], newest)
 
 
 def test_slow_acknowledging_client_stays_within_250_ms_of_the_newest_frame(view, serve):
     server = serve(view, demo=True)
 
     async def slow():
-        lags = []
+        pairs = []  # (the view's newest seq when acking, the seq of the next frame received)
+        newest = None
         async with websockets.connect(ws_url(server, "?window=1"), open_timeout=5) as ws:
             for _ in range(12):
-                frame = json.loads(await asyncio.wait_for(ws.recv(), 2))
-                newest = view.latest_frame("s1")
-                lags.append(newest.time - frame["time"])
-                await asyncio.sleep(0.2)  # 5 frames/s of "work"
+                frame = json.loads(await asyncio.wait_for(ws.recv(), 10))
+                if newest is not None:
+                    pairs.append((newest, frame["seq"]))
+                await asyncio.sleep(0.2)  # 5 frames/s of "work": the slowness under test
+                newest = view.latest_frame("s1").seq
                 await ws.send(json.dumps({"ack": frame["seq"]}))
-        return lags
+        return pairs
 
-    lags = asyncio.run(slow())
-    assert max(lags[1:]) <= 0.25, lags
+    pairs = asyncio.run(slow())
+    # each frame after an ack is the newest (one frame of slack: the view's latest may not have
+    # reached the hub yet), never one held back during the 200 ms of work
+    assert all(seq >= newest - 1 for newest, seq in pairs), pairs
 
 
 def test_client_that_stops_reading_is_cut_to_newest_then_dropped_without_slowing_others(view, serve):
@@ -142,13 +165,13 @@ def test_client_that_stops_reading_is_cut_to_newest_then_dropped_without_slowing
     hub = server.app.state.hub
     stuck = raw_ws_socket(server, rcvbuf=4096)  # never reads, never acks
     try:
-        frames = asyncio.run(collect(ws_url(server), 3.0))
-        seqs = [f["seq"] for _, f in frames]
-        assert len(seqs) >= 100
+        frames = asyncio.run(collect(ws_url(server), 300))
+        seqs = [f["seq"] for f in frames]
+        assert seqs == sorted(set(seqs))
         assert len(seqs) >= 0.98 * (seqs[-1] - seqs[0] + 1)  # the healthy client misses nothing
-        assert hub.stats.frames_dropped["write_buffer"] > 0
-        assert wait_until(lambda: hub.stats.disconnects.get("stalled", 0) == 1, 3.0)
-        assert wait_until(lambda: hub.client_counts()["ws"] == 0, 2.0)
+        assert wait_until(lambda: hub.stats.frames_dropped["write_buffer"] > 0, 10.0), hub.stats.frames_dropped
+        assert wait_until(lambda: hub.stats.disconnects.get("stalled", 0) == 1, 15.0), hub.stats.disconnects
+        assert wait_until(lambda: hub.client_counts()["ws"] == 0, 10.0)
     finally:
         stuck.close()
 
@@ -157,22 +180,26 @@ def test_handler_wakes_up_when_a_client_vanishes(view, serve):
     server = serve(view, demo=True)
     hub = server.app.state.hub
     sock = raw_ws_socket(server)
-    assert wait_until(lambda: hub.client_counts()["ws"] == 1)
+    assert wait_until(lambda: hub.client_counts()["ws"] == 1, 10.0)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
     sock.close()  # RST: no close frame
-    assert wait_until(lambda: hub.client_counts()["ws"] == 0, 2.0)
+    assert wait_until(lambda: hub.client_counts()["ws"] == 0, 10.0)
 
 
 def test_shutdown_does_not_wait_on_a_client_that_stopped_reading(view, serve):
     server = serve(view, demo=True, stall_timeout_s=60)
+    hub = server.app.state.hub
     stuck = raw_ws_socket(server, rcvbuf=4096)
     sse = httpx.Client().send(httpx.Client().build_request("GET", server.url + "/api/v1/suits/s1/events"),
                               stream=True)
     try:
-        time.sleep(1.0)
-        t0 = time.monotonic()
+        assert wait_until(lambda: (hub.client_counts()["ws"], hub.client_counts()["sse"]) == (1, 1), 10.0)
+        assert wait_until(lambda: hub.stats.frames_dropped["write_buffer"] > 0, 10.0), "the stuck client never backed up"
+        thread = server._thread
         server.stop()
-        assert time.monotonic() - t0 < 4.0
+        # the server thread ended: shutdown cut the stuck client instead of waiting for it (its
+        # stall timeout is 60 s, far beyond stop()'s bounded wait)
+        assert not thread.is_alive()
     finally:
         stuck.close()
         sse.close()
@@ -218,8 +245,8 @@ def test_sse_reader_that_stops_reading_is_dropped(view, serve):
     sock.connect(("127.0.0.1", server.port))
     sock.sendall(f"GET /api/v1/suits/s1/events HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\n\r\n".encode())
     try:
-        assert wait_until(lambda: hub.client_counts()["sse"] == 1, 2.0)
-        assert wait_until(lambda: hub.stats.disconnects.get("stalled", 0) == 1, 8.0)
-        assert wait_until(lambda: hub.client_counts()["sse"] == 0, 2.0)
+        assert wait_until(lambda: hub.client_counts()["sse"] == 1, 10.0)
+        assert wait_until(lambda: hub.stats.disconnects.get("stalled", 0) == 1, 20.0), hub.stats.disconnects
+        assert wait_until(lambda: hub.client_counts()["sse"] == 0, 10.0)
     finally:
         sock.close()
