@@ -8,7 +8,7 @@ takes the same options, added by :func:`add_arguments`:
 - ``--zenoh-config FILE``: a zenoh JSON5 configuration file, loaded first; the two options
   above then replace its ``listen``/``connect`` endpoints when given.
 
-Defaults (the embedded single-machine set-up of DESIGN.md): peer mode, multicast scouting off;
+Defaults (the embedded single-machine set-up of docs/design.md): peer mode, multicast scouting off;
 the server listens on ``tcp/127.0.0.1:7447``; nodes and clients connect there.  A config file
 keeps whatever mode and scouting it sets.
 
