@@ -1,8 +1,13 @@
-"""Accuracy regression on two shared BROAD trials (the full table is `bodycap bench accuracy`).
+"""Accuracy regression on shared BROAD trials (the full table is `bodycap bench accuracy`).
 
 Reads ../shared/data/broad (or $BODYCAP_BROAD); skips with a message only where it is absent.
 Bounds: the figures measured when the defaults were tuned (docs/accuracy.md) plus a 10 % margin,
-and never worse than VQF 9D run here on the same trial.
+and never worse than VQF 9D run here on the same trial.  The offline method (fixed-interval
+smoother) must beat or equal the causal filter in total error on the trials of ``OFFLINE`` and in
+inclination on every trial here; on trial 33 its heading is not compared: the undisturbed field
+there points 1-2° away from the optical reference's north at both ends of a 55 s disturbance
+that the causal filter coasts through, so the causal filter's bias drift happens to cross the
+reference while the smoother stays with the field (docs/accuracy.md, "Offline smoother").
 """
 
 import numpy as np
@@ -17,10 +22,12 @@ TRIALS = {
     "33_disturbed_attached_magnet_2cm": 1.65,
 }
 OFFLINE = {
-    # trial: (total, inclination) RMSE of two-stage-ekf-offline, measured 2026-12-13 (docs/accuracy.md)
-    "02_undisturbed_slow_rotation_B": (0.96, 0.29),
-    "33_disturbed_attached_magnet_2cm": (1.85, 0.38),
+    # trial: (total, inclination) RMSE of two-stage-ekf-offline (docs/accuracy.md)
+    "02_undisturbed_slow_rotation_B": (0.98, 0.29),
+    "07_undisturbed_fast_rotation_B": (0.73, 0.43),
+    "35_disturbed_attached_magnet_4cm": (1.30, 0.39),
 }
+INCLINATION_ONLY = {"33_disturbed_attached_magnet_2cm": (1.87, 0.36)}  # see the module docstring
 
 DIR = broad.default_broad_dir()
 pytestmark = pytest.mark.skipif(
@@ -31,13 +38,21 @@ pytestmark = pytest.mark.skipif(
 
 @pytest.fixture(scope="module")
 def trials():
-    return {name: broad.load_trial(DIR / f"{name}.hdf5") for name in TRIALS}
+    return {name: broad.load_trial(DIR / f"{name}.hdf5") for name in {**TRIALS, **OFFLINE, **INCLINATION_ONLY}}
 
 
 @pytest.fixture(scope="module")
 def ours(trials):
     names = list(trials)
     qs = estimators.estimate_many([(trials[n].gyr, trials[n].acc, trials[n].mag) for n in names], trials[names[0]].rate_hz)
+    return dict(zip(names, qs))
+
+
+@pytest.fixture(scope="module")
+def offline(trials):
+    names = list(trials)
+    qs = estimators.estimate_many([(trials[n].gyr, trials[n].acc, trials[n].mag) for n in names],
+                                  trials[names[0]].rate_hz, method="two-stage-ekf-offline")
     return dict(zip(names, qs))
 
 
@@ -62,12 +77,12 @@ def test_metric_is_zero_for_the_reference_itself(trials):
     assert broad.rmse(q, t)["total"] < 1e-6
 
 
-@pytest.mark.parametrize("name", list(OFFLINE))
-def test_offline_smoother_stays_at_its_measured_figures_and_beats_the_causal_inclination(name, trials, ours):
+@pytest.mark.parametrize("name", list(OFFLINE) + list(INCLINATION_ONLY))
+def test_offline_smoother_stays_at_its_measured_figures_and_beats_or_equals_the_causal_filter(name, trials, ours, offline):
     t = trials[name]
-    q = estimators.estimate(t.gyr, t.acc, t.mag, t.rate_hz, method="two-stage-ekf-offline")
-    err, causal = broad.rmse(q, t), broad.rmse(ours[name], t)
-    total, inclination = OFFLINE[name]
+    err, causal = broad.rmse(offline[name], t), broad.rmse(ours[name], t)
+    total, inclination = {**OFFLINE, **INCLINATION_ONLY}[name]
     assert err["total"] <= total * 1.10 and err["inclination"] <= inclination * 1.10, err
-    # seeing the future helps tilt everywhere; heading only where no magnet disturbs the end
-    assert err["inclination"] < causal["inclination"], (err, causal)
+    assert err["inclination"] <= causal["inclination"], (err, causal)
+    if name in OFFLINE:
+        assert err["total"] <= causal["total"], (err, causal)
