@@ -142,3 +142,15 @@ class Proxy:
                 s.close()
             except OSError:
                 pass
+
+
+_REPO = Path(__file__).resolve().parents[2]
+C_DIR = _REPO / "clients" / "c"
+C_NODE = C_DIR / "build" / "bodycap-c-node"
+
+
+def build_c_node(env_extra: dict | None = None) -> subprocess.CompletedProcess:
+    """``clients/c/build-node.sh`` (what ``make c-node`` runs) with the caller's environment."""
+    env = dict(os.environ, **(env_extra or {}))
+    return subprocess.run(["sh", str(C_DIR / "build-node.sh")], capture_output=True, text=True, env=env,
+                          timeout=600)

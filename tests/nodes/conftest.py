@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -12,15 +10,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "tests"))
 
-C_DIR = REPO / "clients" / "c"
-C_NODE = C_DIR / "build" / "bodycap-c-node"
-
-
-def build_c_node(env_extra: dict | None = None) -> subprocess.CompletedProcess:
-    """``clients/c/build-node.sh`` (what ``make c-node`` runs) with the caller's environment."""
-    env = dict(os.environ, **(env_extra or {}))
-    return subprocess.run(["sh", str(C_DIR / "build-node.sh")], capture_output=True, text=True, env=env,
-                          timeout=600)
+from c_node_helpers import C_NODE, build_c_node  # noqa: E402  (after the path insert)
 
 
 @pytest.fixture(scope="session")

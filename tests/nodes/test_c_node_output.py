@@ -152,7 +152,7 @@ def test_a_bad_suit_name_is_refused(c_node, tmp_path):
 
 
 def test_the_build_says_what_is_missing_without_zenoh_pico(tmp_path):
-    from conftest import build_c_node
+    from c_node_helpers import build_c_node
 
     run = build_c_node({"ZENOH_PICO_DIR": str(tmp_path / "nowhere"), "ZENOH_PICO_TARBALL": ""})
     assert run.returncode == 3 and "ZENOH_PICO_DIR" in run.stderr and "does not exist" in run.stderr, run.stderr
