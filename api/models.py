@@ -31,6 +31,11 @@ class Health(BaseModel):
     suits: int = Field(description="number of suits this server owns")
     demo: bool = Field(description="demo mode: every endpoint open, loopback only")
     auth: dict[str, bool] = Field(description="which tokens are configured: admin, read")
+    server_id: str | None = Field(default=None, description="this server's id on the zenoh network")
+    standby: dict[str, list[str]] = Field(default_factory=dict,
+                                          description="ownership conflicts: suits this server would fuse but "
+                                                      "another server owns → the owners (it takes them over "
+                                                      "when their owner goes)")
 
 
 class CalibrateRequest(BaseModel):

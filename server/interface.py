@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from typing import Any, Callable, Mapping, Protocol
 
-from server.schemas import CalibrationPose, CalibrationReport, SkeletonFrame, SuitStatus
+from server.schemas import CalibrationPose, CalibrationReport, Directory, SkeletonFrame, SuitStatus
 
 FrameListener = Callable[[SkeletonFrame, bytes], None]
 
@@ -52,6 +52,10 @@ class RuntimeView(Protocol):
 
     def metrics(self) -> dict[str, float | dict[str, float]]:
         """Counters and gauges for ``/metrics``: name → value, or name → {label: value}."""
+
+    def directory(self) -> Directory:
+        """This server's id, every server and suit seen on the zenoh network with its owner and
+        API URL (a cached view: no network round trip)."""
 
 
 

@@ -10,7 +10,7 @@ from here; this module must never import ``api``, zenoh or any filter code.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 
@@ -114,6 +114,38 @@ class SuitStatus(BaseModel):
     rejected: dict[str, int] = Field(default_factory=dict,
                                      description="payloads on keys of this suit that were not admitted, by reason "
                                                  "(unknown_segment, segment_cap, bad_key; recent keys only)")
+    server_id: str | None = Field(default=None, description="id of the server owning the suit (the one answering)")
+
+
+class DirectoryServer(BaseModel):
+    """One bodycap server seen on the zenoh network (its ``bodycap/@servers/<id>`` token and info)."""
+
+    server_id: str
+    api_url: str | None = Field(default=None, description="where its HTTP API (and viewer) answers; null: "
+                                                          "no API, or its info was not read yet")
+    suits: list[str] = Field(default_factory=list, description="suits it owns")
+    standby: list[str] = Field(default_factory=list, description="suits it would fuse but another server owns")
+    this: bool = Field(default=False, description="the server answering")
+
+
+class DirectorySuit(BaseModel):
+    """One suit seen on the zenoh network: an owner token, a node token or a suit of this server."""
+
+    suit: str
+    state: Literal["owned", "unowned"] = Field(description="owned: a server fuses it; unowned: nodes publish, "
+                                                           "no server owns it")
+    owner: str | None = Field(default=None, description="server id of the owner")
+    owner_url: str | None = Field(default=None, description="the owner's API URL (open the suit there)")
+    nodes: list[str] = Field(default_factory=list, description="segments with a node liveliness token")
+    standby: list[str] = Field(default_factory=list, description="servers waiting to take the suit over")
+
+
+class Directory(BaseModel):
+    """Every server and suit on the zenoh network, as this server sees it (``GET /api/v1/directory``)."""
+
+    server_id: str
+    servers: list[DirectoryServer] = Field(default_factory=list)
+    suits: list[DirectorySuit] = Field(default_factory=list)
 
 
 class SegmentCalibrationQuality(BaseModel):
@@ -203,3 +235,7 @@ class SessionAnalysis(BaseModel):
     notes: list[str] = Field(default_factory=list, description="caveats of this analysis, in words")
     frames: FrameSeriesInfo | None = None
     conventions: dict[str, str] = Field(default_factory=dict, description="joint → the convention of its angles")
+    gait: dict[str, Any] | None = Field(default=None, description=(
+        "gait analysis: per foot strides, stride time, stance/swing %, stride length, speed; cadence, symmetry "
+        "indices, contact events (s from the first frame), gait-cycle-normalised curves (101 points, mean and SD), "
+        "root translation status, jumps (take-off, landing, flight time, height), notes on what could not be computed"))

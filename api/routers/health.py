@@ -1,4 +1,5 @@
-"""``GET /api/v1/health``: is the server up, which version, which auth is configured.
+"""``GET /api/v1/health``: is the server up, which version and server id, which auth is configured,
+which suits it stands by for (owned by another server).
 
 Always open (load balancers and the viewer probe it); it must never reveal a token.
 """
@@ -24,5 +25,9 @@ except metadata.PackageNotFoundError:  # running from a source tree without inst
 @router.get("/health", response_model=Health, summary="Server health")
 async def health(request: Request, view: View) -> Health:
     auth = request.app.state.auth
+    directory = view.directory()
+    me = next((s for s in directory.servers if s.this), None)
+    standby = {d.suit: [d.owner] if d.owner else [] for d in directory.suits if me and d.suit in me.standby}
     return Health(version=VERSION, time=time.time(), suits=len(view.suits()), demo=auth.demo,
-                  auth={"admin": bool(auth.admin_token), "read": bool(auth.read_token)})
+                  auth={"admin": bool(auth.admin_token), "read": bool(auth.read_token)},
+                  server_id=directory.server_id, standby=standby)

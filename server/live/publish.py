@@ -6,7 +6,8 @@
   streams and the recorder's frame feed, which take frames inside the process;
 - ``bodycap/<suit>/orientation/<segment>``: :class:`server.schemas.SegmentOrientation` JSON;
 - ``bodycap/<suits>/status`` (queryable): :class:`server.schemas.SuitStatus` JSON, one reply
-  per owned suit matching the query (a query for an owned but unknown suit gets an error reply).
+  per owned suit matching the query, each carrying this server's ``server_id`` (a query for an
+  unknown suit gets an error reply; one for a suit another server owns gets none from here).
 
 Publishers are declared once per key (lazily) and undeclared by :meth:`Publishers.close`.  The
 queryable callback runs on a zenoh thread and only reads the runtime's status (fast, no I/O).
@@ -76,6 +77,9 @@ class Publishers:
             if not answered:
                 parts = str(query.key_expr).split("/")
                 concrete = len(parts) == 3 and keys.NAME_RE.match(parts[1] or "")
+                ownership = getattr(self.view, "ownership", None)
+                if concrete and ownership is not None and parts[1] in ownership.standby():
+                    return  # another server owns the suit and answers for it
                 if concrete:
                     query.reply_err(json.dumps({"error": f"unknown suit {parts[1]!r}: no node of it has "
                                                          f"been seen by this server"}).encode())

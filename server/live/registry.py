@@ -45,6 +45,7 @@ from server.schemas import FilterHealth, SegmentStats, SkeletonFrame, SuitStatus
 if TYPE_CHECKING:
     from server.interface import RecordingSink
     from server.live.ingest import Ingest
+    from server.live.ownership import Ownership
 
 
 class CapacityError(ValueError):
@@ -120,6 +121,7 @@ class Registry:
         self.suits: dict[str, Suit] = {}
         self.parked: dict[str, Suit] = {}
         self.ingest: Ingest | None = None
+        self.ownership: Ownership | None = None  # None: every suit is this server's
         self.evicted_suits = 0
         self.evicted_segments = 0
         self._free: list[int] = []  # filter instances of evicted segments, given to new ones
@@ -132,7 +134,10 @@ class Registry:
         ingest.expected_segments = self.expected_segments
 
     def expected_segments(self, suit: str) -> frozenset[str]:
-        """The segment names ``suit`` admits: those of its body model (any thread, lock-free reads)."""
+        """The segment names ``suit`` admits: those of its body model (any thread, lock-free reads);
+        none while another server owns the suit (``server.live.ownership``)."""
+        if self.ownership is not None and not self.ownership.owns(suit):
+            return frozenset()
         s = self.suits.get(suit) or self.parked.get(suit)
         preset = s.preset if s is not None else self.config.suit_presets.get(suit, self.config.preset)
         names = self._names.get(preset)
@@ -227,15 +232,31 @@ class Registry:
             if tell:
                 self.sink.event(suit, "node_leave", {"segment": segment, "reason": "evicted"})
 
+    def release(self, name: str) -> None:
+        """Drop a suit another server took (ownership tie-break): its segments, filters and frames."""
+        with self.lock:
+            suit = self.suits.pop(name, None) or self.parked.pop(name, None)
+            if suit is None:
+                return
+            for seg in suit.segments.values():
+                self._free.append(seg.index)
+        if self.ingest is not None:
+            for segment in suit.segments:
+                self.ingest.forget(name, segment)
+        self.sink.event(name, "ownership_lost", {"reason": "claimed by a lower server id"})
+
     def suit_config(self, suit: Suit) -> dict:
         """The recorded configuration of a suit (body model, estimator, frame rate)."""
-        return {
+        config = {
             "body_model": suit.preset,
             "height_m": suit.height_m,
             "body": suit.model.to_dict() if hasattr(suit.model, "to_dict") else None,
             "estimator": {"method": "two-stage-ekf", "params": dict(self.config.filter_params)},
             "frame_rate_hz": self.config.frame_rate_hz,
         }
+        if self.ownership is not None:
+            config["server_id"] = self.ownership.server_id  # the recording server
+        return config
 
     def require(self, name: str) -> Suit:
         """The existing suit ``name`` (walked or parked); raises :class:`UnknownSuit`."""

@@ -12,7 +12,10 @@ in its own module:
 - :class:`server.live.calibration.LiveCalibration` calibrates suits on request and, with
   ``auto_calibrate``, after frame ticks; a calibration document sent to the queryable
   ``bodycap/<suit>/calibration`` (by ``bodycap replay``) is installed as it is, and answered;
-- :class:`server.live.registry.Registry` holds the suit and segment state they share.
+- :class:`server.live.registry.Registry` holds the suit and segment state they share;
+- :class:`server.live.ownership.Ownership` (with a zenoh session) declares an owner token per
+  suit this server fuses, stands by for suits another server owns, takes them over when their
+  owner's token goes, and keeps the directory of servers and suits on the network.
 
 Segment life: a segment appears on its node's liveliness PUT or first valid sample; it is
 ``missing`` until its first sample, ``uncalibrated`` or ``ok`` while fresh, ``stale`` when the
@@ -39,11 +42,12 @@ from server.live.calibration import LiveCalibration
 from server.live.config import LATENCY_BUCKETS_MS, NOMINAL_RATE_HZ, RuntimeConfig
 from server.live.frames import LazySkeletonFrame
 from server.live.ingest import Ingest, WorkQueue
+from server.live.ownership import Ownership, generated_server_id
 from server.live.registry import Registry
 from server.live.sink import NULL_SINK
 from server.live.ticker import FrameTicker
 from server.live.worker import FilterWorker
-from server.schemas import CalibrationPose, CalibrationReport, SkeletonFrame, SuitStatus
+from server.schemas import CalibrationPose, CalibrationReport, Directory, SkeletonFrame, SuitStatus
 
 if TYPE_CHECKING:
     import zenoh
@@ -58,11 +62,14 @@ class Runtime:
 
     ``session``: the zenoh session to subscribe and publish on (``None``: in-process only, items
     are fed to :meth:`process`); ``recorder``: where raw data, orientations, frames and events
-    are recorded (``None``: nothing is).
+    are recorded (``None``: nothing is); ``server_id`` this server's id (default: a new one);
+    ``api_url`` where its HTTP API answers, advertised in the directory (may be set until
+    :meth:`start`).
     """
 
     def __init__(self, session: zenoh.Session | None = None, config: RuntimeConfig | None = None, *,
-                 recorder: RecordingSink | None = None):
+                 recorder: RecordingSink | None = None, server_id: str | None = None,
+                 api_url: str | None = None):
         self.config = config or RuntimeConfig()
         if self.config.frame_rate_hz <= 0:
             raise ValueError(f"frame rate must be positive, got {self.config.frame_rate_hz}")
@@ -76,14 +83,22 @@ class Runtime:
         self.worker = FilterWorker(self.config, self.queue, self.bank, self.registry, sink)
         self.ticker = FrameTicker(self.config, self.registry, sink)
         self.calibration = LiveCalibration(self.config, self.registry, sink)
+        self.ownership = Ownership(server_id or generated_server_id(), self.config.suits, api_url,
+                                   on_lost=self.registry.release)
+        self.server_id = self.ownership.server_id
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._subscribers: list = []
 
     # -- life cycle -----------------------------------------------------------------------------
     def start(self) -> Runtime:
-        """Declare the zenoh entities (when a session was given) and start both threads."""
+        """Declare the zenoh entities (when a session was given) and start both threads.
+
+        Raises :class:`server.live.ownership.ServerIdTaken` when another server on the network
+        runs with this server id (nothing is left declared then)."""
         if self.session is not None:
+            self.ownership.start(self.session)
+            self.registry.ownership = self.ownership
             from server.live.publish import Publishers
 
             self.ticker.publishers = Publishers(self.session, self, suits=self.config.suits)
@@ -101,6 +116,7 @@ class Runtime:
     def close(self) -> None:
         """Stop the threads and undeclare zenoh entities (the session itself is the caller's)."""
         self.ingest.undeclare()
+        self.ownership.close()
         for sub in self._subscribers:
             try:
                 sub.undeclare()
@@ -155,7 +171,12 @@ class Runtime:
         return [self.suit(n) for n in self.registry.names()]
 
     def suit(self, suit: str) -> SuitStatus:
-        return self.registry.status(suit, self.ingest.counters.snapshot(), time.monotonic())
+        status = self.registry.status(suit, self.ingest.counters.snapshot(), time.monotonic())
+        status.server_id = self.server_id
+        return status
+
+    def directory(self) -> Directory:
+        return self.ownership.directory(self.registry.names())
 
     def latest_frame(self, suit: str) -> SkeletonFrame | None:
         with self.registry.lock:
@@ -207,4 +228,8 @@ class Runtime:
             "fuse_latency_ms_sum": float(worker.latency_sum_ms),
             "fuse_latency_ms_count": float(worker.latency_count),
             **self.registry.bounds_metrics(),
+            "owned_suits": float(len(self.ownership.owned())),
+            "standby_suits": float(len(self.ownership.standby())),
+            "ownership_takeovers_total": float(self.ownership.takeovers),
+            "ownership_yields_total": float(self.ownership.yielded),
         }

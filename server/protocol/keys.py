@@ -69,6 +69,29 @@ def node_pattern(suits: str = "*") -> str:
     return f"{PREFIX}/{suits}/node/*"
 
 
+def owner(suit: str, server_id: str) -> str:
+    """Liveliness token of the server owning ``suit`` (one per owned suit)."""
+    return f"{PREFIX}/{check_name(suit, 'suit')}/owner/{check_name(server_id, 'server id')}"
+
+
+def owner_pattern(suits: str = "*") -> str:
+    return f"{PREFIX}/{suits}/owner/*"
+
+
+SERVERS = f"{PREFIX}/@servers"
+
+
+def server(server_id: str) -> str:
+    """Liveliness token and info queryable of one server (its API URL and owned suits, JSON).
+
+    ``@servers`` is a verbatim chunk: no ``*`` of a suit pattern ever matches it."""
+    return f"{SERVERS}/{check_name(server_id, 'server id')}"
+
+
+def server_pattern() -> str:
+    return f"{SERVERS}/*"
+
+
 def parse(key: str) -> tuple[str, str, str | None]:
     """Split ``bodycap/<suit>/<kind>[/<segment>]`` into ``(suit, kind, segment)``.
 

@@ -117,8 +117,10 @@ class Recorder:
                  chunk_size: int = layout.CHUNK_SIZE, min_stream_s: float = 1.0,
                  min_stream_rate_hz: float = 20.0, max_recording_suits: int = 64,
                  max_pending_suits: int = 256, max_pending_bytes: int = 64 * 1024 * 1024,
-                 max_pending_bytes_per_suit: int = 8 * 1024 * 1024, log_interval_s: float = 10.0):
+                 max_pending_bytes_per_suit: int = 8 * 1024 * 1024, log_interval_s: float = 10.0,
+                 server_id: str | None = None):
         self.sessions_dir = Path(sessions_dir)
+        self.server_id = check_name(server_id, "server id") if server_id else None  # in every new session id
         self.idle_timeout_s = float(idle_timeout_s)
         self.flush_interval_s = float(flush_interval_s)
         self.max_queue = int(max_queue)
@@ -269,7 +271,7 @@ class Recorder:
                     raise RecordingCapacity(
                         f"{self.max_recording_suits} suits are recording already (the recorder's "
                         f"max_recording_suits): stop one first")
-                sid = new_session_id(suit, now, set(self._sessions), self.sessions_dir)
+                sid = new_session_id(suit, now, set(self._sessions), self.sessions_dir, self.server_id)
                 s = _Session(id=sid, suit=suit, path=self.sessions_dir / f"{sid}.mcap", start_ns=now,
                              labels=given)
                 self._sessions[sid] = s
@@ -601,7 +603,7 @@ class Recorder:
             return
         p = self._take_pending(suit)
         with self._lock:
-            sid = new_session_id(suit, p.start_ns, set(self._sessions), self.sessions_dir)
+            sid = new_session_id(suit, p.start_ns, set(self._sessions), self.sessions_dir, self.server_id)
             s = _Session(id=sid, suit=suit, path=self.sessions_dir / f"{sid}.mcap", start_ns=p.start_ns)
             self._sessions[sid] = s
             config = dict(self._config.get(suit, {}))

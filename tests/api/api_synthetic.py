@@ -18,7 +18,8 @@ import time
 from typing import Callable, get_args
 
 from server.interface import CalibrationRefused, FrameListener, UnknownSuit
-from server.schemas import (MAX_HEIGHT_M, MIN_HEIGHT_M, CalibrationPose, CalibrationReport, JointAngles,
+from server.schemas import (MAX_HEIGHT_M, MIN_HEIGHT_M, CalibrationPose, CalibrationReport, Directory,
+                            DirectoryServer, DirectorySuit, JointAngles,
                             SegmentCalibrationQuality, SegmentPose, SegmentStats, SkeletonFrame, SuitStatus)
 from skeleton import PRESETS
 
@@ -41,6 +42,7 @@ class SyntheticView:
         self.calibrate_calls: list[tuple[str, str]] = []
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self.server_id = "synthetic"
 
     # --- frame production -----------------------------------------------------------------
     def make_frame(self, suit: str, seq: int, t: float) -> SkeletonFrame:
@@ -104,7 +106,8 @@ class SyntheticView:
                                  drops={"seq_gap": 0}, latency_ms=1.0, calibrated=bool(self._calibration[suit]))
                     for n in self.segment_names]
         return SuitStatus(suit=suit, body_model=preset, height_m=height, frame_rate_hz=self.rate_hz,
-                          frames=self._seq[suit], calibration=self._calibration[suit], segments=segments)
+                          frames=self._seq[suit], calibration=self._calibration[suit], segments=segments,
+                          server_id=self.server_id)
 
     def latest_frame(self, suit: str) -> SkeletonFrame | None:
         self._check(suit)
@@ -159,3 +162,10 @@ class SyntheticView:
                 "drops_total": {"node=s1/pelvis,reason=seq_gap": 2.0},
                 "fuse_latency_ms_bucket": {"le=1": 3.0, "le=10": 5.0, "le=+Inf": 6.0},
                 "fuse_latency_ms_sum": 12.5, "fuse_latency_ms_count": 6.0}
+
+    def directory(self) -> Directory:
+        suits = sorted(self._latest)
+        return Directory(server_id=self.server_id,
+                         servers=[DirectoryServer(server_id=self.server_id, suits=suits, this=True)],
+                         suits=[DirectorySuit(suit=s, state="owned", owner=self.server_id,
+                                              nodes=list(self.segment_names)) for s in suits])

@@ -21,7 +21,7 @@ import skeleton
 from server.interface import CalibrationRefused, RuntimeView, UnknownSuit
 from server.live.runtime import Runtime, RuntimeConfig
 from server.protocol import keys, wire
-from server.schemas import MAX_HEIGHT_M, MIN_HEIGHT_M, CalibrationReport, SuitStatus
+from server.schemas import MAX_HEIGHT_M, MIN_HEIGHT_M, CalibrationReport, Directory, SuitStatus
 
 SUIT = "s1"
 
@@ -65,8 +65,8 @@ def _parameters(method) -> list[tuple]:
 
 
 def test_the_protocol_is_what_the_api_uses():
-    assert PROTOCOL_METHODS == ["add_frame_listener", "body", "calibrate", "latest_frame", "metrics",
-                                "set_body", "suit", "suits"]
+    assert PROTOCOL_METHODS == ["add_frame_listener", "body", "calibrate", "directory", "latest_frame",
+                                "metrics", "set_body", "suit", "suits"]
 
 
 @pytest.mark.parametrize("name", PROTOCOL_METHODS)
@@ -157,3 +157,13 @@ def test_a_frame_listener_is_removed_by_the_function_it_returns(view):
     assert callable(remove)
     remove()
     remove()  # removing twice is harmless
+
+
+def test_the_directory_names_this_server_and_lists_its_suits_as_owned(view):
+    directory = view.directory()
+    assert isinstance(directory, Directory)
+    me = [s for s in directory.servers if s.this]
+    assert len(me) == 1 and me[0].server_id == directory.server_id and SUIT in me[0].suits
+    entry = {d.suit: d for d in directory.suits}[SUIT]
+    assert (entry.state, entry.owner) == ("owned", directory.server_id)
+    assert view.suit(SUIT).server_id == directory.server_id

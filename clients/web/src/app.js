@@ -337,7 +337,41 @@ async function showServer() {
   const { status, body } = await api('/health');
   if (status === 200) {
     document.getElementById('server-info').textContent =
-      `v${body.version}${body.demo ? ' · demo mode' : ''}`;
+      `v${body.version}${body.server_id ? ` · server ${body.server_id}` : ''}${body.demo ? ' · demo mode' : ''}`;
+  }
+}
+
+// The directory: every suit on the zenoh network (GET /api/v1/directory). A suit this server
+// owns has its card below; one owned by another server links to that server's viewer (its
+// owner_url); an unowned suit (nodes publish, no server owns it) is listed without a link.
+async function showDirectory() {
+  const { status, body } = await api('/directory');
+  if (status !== 200 || !body) return;
+  let list = document.getElementById('directory');
+  if (!list) {
+    list = document.createElement('nav');
+    list.id = 'directory';
+    list.className = 'muted';
+    const main = document.getElementById('suits');
+    main.parentNode.insertBefore(list, main);
+  }
+  window.bodycap.directory = body;
+  list.replaceChildren(document.createTextNode(body.suits.length ? 'Suits on the network: ' : ''));
+  for (const entry of body.suits) {
+    const here = entry.owner === body.server_id;
+    let item;
+    if (!here && entry.owner_url) {
+      item = document.createElement('a');
+      item.href = `${entry.owner_url.replace(/\/$/, '')}/`;
+    } else {
+      item = document.createElement('span');
+    }
+    item.className = `pill ${entry.state === 'unowned' ? 'bad' : here ? 'ok' : ''}`;
+    item.dataset.suit = entry.suit;
+    item.textContent = entry.state === 'unowned' ? `${entry.suit} (unowned)`
+      : here ? `${entry.suit} (here)` : `${entry.suit} @ ${entry.owner}`;
+    list.appendChild(item);
+    list.appendChild(document.createTextNode(' '));
   }
 }
 
@@ -350,5 +384,7 @@ function loop() {
 
 showServer();
 poll();
+showDirectory();
 setInterval(poll, 1000);
+setInterval(showDirectory, 5000);
 requestAnimationFrame(loop);
