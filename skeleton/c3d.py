@@ -90,5 +90,11 @@ def write_c3d(path: str | Path, model: BodyModel, q_segments: dict[str, np.ndarr
         c.add_event([minutes, float(seconds - 60 * minutes)], context="General", label=label, description=description)
     for key, value in (metadata or {}).items():
         c.add_parameter("BODYCAP", key.upper()[:30], [str(value)[:255]])
-    c.write(str(path))
+    path = Path(path)
+    if path.suffix.lower() == ".c3d":
+        c.write(str(path))
+    else:  # ezc3d appends ".c3d" to any other name: write beside, then move to the name asked for
+        written = path.with_name(path.name + ".c3d")
+        c.write(str(written))
+        written.replace(path)
     return frames

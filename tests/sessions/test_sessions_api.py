@@ -151,5 +151,8 @@ def test_exports_are_downloadable_in_each_format(served):
         body = "".join(line for line in r.text.splitlines(keepends=True) if not line.startswith("#"))
         assert first is None or body.startswith(first)
         assert f'filename="{path.stem}.{fmt}"' in r.headers["content-disposition"]
-    assert http.get(f"/sessions/{path.stem}/export", params={"format": "c3d"}).status_code == 422
+    r = http.get(f"/sessions/{path.stem}/export", params={"format": "c3d"}, timeout=60)
+    assert r.status_code == 200, r.text
+    assert r.content[1:2] == b"\x50"  # a C3D file: byte 2 of its header is 0x50
+    assert http.get(f"/sessions/{path.stem}/export", params={"format": "fbx"}).status_code == 422
     assert [i.id for i in rec.list_sessions()] == [path.stem]  # the export cache is not a session
