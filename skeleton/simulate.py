@@ -22,7 +22,16 @@ heading from it.  From the true motion:
 samples do not depend on how a recording is cut into reads.  A read is vectorised over samples
 and segments (the IMU node runs it live at 100 Hz for 15 segments).
 
+Walking: a body with both full legs walks with planted feet (two-link inverse kinematics, the
+stance ankle fixed on the ground, a nearly straight stance knee, ~55° swing peak); ``speed_m_s``
+and ``cadence_spm`` set the walk (default 0.495 × height m/s at 108 steps/min).  Ground truth:
+:meth:`SuitSimulator.pelvis_position`, :meth:`SuitSimulator.gait_events` (initial contact and
+toe-off per foot), :attr:`SuitSimulator.stride_length_m`, ``speed_m_s``, ``cadence_spm``.
+
 This module must never import the server or the API (the IMU node in ``clients/`` reuses it).
+
+Long file: one job — the simulated suit — whose walking geometry (foot paths, pelvis height,
+leg inverse kinematics) and streaming (tabulated steady motion) share the motion state.
 """
 
 from __future__ import annotations
@@ -38,11 +47,18 @@ from skeleton.kinematics import JOINT_OF_CHILD
 from skeleton.model import BodyModel
 from skeleton.rotations import AXES, yaw_quaternion
 
-MOTIONS = ("walk", "arm-swing", "squat", "still")
+MOTIONS = ("walk", "arm-swing", "squat", "still", "cmj")
+CMJ_PERIOD_S = 4.0  # a countermovement jump every 4 s: stand, dip and push, fly, land, stand
+CMJ_STAND_S, CMJ_PUSH_S, CMJ_LAND_S = 1.0, 0.8, 1.2
+CMJ_LAND_TAU_S = 0.1  # landing: the downward velocity dies away as τ·e^(−τ/T) (peak ≈ 5 g at 0.3 m)
+CMJ_TAKEOFF_DROP_M = 0.03  # the pelvis leaves the ground this far below standing (knees not locked)
+CMJ_FOOT_LAG_S = 0.02  # the feet leave (and meet) the ground smoothly over this time, lagging the pelvis
 RAMP_S = 1.0  # blend from the N-pose into the motion
 DIFF_H = 1e-3  # s, central differences for angular velocity and acceleration
 SENSOR_SURFACE_M = 0.04  # sensor position: this far out of the segment axis
-MAX_TABLE = 5000  # samples: longest exact repeat of a steady motion that is tabulated
+MAX_TABLE = 5000
+HIP_HARMONICS = 8  # walking: the pelvis height is a Fourier series of the stride phase
+SWING_RELEASE_M = 0.5  # walking: how far (m) mid-swing releases a leg from holding the hips up  # samples: longest exact repeat of a steady motion that is tabulated
 
 
 @dataclass(frozen=True)
@@ -119,10 +135,11 @@ _SQUAT: dict[str, Spec] = {
 
 # motion -> (spec, base frequency Hz, right side half a cycle later, forward speed m/s per m of height)
 _MOTIONS: dict[str, tuple[dict[str, Spec], float, bool, float]] = {
-    "walk": (_WALK, 0.9, True, 0.77),
+    "walk": (_WALK, 0.9, True, 0.495),
     "arm-swing": (_ARM_SWING, 1.0, True, 0.0),
     "squat": (_SQUAT, 0.4, False, 0.0),
     "still": ({}, 1.0, False, 0.0),
+    "cmj": ({}, 1.0 / CMJ_PERIOD_S, False, 0.0),
 }
 
 
@@ -176,7 +193,8 @@ class SuitSimulator:
 
     def __init__(self, model: BodyModel, motion: str = "walk", rate_hz: float = 100.0, seed: int = 0,
                  n_pose_s: float = 3.0, noise: bool = True, sensor_noise: SensorNoise = SensorNoise(),
-                 earth_field_ut: tuple[float, float, float] = EARTH_FIELD_UT, start_pose: str = "n-pose"):
+                 earth_field_ut: tuple[float, float, float] = EARTH_FIELD_UT, start_pose: str = "n-pose",
+                 speed_m_s: float | None = None, cadence_spm: float | None = None, jump_height_m: float = 0.3):
         if motion not in _MOTIONS:
             raise ValueError(f"unknown motion {motion!r}; choose one of {', '.join(MOTIONS)}")
         if not (math.isfinite(rate_hz) and rate_hz > 0):
@@ -185,6 +203,9 @@ class SuitSimulator:
             raise ValueError(f"n_pose_s must be ≥ 0 s, got {n_pose_s!r}")
         if start_pose not in ("n-pose", "t-pose"):
             raise ValueError(f"start_pose must be 'n-pose' or 't-pose', got {start_pose!r}")
+        for label, value in (("speed_m_s", speed_m_s), ("cadence_spm", cadence_spm)):
+            if value is not None and not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{label} must be a positive number, got {value!r}")
         self.start_pose = start_pose
         self.model = model
         self.motion = motion
@@ -212,7 +233,9 @@ class SuitSimulator:
 
         # --- motion channels: 3 angles per segment (the root's are raw y, x, z angles) -----
         spec, self._freq, alternate, speed = _MOTIONS[motion]
-        self._speed = speed * model.height_m
+        if motion == "walk" and cadence_spm is not None:
+            self._freq = float(cadence_spm) / 120.0  # two steps per stride
+        self._speed = speed * model.height_m * self._freq / 0.9 if speed_m_s is None or motion != "walk" else float(speed_m_s)
         harmonics = 3
         self._mean = np.zeros((s_count, 3))
         self._amp = np.zeros((s_count, 3, harmonics))
@@ -282,9 +305,12 @@ class SuitSimulator:
             self._anchor_index = idx["foot_l"]
             _, _, pos = self._pose(np.array([0.0]), anchored=False)
             self._anchor = pos[0, self._anchor_index].copy()
-        self._legs = self._leg_chains(idx) if motion == "walk" else []
+        self._legs = self._leg_chains(idx) if motion in ("walk", "cmj") else []
         if self._legs:
             self._setup_gait()
+        self.jump_height_m = float(jump_height_m) if motion == "cmj" else 0.0
+        if motion == "cmj" and not (math.isfinite(jump_height_m) and 0.0 < jump_height_m < 1.0):
+            raise ValueError(f"jump_height_m must be in (0, 1) m, got {jump_height_m!r}")
 
     # --- walking with planted feet --------------------------------------------------------------
     def _leg_chains(self, idx: dict[str, int]) -> list[tuple[int, int, int, float, float]]:
@@ -301,24 +327,128 @@ class SuitSimulator:
     def _setup_gait(self) -> None:
         """Gait geometry: stride, pelvis height and bob such that both legs reach the ground.
 
-        Each ankle stays planted (foot flat) for 60 % of the stride and swings forward one
-        stride length in the other 40 %; the pelvis travels at stride × frequency, lowest at
-        double support; thigh, shank and foot orientations follow from two-link inverse
-        kinematics, so the stance foot does not slide.
+        Each ankle stays planted (foot flat) for 60 % of the stride (initial contact at stride
+        fraction 0, toe-off at 0.6) and swings forward one stride length in the other 40 %; the
+        pelvis travels at stride × frequency.  The hips ride as high as the legs allow: the
+        pelvis height is the smooth curve (a Fourier series of the stride phase, least squares
+        then lowered until it is nowhere above) under the heights that put each leg's ankle
+        target at 99.5 % of its reach (a swing leg frees the hips in mid-swing), so the limiting
+        stance knee stays nearly straight and the pelvis vaults over the stance foot, lowest in
+        double support; thigh, shank and foot orientations follow from two-link inverse kinematics,
+        so the stance foot does not slide.
         """
         m = self.model
         thigh, shank = m.segment("thigh_l"), m.segment("shank_l")
         self._l1, self._l2 = thigh.length, shank.length
         reach = self._l1 + self._l2
-        self._stride = 0.55 * m.height_m
-        self._bob = 0.007 * m.height_m
-        self._lift = 0.04 * m.height_m  # swing-foot clearance
-        self._toe_pitch = math.radians(20.0)
+        self._stride = self._speed / self._freq
+        self._lift = 0.05 * m.height_m  # swing-foot clearance
+        self._toe_pitch = math.radians(25.0)
         hip_z = m.offset_of("thigh_l")[2]
         self._ankle_z = self._root_height + hip_z - reach  # standing ankle height
-        low = math.sqrt((0.97 * reach) ** 2 - (0.3 * self._stride) ** 2) + 0.81 * self._bob
-        self._pelvis_drop = low - reach  # mean pelvis height while walking, relative to standing
         self._hip_y = {1.0: m.offset_of("thigh_l")[1], -1.0: m.offset_of("thigh_r")[1]}
+        self._reach_margin = 0.995
+        phi = np.linspace(0.0, 2.0 * math.pi, 1440, endpoint=False)
+        need = self._pelvis_need(phi).min(axis=0)
+        basis = np.stack([np.ones_like(phi)] + [f(h * phi) for h in range(1, HIP_HARMONICS + 1) for f in (np.cos, np.sin)], axis=1)
+        coef = np.linalg.lstsq(basis, need, rcond=None)[0]
+        coef[0] -= max(0.0, float(np.max(basis @ coef - need)))  # never above what the legs reach
+        self._hip_coef = coef
+
+    def _pelvis_need(self, phi: np.ndarray) -> np.ndarray:
+        """Per leg (L, T): the steady gait's pelvis height that puts that leg's ankle target at
+        the margin of its reach, at stride phases ``phi`` (the pelvis rotation included)."""
+        angles = self._mean[0] + np.sum(self._amp[0][None] * np.sin(self._hnum[0][None] * phi[:, None, None] + self._phase[0][None]), axis=-1)
+        half = 0.5 * angles * self._signs[0]
+        elem = np.zeros(half.shape + (4,))
+        elem[..., 0] = np.cos(half)
+        elem[..., 1:] = np.sin(half)[..., None] * self._onehot[0][None]
+        r_root = _matrix(quat.multiply(quat.multiply(elem[:, 0], elem[:, 1]), elem[:, 2]))
+        sway = 0.0085 * self.model.height_m * np.sin(phi)
+        reach2 = (self._reach_margin * (self._l1 + self._l2)) ** 2
+        need = []
+        for thigh, _, _, sign, shift in self._legs:
+            u = np.mod((phi + shift) / (2.0 * math.pi), 1.0)
+            dx, lift, _ = self._foot_path(u)
+            off = r_root @ self._offsets[thigh]  # hip relative to the pelvis, heading frame
+            release = SWING_RELEASE_M * np.sin(math.pi * np.clip((u - 0.6) / 0.4, 0.0, 1.0)) ** 8  # a swing leg may bend
+            horizontal2 = (dx - off[:, 0]) ** 2 + (self._hip_y[sign] - sway - off[:, 1]) ** 2
+            need.append(self._ankle_z + lift + release + np.sqrt(np.maximum(reach2 - horizontal2, 0.0)) - off[:, 2])
+        return np.stack(need)
+
+    def _foot_path(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """At stride fractions ``u`` (0 = initial contact, 0.6 = toe-off): the ankle's forward
+        position relative to the pelvis (m), its lift above the ground (m) and the foot pitch
+        (rad, toes down).  The foot pitches as sin² of the swing fraction, so it leaves and meets
+        the ground turning at a clear rate, as a foot does at toe-off and contact."""
+        swing = u >= 0.6
+        sw = np.clip((u - 0.6) / 0.4, 0.0, 1.0)
+        smooth = sw ** 3 * (sw * (6.0 * sw - 15.0) + 10.0)
+        rel_x = np.where(swing, self._stride * smooth - self._stride * (u - 0.3), self._stride * (0.3 - u))
+        lift = np.where(swing, self._lift * np.sin(math.pi * sw) ** 4, 0.0)
+        pitch = np.where(swing, self._toe_pitch * np.sin(math.pi * sw) ** 2, 0.0)
+        return rel_x, lift, pitch
+
+    # --- countermovement jumps -------------------------------------------------------------------
+    @property
+    def _v0(self) -> float:
+        return math.sqrt(2.0 * GRAVITY * self.jump_height_m)
+
+    @property
+    def flight_time_s(self) -> float:
+        """True flight time of each simulated jump (s): ``2 v0 / g``."""
+        return 2.0 * self._v0 / GRAVITY if self.motion == "cmj" else 0.0
+
+    def _jump_height_curve(self, c: np.ndarray) -> np.ndarray:
+        """Pelvis height relative to standing (m) at cycle times ``c`` (s): a quintic dip-and-push
+        ending at take-off with velocity v0, a ballistic flight, a quintic landing back to stand."""
+        v0, e, g = self._v0, CMJ_TAKEOFF_DROP_M, GRAVITY
+        t_to = CMJ_STAND_S + CMJ_PUSH_S
+        t_land = t_to + self.flight_time_s
+        y = np.zeros_like(c)
+        push = (c >= CMJ_STAND_S) & (c < t_to)
+        sp = (c[push] - CMJ_STAND_S) / CMJ_PUSH_S  # y(0)=y'(0)=y''(0)=0, y(1)=−e, y'(1)=v0·T, y''(1)=0
+        a = np.linalg.solve(np.array([[1, 1, 1], [3, 4, 5], [6, 12, 20]], float), np.array([-e, v0 * CMJ_PUSH_S, 0.0]))
+        y[push] = a[0] * sp ** 3 + a[1] * sp ** 4 + a[2] * sp ** 5
+        fly = (c >= t_to) & (c < t_land)
+        tau = c[fly] - t_to
+        y[fly] = -e + v0 * tau - 0.5 * g * tau ** 2
+        land = (c >= t_land) & (c < t_land + CMJ_LAND_S)
+        tl = c[land] - t_land  # an impact (upward acceleration 2·v0/T), the knees absorb it, then back up to standing
+        sl = tl / CMJ_LAND_S
+        y[land] = -e * (1.0 - sl ** 3 * (sl * (6.0 * sl - 15.0) + 10.0)) - v0 * tl * np.exp(-tl / CMJ_LAND_TAU_S)
+        return y
+
+    def jump_events(self, duration_s: float) -> dict[str, np.ndarray]:
+        """True take-off and landing times (s) of the jumps up to ``duration_s``."""
+        if self.motion != "cmj":
+            return {"takeoff": np.empty(0), "landing": np.empty(0)}
+        start = self.n_pose_s + RAMP_S
+        k = np.arange(0, int(duration_s / CMJ_PERIOD_S) + 2)
+        takeoff = start + k * CMJ_PERIOD_S + CMJ_STAND_S + CMJ_PUSH_S
+        landing = takeoff + self.flight_time_s
+        keep = landing <= duration_s
+        return {"takeoff": takeoff[keep], "landing": landing[keep]}
+
+    def _jump_targets(self, tau: np.ndarray, env, steady: bool) -> tuple[np.ndarray, np.ndarray, list]:
+        """As :meth:`_walk_targets` for jumps in place: the feet stay planted while the pelvis is
+        below the take-off height and rise with it in flight (foot flat)."""
+        c = np.mod(np.maximum(tau - RAMP_S, 0.0), CMJ_PERIOD_S) if not steady else np.mod(tau - RAMP_S, CMJ_PERIOD_S)
+        y = np.where(tau >= RAMP_S, self._jump_height_curve(c), 0.0)
+        gait = np.zeros(tau.shape + (3,))
+        gait[:, 2] = self._root_height + y
+        t_to = CMJ_STAND_S + CMJ_PUSH_S
+        airborne = (c >= t_to) & (c < t_to + self.flight_time_s) & (tau >= RAMP_S)
+        x = np.clip(np.minimum(c - t_to, t_to + self.flight_time_s - c) / CMJ_FOOT_LAG_S, 0.0, 1.0)
+        lift = np.where(airborne, np.maximum(y + CMJ_TAKEOFF_DROP_M, 0.0) * x * x * (3.0 - 2.0 * x), 0.0)
+        legs = []
+        for thigh, shank, foot, _, _ in self._legs:
+            stand = self._offsets[thigh] + self._offsets[shank] + self._offsets[foot]  # N-pose ankle, pelvis frame
+            ankle = np.zeros(tau.shape + (3,))
+            ankle[:, 0], ankle[:, 1] = stand[0], stand[1]
+            ankle[:, 2] = self._root_height + stand[2] + lift
+            legs.append((ankle, np.zeros(tau.shape), np.zeros(tau.shape)))
+        return gait, gait, legs
 
     def _walk_targets(self, tau: np.ndarray, env, steady: bool) -> tuple[np.ndarray, np.ndarray, list]:
         """Heading-frame pelvis position actually taken (blended in by ``env``, (T, 3)), the
@@ -330,7 +460,8 @@ class SuitSimulator:
         gait = np.empty(tau.shape + (3,))
         gait[:, 0] = self._stride * f * travel
         gait[:, 1] = 0.0085 * self.model.height_m * np.sin(phi)  # lateral sway over the stance foot
-        gait[:, 2] = self._root_height + self._pelvis_drop + self._bob * np.cos(2.0 * (phi - 0.6 * math.pi))
+        gait[:, 2] = self._hip_coef[0] + sum(self._hip_coef[2 * h - 1] * np.cos(h * phi) + self._hip_coef[2 * h] * np.sin(h * phi)
+                                             for h in range(1, HIP_HARMONICS + 1))
         if steady:
             pelvis = gait
         else:
@@ -340,16 +471,12 @@ class SuitSimulator:
         legs = []
         for _, _, _, sign, shift in self._legs:
             u = np.mod((phi + shift) / (2.0 * math.pi), 1.0)  # stride fraction, 0 = heel strike
-            swing = u >= 0.6
-            sw = np.clip((u - 0.6) / 0.4, 0.0, 1.0)
-            smooth = sw ** 3 * (sw * (6.0 * sw - 15.0) + 10.0)
-            rel_x = np.where(swing, self._stride * smooth - self._stride * (u - 0.3), self._stride * (0.3 - u))
-            bump = np.where(swing, np.sin(math.pi * sw) ** 4, 0.0)
+            rel_x, lift, pitch = self._foot_path(u)
             ankle = np.empty(tau.shape + (3,))
             ankle[:, 0] = gait[:, 0] + rel_x
             ankle[:, 1] = self._hip_y[sign]
-            ankle[:, 2] = self._ankle_z + self._lift * bump
-            legs.append((ankle, self._toe_pitch * bump))
+            ankle[:, 2] = self._ankle_z + lift
+            legs.append((ankle, pitch, np.sin(math.pi * np.clip((u - 0.6) / 0.4, 0.0, 1.0)) ** 2))
         return pelvis, gait, legs
 
     def _leg_ik(self, q: np.ndarray, env, steady: bool, gait_world: np.ndarray, legs: list) -> None:
@@ -360,12 +487,18 @@ class SuitSimulator:
         q_root = q[:, 0]
         r_root = _matrix(q_root)
         reach = self._l1 + self._l2
-        for (thigh, shank, foot, sign, _), (ankle_h, pitch) in zip(self._legs, legs):
+        for (thigh, shank, foot, sign, _), (ankle_h, pitch, swing) in zip(self._legs, legs):
             hip = gait_world + r_root @ self._offsets[thigh]
             d = (np.swapaxes(r_root, -1, -2) @ ((ankle_h @ r_h.T) - hip)[..., None])[..., 0]  # pelvis frame
             length = np.linalg.norm(d, axis=-1, keepdims=True)
             dn = d / length
-            length = np.clip(length, abs(self._l1 - self._l2) + 1e-6, reach)
+            # out of reach (mid-swing): the slack reach − length is floored smoothly (knee ≥ ~16°),
+            # so the knee angle, which goes as √slack, never moves abruptly
+            slack = reach - length
+            s_min, eps = reach * (1.0 - math.cos(math.radians(8.0))), 5e-3
+            floored = 0.5 * (slack + s_min + np.sqrt((slack - s_min) ** 2 + eps ** 2))
+            slack = slack + swing[:, None] * (floored - slack)  # swing only: a stance foot stays exactly planted
+            length = np.maximum(reach - slack, abs(self._l1 - self._l2) + 1e-6)
             k = y_axis - np.sum(dn * y_axis, axis=-1, keepdims=True) * dn  # knee axis ⊥ hip-ankle line
             k /= np.linalg.norm(k, axis=-1, keepdims=True)
             cos_a = np.clip((self._l1 ** 2 + length ** 2 - self._l2 ** 2) / (2.0 * self._l1 * length), -1.0, 1.0)
@@ -415,7 +548,8 @@ class SuitSimulator:
             q[:, level] = quat.multiply(q[:, self._parent[level]], rel[:, level])
         pos = np.empty(rel.shape[:-1] + (3,))
         if self._legs:
-            pelvis_h, gait_h, legs = self._walk_targets(tau, env, steady)
+            targets = self._jump_targets if self.motion == "cmj" else self._walk_targets
+            pelvis_h, gait_h, legs = targets(tau, env, steady)
             r_h = quat.to_matrix(self._q_heading)
             pos[:, 0] = pelvis_h @ r_h.T
             self._leg_ik(q, env, steady, gait_h @ r_h.T, legs)
@@ -433,6 +567,45 @@ class SuitSimulator:
         if anchored and self._anchor is not None:
             pos += (self._anchor - pos[:, self._anchor_index])[:, None, :]
         return q, r, pos
+
+    # --- ground truth ----------------------------------------------------------------------------
+    def pelvis_position(self, t: np.ndarray) -> np.ndarray:
+        """True pelvis (root) positions (T, 3) m, earth frame, at times ``t`` s."""
+        return self._pose(np.asarray(t, dtype=float))[2][:, 0]
+
+    def gait_events(self, duration_s: float) -> dict[str, dict[str, np.ndarray]]:
+        """True foot contact events of the walk up to ``duration_s``: ``{"foot_l": {"ic": times,
+        "to": times}, ...}`` (s). Initial contact is at stride fraction 0, toe-off at 0.6; only
+        events of the steady gait (after the blend from the starting pose) are listed."""
+        if not self._legs:
+            return {}
+        f = self._freq
+        start = self.n_pose_s + RAMP_S
+        out = {}
+        for (_, _, foot, _, shift) in self._legs:
+            name = self.segments[foot]
+            events = {}
+            for key, frac in (("ic", 0.0), ("to", 0.6)):
+                k = np.arange(0, int(duration_s * f) + 2)
+                times = self.n_pose_s + (k + frac - shift / (2.0 * math.pi)) / f
+                events[key] = times[(times >= start) & (times <= duration_s)]
+            out[name] = events
+        return out
+
+    @property
+    def stride_length_m(self) -> float:
+        """True stride length of the walk (m); 0 for other motions."""
+        return float(self._stride) if self._legs else 0.0
+
+    @property
+    def cadence_spm(self) -> float:
+        """True cadence (steps per minute) of an alternating motion."""
+        return 120.0 * self._freq
+
+    @property
+    def speed_m_s(self) -> float:
+        """True forward speed (m/s) of the steady motion."""
+        return float(self._stride * self._freq) if self._legs else float(self._speed)
 
     # --- streaming ---------------------------------------------------------------------------
     def _clean(self, k: np.ndarray) -> np.ndarray:

@@ -39,6 +39,7 @@ import numpy as np
 
 from server.offline.magnetic import (MAG_DIP_MAX_RATE, MAG_DIP_TOLERANCE_DEG, MAG_NORM_TOLERANCE,
                                      magnetic_disturbance, sensor_ups)
+from server.offline import gait_report
 from server.session import load
 from server.session.store import FileVersionCache
 
@@ -125,10 +126,12 @@ class Analysis:
     notes: list[str] = field(default_factory=list)
     frames: FrameSeries | None = None
     conventions: dict[str, str] = field(default_factory=dict)  # joint → its angle convention
+    gait: dict[str, Any] | None = None  # server.offline.gait_report.gait_section
     # series for the plots (not in the JSON)
     _t: np.ndarray | None = None
     _angles: dict[str, tuple[list[str], np.ndarray]] | None = None
     _mag: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None
+    _gait_plot: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {k: v for k, v in asdict(self).items() if not k.startswith("_")}
@@ -437,8 +440,9 @@ def analyze(path: Path) -> Analysis:
     all_t = [s.time_s for s in data.segments.values() if len(s.time_s)]
     duration = float(max(x[-1] for x in all_t) - min(x[0] for x in all_t)) if all_t else 0.0
     labels = {k: v for k, v in data.metadata.get("bodycap.labels", {}).items() if v}
+    gait, gait_plot = gait_report.gait_section(data, series, angles, t)
     return Analysis(path.stem, data.suit, duration, data.complete, source, joints, segs, labels, notes,
-                    info, conventions, _t=t, _angles=angles, _mag=mag_series)
+                    info, conventions, gait, _t=t, _angles=angles, _mag=mag_series, _gait_plot=gait_plot)
 
 
 _summary_cache = FileVersionCache()
@@ -554,6 +558,7 @@ def write_report(path: Path, out_dir: Path | None = None) -> dict[str, Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     a = analyze(path)
     joints_csv, segments_csv = write_csv(a, out_dir)
+    gait_csv, gait_html = gait_report.write_csv(a.gait or {}, out_dir), gait_report.html_section(a.gait or {}, gait_report.plots(a))
     plots = _plots(a)
     labels = ", ".join(f"{k}: {html.escape(v)}" for k, v in a.labels.items()) or "—"
     notes = "".join(f"<li>{html.escape(n)}</li>" for n in a.notes if not n.startswith("frames: "))
@@ -586,8 +591,9 @@ Frame gaps: runs of frames of the uniform series in which the segment had no dat
 Magnetic disturbance: |field| off the session median by more than {MAG_NORM_TOLERANCE:.0%}, or, while the sensor
 turns slower than {MAG_DIP_MAX_RATE:g} rad/s, the dip angle (field vs the horizontal plane of the filter's
 gyroscope + accelerometer inclination) off its median by more than {MAG_DIP_TOLERANCE_DEG:g}°.</p>
+{gait_html}
 <h2>Plots</h2>{figures}
 </body></html>"""
     report = out_dir / "report.html"
     report.write_text(page, encoding="utf-8")
-    return {"html": report, "joints_csv": joints_csv, "segments_csv": segments_csv}
+    return {"html": report, "joints_csv": joints_csv, "segments_csv": segments_csv} | {p.stem + "_csv": p for p in gait_csv}

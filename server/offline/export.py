@@ -400,12 +400,19 @@ def export_session(path: Path, fmt: str, out: Path, preset: str | None = None, *
         meta["calibration_rows"] = cal_note
     if series.no_data:
         meta["segments_without_data"] = " ".join(series.no_data)
+    root = None
+    if fmt in ("bvh", "c3d"):
+        from skeleton.translation import root_from_orientations
+
+        tr = root_from_orientations(model, t, q, series.rate_hz)
+        root = tr.root if tr.available else None
+        notes.append(f"root: {tr.note}")
     files = [out]
     if fmt == "csv":
         angles = _joint_angles_masked(model, q, status)
         writers.write_csv(out, rel, q, angles, status=status, metadata=meta)
     elif fmt == "bvh":
-        writers.write_bvh(out, model, q, series.rate_hz)
+        writers.write_bvh(out, model, q, series.rate_hz, root_positions=root)
         files.append(_companion(out, ".status.csv"))
         writers.write_status(files[-1], rel, status, metadata=meta)
     elif fmt == "c3d":
@@ -414,7 +421,7 @@ def export_session(path: Path, fmt: str, out: Path, preset: str | None = None, *
         # an event up to one frame before the first row (the calibration that starts it) is at 0
         events = [(max(0.0, et - t[0]), kind, desc) for et, kind, desc in series.events
                   if t[0] - 1.5 / series.rate_hz <= et <= t[-1]]
-        write_c3d(out, model, q, series.rate_hz, status=status, events=events,
+        write_c3d(out, model, q, series.rate_hz, status=status, events=events, root_positions=root,
                   metadata={k: v for k, v in meta.items() if k in ("source", "resampled", "quaternion_frame", "rows",
                                                                     "session", "body_model", "status")})
     else:

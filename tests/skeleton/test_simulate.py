@@ -113,8 +113,8 @@ def test_walking_has_a_normal_gait_pattern(model):
     steady = t > 5.0
     knee = ja["knee_l"].degrees[steady, 0]
     hip = ja["hip_r"].degrees[steady, 0]
-    assert 5.0 < knee.min() < 20.0 and 55.0 < knee.max() < 70.0
-    assert -15.0 < hip.min() < -5.0 and 30.0 < hip.max() < 45.0
+    assert 0.0 < knee.min() < 20.0 and 50.0 < knee.max() < 70.0  # a near-straight stance knee, a ~60° swing peak
+    assert -25.0 < hip.min() < -10.0 and 25.0 < hip.max() < 40.0
     assert np.all(ja["knee_l"].degrees[t < 3.0] == pytest.approx(0.0, abs=1e-9))  # the N-pose first
 
 
