@@ -205,7 +205,7 @@ class BodyModel(BaseModel):
 
     def scaled(self, height_m: float) -> "BodyModel":
         """The same model for a subject ``height_m`` tall (every length in proportion)."""
-        height_m = _check_height(height_m)
+        height_m = check_height(height_m)
         k = height_m / self.height_m
         segs = []
         for s in self.segments:
@@ -219,7 +219,9 @@ class BodyModel(BaseModel):
         return self.model_dump(mode="json", exclude_none=True)
 
 
-def _check_height(height_m: Any) -> float:
+def check_height(height_m: Any) -> float:
+    """``height_m`` as a float if it is a subject height this package scales to, else
+    :class:`BodyModelError` (a ``ValueError``) saying why — the one check the runtime and the API use."""
     try:
         h = float(height_m)
     except (TypeError, ValueError):
@@ -304,5 +306,5 @@ def load_preset(name: str, height_m: float = 1.75) -> BodyModel:
     ``height_m`` tall; every length is proportional to ``height_m``."""
     if name not in PRESETS:
         raise BodyModelError(f"unknown body model preset {name!r}; choose one of {', '.join(PRESETS)}")
-    height_m = _check_height(height_m)
+    height_m = check_height(height_m)
     return load_model(PRESET_DIR / f"{name}.json").scaled(height_m)

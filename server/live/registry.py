@@ -34,7 +34,7 @@ import numpy as np
 
 import estimators
 import skeleton
-from skeleton.model import MAX_HEIGHT_M, MIN_HEIGHT_M
+from skeleton.model import check_height
 from server.interface import UnknownSuit
 from server.live.clock import ClockAligner
 from server.live.config import HEADING_UNOBSERVED_S, PROBATION_EVICT_S, PROBATION_SAMPLES, RATE_WINDOW_S, \
@@ -333,12 +333,7 @@ class Registry:
 
     def set_body(self, suit: str, preset: str, height_m: float) -> None:
         """Change a suit's body model; a different preset drops its calibration."""
-        try:
-            height = float(height_m)
-        except (TypeError, ValueError):
-            raise ValueError(f"height must be a number of metres, got {height_m!r}") from None
-        if not (MIN_HEIGHT_M <= height <= MAX_HEIGHT_M):
-            raise ValueError(f"height {height} m is outside {MIN_HEIGHT_M:g}–{MAX_HEIGHT_M:g} m")
+        height = check_height(height_m)
         with self.lock:
             s = self.require(suit)
             try:

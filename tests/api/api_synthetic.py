@@ -18,10 +18,11 @@ import time
 from typing import Callable, get_args
 
 from server.interface import CalibrationRefused, FrameListener, UnknownSuit
-from server.schemas import (MAX_HEIGHT_M, MIN_HEIGHT_M, CalibrationPose, CalibrationReport, Directory,
+from server.schemas import (CalibrationPose, CalibrationReport, Directory,
                             DirectoryServer, DirectorySuit, JointAngles,
                             SegmentCalibrationQuality, SegmentPose, SegmentStats, SkeletonFrame, SuitStatus)
 from skeleton import PRESETS
+from skeleton.model import check_height
 
 SEGMENTS = ("pelvis", "torso", "head", "upper_arm_l", "upper_arm_r", "forearm_l", "forearm_r",
             "hand_l", "hand_r", "thigh_l", "thigh_r", "shank_l", "shank_r", "foot_l", "foot_r")
@@ -144,12 +145,7 @@ class SyntheticView:
         return self._body[suit]
 
     def set_body(self, suit: str, preset: str, height_m: float) -> None:
-        try:
-            height = float(height_m)
-        except (TypeError, ValueError):
-            raise ValueError(f"height must be a number of metres, got {height_m!r}") from None
-        if not (MIN_HEIGHT_M <= height <= MAX_HEIGHT_M):
-            raise ValueError(f"height {height} m is outside {MIN_HEIGHT_M:g}–{MAX_HEIGHT_M:g} m")
+        height = check_height(height_m)
         self._check(suit)
         if preset not in PRESETS:
             raise ValueError(f"unknown body model preset {preset!r}; use one of {', '.join(PRESETS)}")

@@ -10,46 +10,11 @@ import pytest
 from mcap.reader import make_reader
 
 from api import HttpServer, create_app
-from server.interface import UnknownSuit
 from server.offline.service import RecordedSessions
 from server.session.recorder import Recorder
 
+from tests.sessions.api_helpers import ADMIN, IdleRuntime
 from tests.sessions.helpers import feed, wait_for
-
-ADMIN = {"Authorization": "Bearer admin-secret"}
-
-
-class IdleRuntime:
-    """A runtime view whose suits stream nothing (the sessions API only asks whether a suit exists)."""
-
-    def __init__(self, known=("s1", "s2")):
-        self.known = set(known)
-
-    def suits(self):
-        return []
-
-    def suit(self, suit):
-        if suit not in self.known:
-            raise UnknownSuit(suit)
-        return None
-
-    def latest_frame(self, suit):
-        raise UnknownSuit(suit)
-
-    def add_frame_listener(self, listener):
-        return lambda: None
-
-    def calibrate(self, suit, pose):
-        raise UnknownSuit(suit)
-
-    def body(self, suit):
-        raise UnknownSuit(suit)
-
-    def set_body(self, suit, preset, height_m):
-        raise UnknownSuit(suit)
-
-    def metrics(self):
-        return {}
 
 
 @pytest.fixture
