@@ -621,20 +621,9 @@ class FilterBank:
         omega = gyr - b
         q = quat.multiply(q, quat.exp_map(omega * dt[:, None]))
         G = -R * dt[:, None, None]  # ∂δθ/∂δb (earth-frame attitude error)
-        A = P[:, :3, :3]
-        B = P[:, :3, 3:]
-        C = P[:, 3:, 3:]
-        GC = G @ C
-        A_new = A + G @ np.swapaxes(B, 1, 2) + B @ np.swapaxes(G, 1, 2) + GC @ np.swapaxes(G, 1, 2)
-        B_new = B + GC
         qa = p("gyr_noise") ** 2 * scale_proc
         qb = p("bias_walk") ** 2 * scale_proc if self.params.estimate_bias else 0.0
-        eye3 = np.eye(3)
-        P = np.empty((k, 6, 6))
-        P[:, :3, :3] = A_new + np.asarray(qa)[..., None, None] * eye3
-        P[:, :3, 3:] = B_new
-        P[:, 3:, :3] = np.swapaxes(B_new, 1, 2)
-        P[:, 3:, 3:] = C + np.asarray(qb)[..., None, None] * eye3
+        P = self._propagate(P, G, qa, qb)
 
         bias_keep = 1.0 if self.params.estimate_bias else 0.0
         # stage 1: accelerometer, tilt only (eqs. 14, 17-20): innovation = horizontal part of
