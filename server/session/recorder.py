@@ -653,16 +653,18 @@ class Recorder:
             if s.state != "failed":
                 s.state = "finished"
             s.end_ns = s.writer.last_ns if s.writer else None
+            if s.state == "finished":
+                # what the writer counted is the file's info: handed to the store's cache before
+                # the session leaves this recorder, so no listing in between reads the file
+                try:
+                    info = s.info()
+                    info.size_bytes = s.path.stat().st_size
+                    store.remember_info(s.path, info)
+                except OSError:
+                    pass
             self._active.pop(suit, None)
             if s.error is None:  # the file answers for it from now on
                 self._sessions.pop(s.id, None)
-        if s.state == "finished":  # what the writer counted is the file's info: no read needed
-            try:
-                info = s.info()
-                info.size_bytes = s.path.stat().st_size
-                store.remember_info(s.path, info)
-            except OSError:
-                pass
         log.info("session %s ended (%s)", s.id, reason)
 
     def _tick(self, now: float) -> None:
