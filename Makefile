@@ -37,6 +37,11 @@ bench: $(STAMP)
 reliability: $(STAMP)  # the whole reliability suite at full size (docs/reliability.md); `make test` runs its fast subset
 	BODYCAP_RELIABILITY=full $(PY) -m pytest -q -s tests/reliability
 
+.PHONY: soak
+SOAK_S ?= 1800
+soak: $(STAMP)  # 20 recording suits, API and 50 stream clients for SOAK_S seconds (docs/reliability.md); not in CI
+	BODYCAP_SOAK_S=$(SOAK_S) $(PY) -m pytest -q -s tests/reliability/test_soak.py
+
 clean-venv:
 	rm -rf $(VENV)
 
