@@ -11,13 +11,17 @@ from api.metrics import render
 
 router = APIRouter(tags=["metrics"])
 
+# errors are JSON bodies although the metrics themselves are text: say so in the OpenAPI document
+_ERRORS = {code: {**spec, "content": {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorBody"}}}}
+           for code, spec in ERR_READ.items()}
+
 
 class PrometheusText(PlainTextResponse):
     media_type = "text/plain; version=0.0.4; charset=utf-8"
 
 
 @router.get("/metrics", response_class=PrometheusText, dependencies=[Depends(require_read)],
-            responses=ERR_READ, summary="Prometheus metrics (text format 0.0.4)")
+            responses=_ERRORS, summary="Prometheus metrics (text format 0.0.4)")
 async def metrics(request: Request, view: View, hub: Hub) -> PrometheusText:
     runtime = dict(view.metrics())
     sessions = request.app.state.sessions

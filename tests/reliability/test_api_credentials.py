@@ -27,9 +27,8 @@ ADMIN = "reliability-admin-token"
 READ = "reliability-read-token"
 EXAMPLES = 100 if FULL else 5
 # Findings reported and not yet fixed, each (method path, schemathesis message): kept out of the
-# verdict but counted and printed.  /metrics documents only its text/plain body, while its 401/403
-# answers are JSON error bodies (docs/reliability.md).
-KNOWN = {("GET /metrics", "Undocumented Content-Type")}
+# verdict but counted and printed.  None open.
+KNOWN: set[tuple[str, str]] = set()
 LEVELS = {"none": {}, "read": {"Authorization": f"Bearer {READ}"}, "admin": {"Authorization": f"Bearer {ADMIN}"}}
 
 
