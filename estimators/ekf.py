@@ -259,7 +259,6 @@ class TwoStageEKF:
 
     def _update_python(self, gyr, acc, mag=None, dt: float | None = None) -> np.ndarray:
         s = self._state
-        p = self.params
         gx, gy, gz = (float(v) for v in gyr)
         ax, ay, az = (float(v) for v in acc)
         dt = 1.0 / self.rate_hz if dt is None else float(dt)

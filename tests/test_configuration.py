@@ -80,7 +80,7 @@ def test_config_file_named_by_the_environment_and_key_value_tables(tmp_path, mon
     args = resolved()
     assert args.suit_preset == ["broad=arm"]
     assert args.filter_param == ["acc_tau=2.5", "estimate_bias=false"]
-    from server.commands.serve import tuning_config
+    from server.commands.serve_options import tuning_config
 
     assert tuning_config(args)["filter_params"] == {"acc_tau": 2.5, "estimate_bias": False}
 

@@ -185,3 +185,35 @@ def test_no_file_cites_a_path_outside_the_repository():
            for name, text in _tracked_text_files()
            for i, line in enumerate(text.splitlines(), 1) if _OUTSIDE.search(line)]
     assert bad == []
+
+
+def test_no_import_cycles_between_modules():
+    """No module imports, even lazily, a module that imports it back (directly or around a loop)."""
+    files = [f for p in ("estimators", "skeleton", "server", "api", "clients") for f in _modules(p)]
+    name_of = {".".join(f.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__"): f for f in files}
+    graph = {}
+    for name, f in name_of.items():
+        deps = set()
+        for imp in _imports(f):
+            while imp and imp not in name_of:
+                imp = imp.rpartition(".")[0]
+            if imp and imp != name and not name.startswith(imp + ".") and not name_of[imp].name == "__init__.py":
+                deps.add(imp)
+        graph[name] = deps
+    cycles, state = [], {}
+
+    def visit(node, stack):
+        state[node] = 1
+        stack.append(node)
+        for dep in sorted(graph[node]):
+            if state.get(dep) == 1:
+                cycles.append(" -> ".join(stack[stack.index(dep):] + [dep]))
+            elif dep not in state:
+                visit(dep, stack)
+        stack.pop()
+        state[node] = 2
+
+    for node in sorted(graph):
+        if node not in state:
+            visit(node, [])
+    assert cycles == []

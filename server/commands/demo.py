@@ -22,7 +22,8 @@ import time
 from pathlib import Path
 
 from server.protocol import zenoh_config
-from server.commands.serve import add_server_arguments, install_stop_signals, parse_http, run_server
+from server.commands.serve import install_stop_signals, run_server
+from server.commands.serve_options import add_server_arguments, parse_http
 
 DEMO_SUIT = "demo"
 

@@ -136,7 +136,7 @@ def defer_defaults(parser: argparse.ArgumentParser) -> None:
 @cache
 def serve_model() -> type[BaseSettings]:
     """The settings model of ``bodycap serve``."""
-    from server.commands.serve import add_server_arguments
+    from server.commands.serve_options import add_server_arguments
 
     parser = argparse.ArgumentParser(add_help=False)
     add_server_arguments(parser)

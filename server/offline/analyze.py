@@ -27,10 +27,8 @@ without data), and magnetic disturbance (:func:`server.offline.magnetic.magnetic
 
 from __future__ import annotations
 
-import base64
 import csv
 import html
-import io
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,7 +37,7 @@ import numpy as np
 
 from server.offline.magnetic import (MAG_DIP_MAX_RATE, MAG_DIP_TOLERANCE_DEG, MAG_NORM_TOLERANCE,
                                      magnetic_disturbance, sensor_ups)
-from server.offline import gait_report
+from server.offline import figures, gait_report
 from server.session import load
 from server.session.store import FileVersionCache
 
@@ -476,15 +474,6 @@ def _cell(v):
     return v
 
 
-def _png(fig) -> str:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
-    import matplotlib.pyplot as plt
-
-    plt.close(fig)
-    return base64.b64encode(buf.getvalue()).decode()
-
-
 def _plots(a: Analysis) -> list[tuple[str, str]]:
     import matplotlib
 
@@ -509,7 +498,7 @@ def _plots(a: Analysis) -> list[tuple[str, str]]:
             ax.axis("off")
         for ax in axes[-1]:
             ax.set_xlabel("time (s)")
-        plots.append(("Joint angles", _png(fig)))
+        plots.append(("Joint angles", figures.png(fig)))
         rom = [(f"{s.joint} {s.angle}", s.range_of_motion_deg) for s in a.joints]
         if rom:
             fig, ax = plt.subplots(figsize=(12, max(3, 0.22 * len(rom))))
@@ -517,7 +506,7 @@ def _plots(a: Analysis) -> list[tuple[str, str]]:
             ax.set_xlabel("range of motion (deg)")
             ax.invert_yaxis()
             ax.tick_params(axis="y", labelsize=7)
-            plots.append(("Range of motion", _png(fig)))
+            plots.append(("Range of motion", figures.png(fig)))
     if a._mag:
         fig, ax = plt.subplots(figsize=(12, 3.5))
         t0 = min(v[0][0] for v in a._mag.values())
@@ -529,7 +518,7 @@ def _plots(a: Analysis) -> list[tuple[str, str]]:
         ax.set_xlabel("time (s)")
         ax.set_ylabel("|mag| / median")
         ax.legend(fontsize=6, ncol=5)
-        plots.append((f"Magnetic field magnitude (dots: disturbance flags; band: ±{MAG_NORM_TOLERANCE:.0%})", _png(fig)))
+        plots.append((f"Magnetic field magnitude (dots: disturbance flags; band: ±{MAG_NORM_TOLERANCE:.0%})", figures.png(fig)))
     if a.segments:
         fig, ax = plt.subplots(figsize=(12, 3))
         names = [s.segment for s in a.segments]
@@ -539,7 +528,7 @@ def _plots(a: Analysis) -> list[tuple[str, str]]:
         ax.set_ylabel("% of samples")
         ax.legend(fontsize=8)
         ax.tick_params(axis="x", rotation=45, labelsize=8)
-        plots.append(("Data quality per segment", _png(fig)))
+        plots.append(("Data quality per segment", figures.png(fig)))
     return plots
 
 

@@ -172,7 +172,7 @@ def plots(a) -> list[tuple[str, str]]:
     (``a``: a ``server.offline.analyze.Analysis``)."""
     import matplotlib.pyplot as plt
 
-    from server.offline.analyze import _png
+    from server.offline.figures import png
 
     section, plot_data, angles = a.gait or {}, a._gait_plot or {}, a._angles or {}
     angle_t = a._t if a._t is not None else np.zeros(0)
@@ -194,7 +194,7 @@ def plots(a) -> list[tuple[str, str]]:
             ax.set_xlabel("% gait cycle")
             ax.set_ylabel("deg")
             ax.legend(fontsize=7)
-        out.append(("gait-cycle-normalised angles (mean ± SD)", _png(fig)))
+        out.append(("gait-cycle-normalised angles (mean ± SD)", png(fig)))
     events = plot_data.get("events") or {}
     if events and len(angle_t):
         fig, ax = plt.subplots(figsize=(13, 3))
@@ -212,5 +212,5 @@ def plots(a) -> list[tuple[str, str]]:
         ax.set_ylabel("deg")
         ax.set_title("knee flexion with initial contacts (solid) and toe-offs (dotted)")
         ax.legend(fontsize=7)
-        out.append(("gait events", _png(fig)))
+        out.append(("gait events", png(fig)))
     return out
