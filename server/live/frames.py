@@ -559,13 +559,8 @@ class FrameAssembler:
         """The template and the columns of the flat angle table for one set of allowed joints."""
         plan = self._plans.get(allowed)
         if plan is None:
-            chosen, cols, start = [], [], 0
-            for j, w in zip(self._joints, self._widths):
-                if j.name in allowed:
-                    chosen.append((j.name, j.convention, tuple(j.names)))
-                    cols.extend(range(start, start + w))
-                start += w
-            plan = (self._encoder.template(tuple(chosen)), np.array(cols, dtype=np.intp))
+            chosen, cols = self._joint_table(allowed)
+            plan = (self._encoder.template(chosen), cols)
             if len(self._plans) < 256:
                 self._plans[allowed] = plan
         return plan
