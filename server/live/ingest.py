@@ -8,8 +8,10 @@ and reason, and dropped: it never reaches the queue, and nothing here ever raise
 Admission (before anything is decoded or any state is made): a node key is taken in only when
 its suit matches the server's ``suits`` expression and the optional ``allowed_suits`` list, its
 segment is a segment of the suit's body model (``expected_segments``, given by the registry),
-and neither ``max_suits`` nor ``max_segments_per_suit`` is reached; else it is counted under its
-reason (``unknown_suit``, ``unknown_segment``, ``suit_cap``, ``segment_cap``, ``bad_key``) in a
+this server owns the suit (``owns``, given by the registry: another server may hold it), and
+neither ``max_suits`` nor ``max_segments_per_suit`` is reached; else it is counted under its
+reason (``unknown_suit``, ``not_owner``, ``unknown_segment``, ``suit_cap``, ``segment_cap``,
+``bad_key``) in a
 bounded table (:class:`IngestCounters`) and dropped.  The first sample of a new matching suit
 admits it, up to the cap.  The queue is bounded in items and bytes (``overload``).
 
@@ -243,7 +245,8 @@ class Ingest:
 
     ``config`` gives the admission rules and caps (default: ``RuntimeConfig(suits=suits)``);
     ``expected_segments(suit)`` the segment names a suit admits (set by the registry; ``None``
-    admits any valid name).
+    admits any valid name); ``owns(suit)`` whether this server owns the suit (``None``: it owns
+    every suit it admits).
     """
 
     def __init__(self, queue: WorkQueue, *, suits: str = "*", config: RuntimeConfig | None = None):
@@ -252,6 +255,7 @@ class Ingest:
         self.config = config if config is not None else RuntimeConfig(suits=suits)
         self.counters = IngestCounters()
         self.expected_segments: Callable[[str], frozenset[str] | None] | None = None
+        self.owns: Callable[[str], bool] | None = None
         self.limited = LogLimiter(log, self.config.cap_log_interval_s)
         self._suit_expr = None if suits == "*" else zenoh.KeyExpr(keys.imu_pattern(suits))
         self._allowed = None if self.config.allowed_suits is None else frozenset(self.config.allowed_suits)
@@ -303,6 +307,8 @@ class Ingest:
             if self._suit_expr is not None and not self._suit_expr.intersects(
                     zenoh.KeyExpr(keys.imu(suit, segment))):
                 return "unknown_suit"
+        if self.owns is not None and not self.owns(suit):
+            return "not_owner"
         expected = self.expected_segments(suit) if self.expected_segments is not None else None
         if expected is not None and segment not in expected:
             return "unknown_segment"

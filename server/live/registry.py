@@ -132,6 +132,11 @@ class Registry:
         """Admit at ``ingest`` the segments of each suit's body model; eviction releases its nodes."""
         self.ingest = ingest
         ingest.expected_segments = self.expected_segments
+        ingest.owns = self.owns
+
+    def owns(self, suit: str) -> bool:
+        """Whether this server owns ``suit`` (always, without ownership on zenoh)."""
+        return self.ownership is None or self.ownership.owns(suit)
 
     def expected_segments(self, suit: str) -> frozenset[str]:
         """The segment names ``suit`` admits: those of its body model (any thread, lock-free reads);

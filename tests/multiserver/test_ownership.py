@@ -156,6 +156,9 @@ def test_overlapping_servers_one_owns_the_other_stands_by_then_takes_over(networ
     seqs = [s for s, _ in observer.snapshot()]
     assert all(y == x + 1 for x, y in zip(seqs, seqs[1:])), "two sequence counters interleaved"
     assert b.runtime.suits() == [] and b.runtime.metrics()["standby_suits"] == 1.0
+    # the standby's refused samples are counted as another server's, not as unknown segments
+    assert wait_until(lambda: b.runtime.ingest.counters.rejected_by_reason().get("not_owner", 0) > 0, 10.0)
+    assert "unknown_segment" not in b.runtime.ingest.counters.rejected_by_reason()
     assert a.runtime.suit("s1").server_id == "srv-a"
     assert {d.suit: d.owner for d in b.runtime.directory().suits} == {"s1": "srv-a"}
     assert wait_until(lambda: a.recorder.list_sessions(), 10.0)
