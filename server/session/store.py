@@ -200,9 +200,11 @@ def list_sessions(sessions_dir: Path, skip: set[str] | frozenset[str] = frozense
     out = []
     seen = []
     for path in d.glob("*.mcap"):
-        if not valid_session_id(path.stem) or path.stem in skip:
+        if not valid_session_id(path.stem):
             continue
-        seen.append(path)
+        seen.append(path)  # skipped ones too: a finished session's info may just have been cached
+        if path.stem in skip:
+            continue
         try:
             out.append(read_session_info(path))
         except FileNotFoundError:  # removed while listing

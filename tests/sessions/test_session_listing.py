@@ -69,3 +69,20 @@ def test_many_finished_files_are_each_read_once_per_version(tmp_path):
         assert store.info_reads() - mid <= 1
         rec.list_sessions()
         assert store.info_reads() - mid <= 1
+
+
+def test_a_listing_that_skips_a_just_finished_file_keeps_its_cached_info(tmp_path):
+    """The race of a listing that still saw the session as recording (and so skipped its file)
+    with the recorder handing the finished file's info to the cache: the info must stay cached."""
+    with Recorder(tmp_path, min_stream_s=0, flush_interval_s=0.05, idle_timeout_s=60) as rec:
+        feed(rec, "done", SEGMENTS15, batches=5, per_batch=10)
+        sid = wait_for(lambda: rec.list_sessions())[0].id
+        rec.stop_session(sid)
+        assert wait_for(lambda: rec.list_sessions()[0].state == "finished")
+    path = tmp_path / f"{sid}.mcap"
+    info = store.read_session_info(path)
+    store.remember_info(path, info)
+    before = store.info_reads()
+    store.list_sessions(tmp_path, skip={sid})  # a listing that takes the session as still recording
+    assert store.read_session_info(path) == info
+    assert store.info_reads() == before, "the cached info of the skipped file was dropped"
