@@ -36,11 +36,16 @@ def bodycap_command(*args: str) -> list[str]:
     return [*base, *args]
 
 
-def spawn(*args: str, log: Path | None = None) -> subprocess.Popen:
+def spawn(*args: str, log: Path | None = None, cwd: Path | None = None) -> subprocess.Popen:
+    """``bodycap ARGS`` as a child process (output to ``log``), run in ``cwd`` (default: the repo)."""
     env = dict(os.environ)
     env["PYTHONPATH"] = str(REPO) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    out = open(log, "wb") if log is not None else subprocess.DEVNULL
-    return subprocess.Popen(bodycap_command(*args), cwd=REPO, env=env, stdout=out, stderr=subprocess.STDOUT)
+    if log is None:
+        return subprocess.Popen(bodycap_command(*args), cwd=cwd or REPO, env=env, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.STDOUT)
+    with open(log, "wb") as out:  # the child keeps its own descriptor
+        return subprocess.Popen(bodycap_command(*args), cwd=cwd or REPO, env=env, stdout=out,
+                                stderr=subprocess.STDOUT)
 
 
 def stop(proc: subprocess.Popen, sig: int = signal.SIGTERM, timeout: float = 10.0) -> int:

@@ -4,12 +4,10 @@ process, calibrated during its N-pose, printing a live status, and gone cleanly 
 from __future__ import annotations
 
 import json
-import os
 import signal
-import subprocess
 import urllib.request
 
-from pipeline_helpers import REPO, bodycap_command, free_port, wait_until
+from pipeline_helpers import free_port, spawn, stop, wait_until
 
 
 def _get(url: str):
@@ -22,13 +20,8 @@ def _get(url: str):
 
 def test_demo_streams_a_calibrated_suit_records_it_and_exits_cleanly_on_ctrl_c(tmp_path):
     http = free_port()
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(REPO) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    log = open(tmp_path / "demo.log", "wb")
-    demo = subprocess.Popen(
-        bodycap_command("demo", "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}", "--http", f"127.0.0.1:{http}",
-                        "--n-pose-s", "6", "--broad", str(tmp_path / "no-such-dir")),
-        cwd=tmp_path, env=env, stdout=log, stderr=subprocess.STDOUT)
+    demo = spawn("demo", "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}", "--http", f"127.0.0.1:{http}",
+                 "--n-pose-s", "6", "--broad", str(tmp_path / "no-such-dir"), log=tmp_path / "demo.log", cwd=tmp_path)
     try:
         def calibrated():
             suits = _get(f"http://127.0.0.1:{http}/api/v1/suits") or []
@@ -45,13 +38,7 @@ def test_demo_streams_a_calibrated_suit_records_it_and_exits_cleanly_on_ctrl_c(t
         assert wait_until(lambda: "demo: 15/15 ok" in (tmp_path / "demo.log").read_text(errors="replace"), 30.0), \
             "no live status line with the calibrated suit"
     finally:
-        demo.send_signal(signal.SIGINT)
-        try:
-            rc = demo.wait(20)  # a clean exit on Ctrl-C within this bound
-        except subprocess.TimeoutExpired:
-            demo.kill()
-            rc = demo.wait()
-        log.close()
+        rc = stop(demo, signal.SIGINT, 20.0)  # a clean exit on Ctrl-C within this bound
     output = (tmp_path / "demo.log").read_text()
     assert rc == 0, output
     assert "demo: 15/15 ok" in output, "a one-line live status is printed"

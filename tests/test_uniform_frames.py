@@ -9,9 +9,7 @@ times and ticked by hand (the frame thread's work without its thread), recording
 
 from __future__ import annotations
 
-import os
 import signal
-import subprocess
 
 import numpy as np
 import pytest
@@ -27,7 +25,7 @@ from server.session import load, reader
 from server.session.recorder import Recorder
 from skeleton.simulate import simulate_suit
 
-from pipeline_helpers import REPO, bodycap_command, free_port, wait_until
+from pipeline_helpers import free_port, spawn, stop, wait_until
 
 RATE = 100.0
 T0 = 1_800_000_000.0  # simulated server time of the first sample
@@ -159,13 +157,8 @@ def test_a_stall_longer_than_one_tick_can_make_up_is_made_up_over_the_next_ticks
 
 def test_a_short_demo_records_frames_on_the_grid(tmp_path):
     http = free_port()
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(REPO) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    log = open(tmp_path / "demo.log", "wb")
-    demo = subprocess.Popen(
-        bodycap_command("demo", "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}", "--http", f"127.0.0.1:{http}",
-                        "--broad", str(tmp_path / "no-such-dir")),
-        cwd=tmp_path, env=env, stdout=log, stderr=subprocess.STDOUT)
+    demo = spawn("demo", "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}", "--http", f"127.0.0.1:{http}",
+                 "--broad", str(tmp_path / "no-such-dir"), log=tmp_path / "demo.log", cwd=tmp_path)
     try:
         def streamed():  # the recorder flushes every second: 3 s of frames in the file
             files = list((tmp_path / "sessions").glob("demo_*.mcap"))
@@ -176,13 +169,7 @@ def test_a_short_demo_records_frames_on_the_grid(tmp_path):
 
         assert wait_until(streamed, 60.0, interval=0.5), (tmp_path / "demo.log").read_text(errors="replace")
     finally:
-        demo.send_signal(signal.SIGINT)
-        try:
-            rc = demo.wait(20)
-        except subprocess.TimeoutExpired:
-            demo.kill()
-            rc = demo.wait()
-        log.close()
+        rc = stop(demo, signal.SIGINT, 20.0)
     assert rc == 0, (tmp_path / "demo.log").read_text(errors="replace")
     (path,) = (tmp_path / "sessions").glob("demo_*.mcap")
     t = skeleton_times(path)
