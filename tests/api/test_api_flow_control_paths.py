@@ -9,15 +9,13 @@ only the newest frame, is cut by the watchdog, and never slows a healthy client.
 from __future__ import annotations
 
 import asyncio
-import base64
 import json
-import os
-import socket
 import time
 
 import pytest
 import websockets
 from api_synthetic import SyntheticView
+from ws_raw import raw_ws_socket
 
 from api import HttpServer, create_app
 
@@ -56,22 +54,6 @@ def _wait_until(predicate, timeout_s: float):
     return bool(predicate())
 
 
-def _stuck_ws_client(port: int) -> socket.socket:
-    """A WebSocket client after the handshake that never reads (a 4 KiB receive buffer)."""
-    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-    sock.connect(("127.0.0.1", port))
-    key = base64.b64encode(os.urandom(16)).decode()
-    sock.sendall((f"GET /api/v1/suits/s1/stream HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n"
-                  f"Upgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
-                  "Sec-WebSocket-Version: 13\r\n\r\n").encode())
-    head = b""
-    while b"\r\n\r\n" not in head:
-        head += sock.recv(1)
-    assert head.startswith(b"HTTP/1.1 101"), head
-    return sock
-
-
 async def _healthy_client(url: str, done, timeout_s: float) -> list[int]:
     """Sequence numbers read until ``done()`` (checked after each frame) or ``timeout_s``."""
     seqs = []
@@ -87,7 +69,7 @@ async def _healthy_client(url: str, done, timeout_s: float) -> list[int]:
 
 def _stuck_client_is_cut_without_slowing_a_healthy_one(server: HttpServer, hub) -> list:
     """Returns the transports the hub found for the stuck client."""
-    stuck = _stuck_ws_client(server.port)
+    stuck = raw_ws_socket(server.port, rcvbuf=4096)
     try:
         assert _wait_until(lambda: hub.client_counts()["ws"] == 1, 5.0)
         transports = [sub.transport for subs in hub.subscribers.values() for sub in subs]

@@ -8,15 +8,14 @@ numbers and frame times (figures of speed and latency are in ``tests/bench/bench
 from __future__ import annotations
 
 import asyncio
-import base64
 import json
-import os
 import socket
 import struct
 import time
 
 import httpx
 import websockets
+from ws_raw import raw_ws_socket
 
 
 def ws_url(server, query=""):
@@ -50,23 +49,6 @@ def wait_until(predicate, timeout=5.0):
             return True
         time.sleep(0.02)
     return predicate()
-
-
-def raw_ws_socket(server, query="", rcvbuf=None):
-    """A WebSocket client socket after the handshake; the caller decides whether it ever reads."""
-    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    if rcvbuf:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
-    sock.connect(("127.0.0.1", server.port))
-    key = base64.b64encode(os.urandom(16)).decode()
-    sock.sendall((f"GET /api/v1/suits/s1/stream{query} HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\n"
-                  f"Upgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
-                  "Sec-WebSocket-Version: 13\r\n\r\n").encode())
-    head = b""
-    while b"\r\n\r\n" not in head:
-        head += sock.recv(1)
-    assert head.startswith(b"HTTP/1.1 101"), head
-    return sock
 
 
 def test_client_that_never_acks_gets_every_frame_in_order(view, serve):
@@ -163,7 +145,7 @@ def test_slow_acknowledging_client_stays_within_250_ms_of_the_newest_frame(view,
 def test_client_that_stops_reading_is_cut_to_newest_then_dropped_without_slowing_others(view, serve):
     server = serve(view, demo=True, stall_timeout_s=1.5)
     hub = server.app.state.hub
-    stuck = raw_ws_socket(server, rcvbuf=4096)  # never reads, never acks
+    stuck = raw_ws_socket(server.port, rcvbuf=4096)  # never reads, never acks
     try:
         frames = asyncio.run(collect(ws_url(server), 300))
         seqs = [f["seq"] for f in frames]
@@ -179,7 +161,7 @@ def test_client_that_stops_reading_is_cut_to_newest_then_dropped_without_slowing
 def test_handler_wakes_up_when_a_client_vanishes(view, serve):
     server = serve(view, demo=True)
     hub = server.app.state.hub
-    sock = raw_ws_socket(server)
+    sock = raw_ws_socket(server.port)
     assert wait_until(lambda: hub.client_counts()["ws"] == 1, 10.0)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
     sock.close()  # RST: no close frame
@@ -189,7 +171,7 @@ def test_handler_wakes_up_when_a_client_vanishes(view, serve):
 def test_shutdown_does_not_wait_on_a_client_that_stopped_reading(view, serve):
     server = serve(view, demo=True, stall_timeout_s=60)
     hub = server.app.state.hub
-    stuck = raw_ws_socket(server, rcvbuf=4096)
+    stuck = raw_ws_socket(server.port, rcvbuf=4096)
     sse = httpx.Client().send(httpx.Client().build_request("GET", server.url + "/api/v1/suits/s1/events"),
                               stream=True)
     try:
