@@ -19,13 +19,14 @@ import shutil
 import subprocess
 import urllib.error
 import urllib.request
-import uuid
 from pathlib import Path
 
 import pytest
 
 from pipeline_helpers import FrameCollector, client_session, free_port, spawn, stop, wait_until
 from reliability_helpers import frame_figures, report
+
+from tests.sessions.api_helpers import tmpfs as mounted_tmpfs
 
 SUIT = "disk"
 SEGMENTS = "pelvis,torso,head,thigh_l,shank_l,thigh_r,shank_r"
@@ -100,27 +101,15 @@ def _reason(error: str) -> str:
     return error[i + 7:i + 90] if i >= 0 else error[:90]
 
 
-def _mount(point: Path, options: str) -> None:
-    done = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(point)], capture_output=True, text=True)
-    if done.returncode != 0:
-        point.rmdir()
-        pytest.skip(f"cannot mount a small tmpfs ({done.stderr.strip() or 'not root'})")
-
-
 def _remount(point: Path, options: str) -> None:
     subprocess.run(["mount", "-o", f"remount,{options}", str(point)], check=True, capture_output=True)
 
 
 @pytest.fixture
 def tmpfs():
-    point = Path("/tmp") / f"bodycap-disk-{uuid.uuid4().hex[:8]}"
-    point.mkdir()
-    _mount(point, "size=512k")
-    try:
+    """A 512 KiB tmpfs for the sessions (needs root and mount rights; skipped otherwise)."""
+    with mounted_tmpfs("size=512k") as point:
         yield point
-    finally:
-        subprocess.run(["umount", "-l", str(point)], check=False)
-        point.rmdir()
 
 
 def _streaming(s: Served) -> None:

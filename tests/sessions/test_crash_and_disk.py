@@ -8,10 +8,8 @@ import signal
 import subprocess
 import sys
 import time
-import uuid
 from pathlib import Path
 
-import numpy as np
 import pytest
 from mcap.reader import make_reader
 
@@ -20,7 +18,8 @@ from server.session import store as sessions
 from server.protocol import wire
 from server.session.recorder import Recorder
 
-from tests.sessions.helpers import SEGMENTS15, make_payload, messages, wait_for
+from tests.sessions.api_helpers import tmpfs
+from tests.sessions.helpers import SEGMENTS15, make_payload, wait_for
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -115,18 +114,8 @@ def test_recover_refuses_to_overwrite_and_rejects_non_mcap(tmp_path):
 @pytest.fixture
 def small_tmpfs():
     """A 192 KiB tmpfs (needs root and mount rights); skipped with the reason otherwise."""
-    mount_point = Path("/tmp") / f"bodycap-full-{uuid.uuid4().hex[:8]}"
-    mount_point.mkdir()
-    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=192k", "tmpfs", str(mount_point)],
-                          capture_output=True, text=True)
-    if done.returncode != 0:
-        mount_point.rmdir()
-        pytest.skip(f"cannot mount a small tmpfs to fill ({done.stderr.strip() or 'not root'})")
-    try:
+    with tmpfs("size=192k") as mount_point:
         yield mount_point
-    finally:
-        subprocess.run(["umount", "-l", str(mount_point)], check=False)
-        mount_point.rmdir()
 
 
 def test_disk_full_stops_recording_with_a_clear_error_and_keeps_what_was_written(small_tmpfs, tmp_path):
