@@ -87,6 +87,16 @@ SAMPLE_BYTES = 96
 MAX_HELD = 512
 
 
+def undeclare_all(entities: list) -> None:
+    """Undeclare zenoh subscribers/queryables and empty the list (the session may be closed already)."""
+    for entity in entities:
+        try:
+            entity.undeclare()
+        except Exception:  # the session may already be closed; nothing left to release
+            pass
+    entities.clear()
+
+
 @dataclass
 class IngestCounters:
     """Thread-safe counters, keyed by ``(suit, segment)`` (``("?", "?")`` for unparsable keys).
@@ -276,12 +286,7 @@ class Ingest:
         )
 
     def undeclare(self) -> None:
-        for sub in self._subscribers:
-            try:
-                sub.undeclare()
-            except Exception:  # the session may already be closed; nothing left to release
-                pass
-        self._subscribers.clear()
+        undeclare_all(self._subscribers)
 
     # -- callbacks (zenoh threads) --------------------------------------------------------------
     def on_sample(self, sample: zenoh.Sample) -> None:

@@ -41,7 +41,7 @@ from server.protocol import keys
 from server.live.calibration import LiveCalibration
 from server.live.config import LATENCY_BUCKETS_MS, NOMINAL_RATE_HZ, RuntimeConfig
 from server.live.frames import LazySkeletonFrame
-from server.live.ingest import Ingest, WorkQueue
+from server.live.ingest import Ingest, WorkQueue, undeclare_all
 from server.live.ownership import Ownership, generated_server_id
 from server.live.registry import Registry
 from server.live.sink import NULL_SINK
@@ -117,12 +117,7 @@ class Runtime:
         """Stop the threads and undeclare zenoh entities (the session itself is the caller's)."""
         self.ingest.undeclare()
         self.ownership.close()
-        for sub in self._subscribers:
-            try:
-                sub.undeclare()
-            except Exception:  # the session may already be closed; nothing left to release
-                pass
-        self._subscribers.clear()
+        undeclare_all(self._subscribers)
         self._stop.set()
         self.queue.ready.set()
         for t in self._threads:
