@@ -648,7 +648,7 @@ class FilterBank:
 
         # stage 2: magnetometer, heading only (eq. 16): innovation = heading of the measured
         # field in the earth frame; gain rows of tilt zeroed; adaptive R2 from norm and dip
-        m_e = quat.rotate(q, np.nan_to_num(mag))
+        m_e = quat.rotate(q, np.where(mag_ok[:, None], mag, 0.0))  # unusable rows: zeros, masked below
         horiz = np.hypot(m_e[:, 0], m_e[:, 1])
         mag_ok = mag_ok & (horiz > 1e-6 * np.maximum(mn, 1e-12))
         safe_mn = np.where(mag_ok, mn, 1.0)

@@ -89,9 +89,10 @@ def initial_orientation(acc: np.ndarray, mag: np.ndarray | None) -> tuple[np.nda
     if mag is None:
         return q_tilt, has_heading
     mag = np.atleast_2d(mag)
-    m_e = quat.rotate(q_tilt, np.nan_to_num(mag))
+    finite = np.all(np.isfinite(mag), axis=1)
+    m_e = quat.rotate(q_tilt, np.where(finite[:, None], mag, 0.0))
     horiz = np.hypot(m_e[:, 0], m_e[:, 1])
-    ok = np.all(np.isfinite(mag), axis=1) & (horiz > 1e-9)
+    ok = finite & (horiz > 1e-9)
     # heading error of the tilt-only estimate, corrected by a rotation about earth z
     psi = np.where(ok, np.arctan2(m_e[:, 0], m_e[:, 1]), 0.0)
     q_yaw = quat.from_axis_angle(np.broadcast_to([0.0, 0.0, 1.0], m_e.shape), psi)

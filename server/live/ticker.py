@@ -25,7 +25,8 @@ between outputs, is ``stale`` at ``t_k`` (its last value held); before its first
 ``missing``.  A suit gets recorded frames while a segment has data at ``t_k`` or still streams
 (samples within ``RECORDING_MAX_DELAY_S``, its token not gone), plus one frame showing
 everything stale; a calibration applies to the grid times after the
-tick that first saw it.  The recording sink gets these frames as
+tick that first saw it, or to all of them when it came before the suit's first recorded frame
+(a replay installs the recorded calibration before its first payload).  The recording sink gets these frames as
 :class:`server.live.frames.GridFrame` arrays (no JSON); the live frames are not recorded.
 
 This module must never touch the filter bank or ``api``; listeners only hand frames on.
@@ -81,6 +82,7 @@ class _SuitRecording:
     """The recording state of one suit: its last frame's freshness and calibrations by time."""
 
     had_fresh: bool = False
+    framed: bool = False  # a frame of this suit was recorded
     # (first grid time, ns, it applies to; mounts; calibrated segments), oldest first
     calibrations: list = field(default_factory=list)
 
@@ -228,7 +230,10 @@ class FrameTicker:
                 if rec is None:
                     rec = self._recording[suit.name] = _SuitRecording(calibrations=[(-1, suit.mounts, suit.calibrated)])
                 elif suit.mounts is not rec.calibrations[-1][1]:  # calibrated since the last tick
-                    rec.calibrations.append((now_ns, suit.mounts, suit.calibrated))
+                    if rec.framed:
+                        rec.calibrations.append((now_ns, suit.mounts, suit.calibrated))
+                    else:  # before the suit's first recorded frame: it holds from the start
+                        rec.calibrations = [(-1, suit.mounts, suit.calibrated)]
             ready_ns = now_ns
             if not final:  # the newest time every streaming segment has an output for
                 for suit in self.registry.suits.values():
@@ -303,6 +308,7 @@ class FrameTicker:
                 if not (any_fresh or rec.had_fresh):
                     continue
                 rec.had_fresh = any_fresh
+                rec.framed = True
                 col = state[:, j] if names else None
                 _since, mounts, calibrated = rec.calibration_at(t_ns[j])
                 status = {}

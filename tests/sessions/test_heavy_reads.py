@@ -42,7 +42,8 @@ def test_the_job_is_killed_when_the_client_disconnects(tmp_path):
             pid = _running_pid(service.jobs)
             os.kill(pid, signal.SIGSTOP)  # hold the child where it is: it cannot finish on its own
         assert wait_for(lambda: not _alive(pid)), "the job's process outlived its client"
-        assert service.jobs.running() == [] and service.jobs.waiting() == 0
+        # the pool forgets the job just after it reaped the child
+        assert wait_for(lambda: service.jobs.running() == [] and service.jobs.waiting() == 0), service.jobs.running()
         r = http.get(f"/sessions/{sid}/analysis")  # the worker is free again
         assert r.status_code == 200 and r.json()["suit"] == "gone"
         started = service.jobs.started_total
