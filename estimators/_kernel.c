@@ -3,16 +3,18 @@
  * in place on the bank's own numpy state arrays (loaded with ctypes, not imported), and
  * bodycap_bank_run: T such steps in one call, for whole recordings (no Python per sample).
  *
- * It implements exactly the arithmetic of FilterBank.step / FilterBank._update (the numpy path
- * documents it and is the fallback; estimators/ekf.py is the scalar reference), one instance at a
- * time, in the same operation order as the numpy code so both agree to rounding.  Per-instance
- * parameters come as arrays of length n (the Python side broadcasts scalars once).
+ * It is one of the filter's two copies: it implements exactly the arithmetic of the scalar
+ * reference TwoStageEKF.update (estimators/ekf.py, which documents it and is the bank's fallback
+ * where this library is not built), one instance at a time; the tests hold the two to 1e-9.
+ * The state layout and the constants are defined in estimators/common.py; the tables below
+ * repeat them and tests/estimators/test_layout.py holds them equal.  Per-instance parameters
+ * come as arrays of length n (the Python side broadcasts scalars once).
  *
  * It must never: allocate, keep state between calls, use anything beyond <math.h>, <stdint.h>
  * and <stddef.h>, touch an instance outside the given index list, or call the Python C API
  * (it is loaded with ctypes.CDLL, which releases the GIL during a call).  A call with an index out of
- * range or listed twice changes nothing and returns an error code (the Python side then takes the
- * numpy path, which has numpy's semantics for those).
+ * range (negative included) or listed twice changes nothing and returns an error code (the
+ * Python side then counts negative indices from the end, or refuses the call).
  *
  * When the state layout or the signature changes, bump BODYCAP_KERNEL_ABI (and the Python side).
  *
@@ -109,7 +111,7 @@ static void qnormalize(double *q)
     if (!isfinite(n) || n < 1e-12) {
         q[0] = 1.0;
         q[1] = q[2] = q[3] = 0.0;
-    } else { /* one division (the numpy path divides each component: the same to rounding) */
+    } else { /* one division (quaternion.normalize divides each component: the same to rounding) */
         double inv = 1.0 / n;
         q[0] *= inv;
         q[1] *= inv;
@@ -255,8 +257,8 @@ static int initial_orientation(const double *acc, const double *mag, double *q)
 }
 
 /*
- * FilterBank._scalar_update for one instance that takes the measurement (use = true; an
- * instance that does not take it is left untouched, as the zero gain of the numpy path does).
+ * ekf._scalar_update (Joseph form, gain rows masked by keep) for an instance that takes the
+ * measurement; an instance that does not take it is left untouched.
  */
 static void scalar_update(double P[6][6], double *delta, int i, double sign, double innovation, double r,
                           const double *keep)
@@ -275,7 +277,7 @@ static void scalar_update(double P[6][6], double *delta, int i, double sign, dou
     for (a = 0; a < 6; a++) {
         double u = S * K[a] - sign * Pi[a];
         sK[a] = sign * K[a];
-        for (c = 0; c < 6; c++) /* the numpy path's two updates, in its order: (P + u K) − sK Pi */
+        for (c = 0; c < 6; c++) /* P + (S K − s Pi) Kᵀ − s K Piᵀ, in this order */
             P[a][c] = (P[a][c] + u * K[c]) - sK[a] * Pi[c];
     }
 }
@@ -439,7 +441,7 @@ static int bank_step(int64_t n, int64_t k, const int64_t *idx, const double *gyr
         }
 
         {
-            /* FilterBank._update */
+            /* TwoStageEKF._update */
             const double scale_proc = dt / NOMINAL_DT;
             const double scale_meas = NOMINAL_DT / dt;
             double P[6][6];

@@ -1,12 +1,16 @@
-"""What the two-stage EKF's scalar reference (``estimators.ekf``) and its bank
-(``estimators.bank``) share: the state layout, the parameter layout of the compiled kernel, the
-sensor ranges, the initial covariance, the Butterworth coefficients and the initial orientation.
+"""What the two copies of the two-stage EKF share — the scalar reference (``estimators.ekf``)
+and the compiled kernel (``estimators/_kernel.c``, run by ``estimators.bank``): the state
+layout, the parameter layout of the kernel, the sensor ranges, the initial covariance, the
+Butterworth coefficients and the initial orientation.
 
 The range checks (``ACC_RANGE``, ``GYR_RANGE``, ``MIN_DT``, ``MAX_DT``) and the noise scaling
-(``NOMINAL_DT``) hold for the seed paper's filters (``estimators.paper``) too.  The compiled
-kernel ``estimators/_kernel.c`` repeats these numbers as ``#define``s and reports its state and
-parameter names, which ``estimators.bank`` compares with :data:`STATE_FIELDS` and
-:data:`FLOAT_PARAMS` before it uses the kernel.
+(``NOMINAL_DT``) hold for the seed paper's filters (``estimators.paper``) too.  This module is
+the one definition: the kernel repeats these numbers as ``#define``s and lists the state and
+parameter names in its enums and in ``bodycap_kernel_layout()``, and
+``tests/estimators/test_layout.py`` parses ``_kernel.c`` and holds all of them to the values
+here (and :data:`FLOAT_PARAMS` to the float fields of ``Params``, :data:`STATE_FIELDS` to the
+fields of ``ekf.State``); ``estimators.bank`` also compares the names the built kernel reports
+before it uses it.
 
 This module never imports the server or the API.
 """
@@ -39,7 +43,8 @@ STATE_FIELDS = (
     "mag_ref_ok", "mag_cand", "mag_cand_t", "mag_cand_ok", "mag_calm_t", "skipped", "mag_skipped", "fused", "at_rest",
     "acc_rejected", "mag_disturbed", "heading_age", "heading_seen",
 )
-"""Everything that evolves with the samples: the fields of ``ekf.State`` and the bank's arrays.
+"""Everything that evolves with the samples: the fields of ``ekf.State`` (whose defaults are the
+initial state), the bank's arrays and the kernel's state pointers, in this order.
 
 The flags ``at_rest``, ``acc_rejected``, ``mag_disturbed`` describe the last fused sample;
 ``heading_age`` is the filter time (s) since the magnetometer last corrected heading (since the
@@ -52,7 +57,8 @@ FLOAT_PARAMS = (
     "mag_new_field_s", "mag_new_min_gyr", "mag_settle_s", "rest_gyr", "rest_gyr_max", "rest_acc", "rest_time",
     "rest_lp_tau", "rest_bias_noise", "output_lead",
 )
-"""The float parameters of ``Params``: the ones the bank takes per instance and hands to the kernel."""
+"""The float parameters of ``Params`` in the order of the kernel's parameter pointers: the ones
+the bank takes per instance and hands to the kernel."""
 
 
 def butter2(tau, dt):

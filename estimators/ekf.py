@@ -30,8 +30,11 @@ The model is the seed paper's (Wang Jun et al. 2015, eqs. 5-20) written as an er
   gain: ``P ← (I − K hᵀ) P (I − K hᵀ)ᵀ + r K Kᵀ``; measurements are processed one scalar at a time.
 
 Noise figures are per sample at 100 Hz and scaled with Δt (estimators.params).  This scalar
-reference is written in plain Python floats for clarity; ``estimators.bank.FilterBank`` runs the
-same arithmetic on arrays and a test holds the two to 1e-9.  Never imports the server or the API.
+reference is written in plain Python floats for clarity and is one of the filter's two copies:
+the other is the compiled kernel ``estimators/_kernel.c`` that ``estimators.bank.FilterBank``
+runs, and tests hold the two to 1e-9.  Where the kernel is not available the bank runs one of
+these per instance, on a :class:`State` loaded from and stored back into its arrays.  Never
+imports the server or the API.
 """
 
 from __future__ import annotations
@@ -65,7 +68,8 @@ __all__ = ["TwoStageEKF", "State"]
 class State:
     """Everything that evolves with the samples; copy it to checkpoint, assign it to restore.
 
-    Its fields are ``estimators.common.STATE_FIELDS``, in that order (the bank's arrays; tested)."""
+    Its fields are ``estimators.common.STATE_FIELDS``, in that order, and its defaults are the
+    initial state: ``FilterBank`` builds its arrays (one row per instance) from them (tested)."""
 
     q: list = field(default_factory=lambda: [1.0, 0.0, 0.0, 0.0])
     bias: list = field(default_factory=lambda: [0.0, 0.0, 0.0])
@@ -187,15 +191,27 @@ def _propagate(P, G, qa, qb):
 
 _KEEP_ALL = (1.0,) * 6
 
+_COMPILED: dict = {}
+"""The compiled backend of :class:`TwoStageEKF`: ``"bank"`` → ``(FilterBank, kernel_status)``,
+handed over by :func:`use_compiled_bank` when ``estimators.bank`` is imported (``import
+estimators`` imports it first).  This module never imports the bank: the bank falls back to this
+reference, so the import points from the bank to here only (no import cycle)."""
+
+
+def use_compiled_bank(bank_class, kernel_status) -> None:
+    """Let ``TwoStageEKF(backend="auto"|"c")`` run as one ``bank_class`` instance on the kernel."""
+    _COMPILED["bank"] = (bank_class, kernel_status)
+
 
 class TwoStageEKF:
     """Online two-stage EKF: ``update(gyr, acc, mag=None, dt=None) -> q`` (see module docstring).
 
     ``backend="python"`` runs the plain-Python reference arithmetic of this module;
-    ``"auto"`` (default) runs the same filter through the compiled kernel of
-    ``estimators.bank`` when it is built (one bank instance, ~20× faster; held to the reference
-    to 1e-9 by the tests), else the reference.  ``state`` is the same :class:`State` record
-    either way (a snapshot to read, or a value to assign to restore).
+    ``"auto"`` (default) runs the same filter through the compiled kernel (one
+    ``estimators.bank.FilterBank`` instance, ~20× faster; held to the reference to 1e-9 by the
+    tests) when it is built, else the reference; ``"c"`` refuses to run without the kernel.
+    ``state`` is the same :class:`State` record either way (a snapshot to read, or a value to
+    assign to restore).
     """
 
     def __init__(self, rate_hz: float, params: Params | None = None, backend: str = "auto", **overrides):
@@ -207,11 +223,10 @@ class TwoStageEKF:
         self.rate_hz = float(rate_hz)
         self._bank = None
         if backend != "python":
-            from estimators.bank import FilterBank, kernel_status
-
-            available, reason = kernel_status()
+            bank_class, kernel_status = _COMPILED.get("bank", (None, None))
+            available, reason = kernel_status() if kernel_status else (False, "estimators.bank is not imported")
             if available:
-                self._bank = FilterBank(rate_hz, 1, params=self.params, backend="c")
+                self._bank = bank_class(rate_hz, 1, params=self.params, backend="c")
                 self._idx = np.zeros(1, dtype=np.intp)
                 self._nan_mag = np.full((1, 3), np.nan)
             elif backend == "c":

@@ -4,7 +4,8 @@ A library ``<stem><EXT_SUFFIX>`` sits next to its source ``<stem>.c`` and export
 ``<prefix>_abi()`` (an int) and ``<prefix>_source_sha()`` (the sha256 of the source it was built
 from, compiled in by setup.py).  :func:`load` refuses a library that is missing, does not load,
 has another ABI or was built from another source, and says why — so the caller falls back to
-its numpy reference path knowingly, never silently computing with stale code.
+its reference path knowingly (the filter's scalar reference, the kinematics' numpy code),
+never silently computing with stale code.
 
 Libraries are loaded with ``ctypes.CDLL``, which releases the GIL for the duration of every call:
 other Python threads (the API, the recorder) run while a kernel computes.  That is only correct

@@ -94,7 +94,7 @@ def run_bank(bank: FilterBank, G, A, Mg, keep_cov: bool = False, states: bool = 
 
 def _valid(G, A) -> np.ndarray:
     """(L, M) bool: the samples the filter fuses (its range checks; dt is the nominal one)."""
-    with np.errstate(invalid="ignore"):
+    with np.errstate(invalid="ignore", over="ignore"):  # absurd values: an infinite norm, refused
         gn = np.linalg.norm(G, axis=-1)
         an = np.linalg.norm(A, axis=-1)
         return np.isfinite(gn) & np.isfinite(an) & (gn <= GYR_RANGE) & (an <= ACC_RANGE) & (an > 1e-6)

@@ -64,7 +64,7 @@ def test_estimators_do_not_depend_on_the_skeleton():
 def test_the_scalar_filter_takes_nothing_shared_from_the_bank():
     """What the scalar reference and the bank share lives in ``estimators.common``: ``ekf.py``
     imports nothing of ``bank.py`` at module level.  (Its default compiled backend is one
-    ``FilterBank`` instance, imported lazily where it is built.)"""
+    ``FilterBank`` instance, which the bank hands over when it is imported.)"""
     tree = ast.parse((ROOT / "estimators" / "ekf.py").read_text())
     top = [n for n in tree.body if isinstance(n, (ast.Import, ast.ImportFrom))]
     names = {a.name for n in top if isinstance(n, ast.Import) for a in n.names}

@@ -2,8 +2,9 @@
 
 - ``estimators.estimate`` on a whole recording (one call of the compiled kernel when it is built)
   beside ``vqf.VQF.updateBatch`` on the same recording, as a ratio (goal ≤ 1.0);
-- the FilterBank on both backends (numpy, and the compiled C kernel when it is built) for each
-  bank size, per segment-update (the live path steps every segment of every suit per sample);
+- the FilterBank on both backends (the compiled C kernel when it is built, and the fallback
+  without it: one scalar reference per instance, ``backend="python"``) for each bank size, per
+  segment-update (the live path steps every segment of every suit per sample);
 - the live per-sample step (``FilterBank.step``) with the kernel loaded by ``ctypes.CDLL`` (the
   GIL released during the call, what the bank uses) and by ``ctypes.PyDLL`` (the GIL kept).
 
@@ -107,7 +108,7 @@ def main() -> None:
         rows.append((f"TwoStageEKF scalar ({backend})", timed(scalar_run, args.seconds) / n_samples * 1e6))
 
     available, reason = kernel_status()
-    backends = ["numpy", "c"] if available else ["numpy"]
+    backends = ["python", "c"] if available else ["python"]
     if not available:
         print(f"C backend not measured: {reason}")
     for n in [int(s) for s in args.sizes.split(",")]:

@@ -1,5 +1,5 @@
-"""The filter's health fields and its gap bridge, equal in the scalar reference, the numpy bank
-and the compiled kernel (held to 1e-9), and what they mean."""
+"""The filter's health fields and its gap bridge, equal in the scalar reference, the bank's scalar
+fallback and the compiled kernel (held to 1e-9), and what they mean."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from estimators.bank import kernel_status
 from estimators.evaluation.simulation import EARTH_FIELD_UT
 
 AVAILABLE, REASON = kernel_status()
-BACKENDS = ["numpy", pytest.param("c", marks=pytest.mark.skipif(not AVAILABLE, reason=f"kernel: {REASON}"))]
+BACKENDS = ["python", pytest.param("c", marks=pytest.mark.skipif(not AVAILABLE, reason=f"kernel: {REASON}"))]
 ACC = np.array([0.0, 0.0, 9.81])
 GYR = np.array([0.004, -0.003, 0.002])  # a still sensor with a gyro bias
 
@@ -27,7 +27,7 @@ def _script(n=900):
     return gyr, acc, mag
 
 
-def test_the_health_fields_are_state_fields_of_all_three_twins():
+def test_the_health_fields_are_state_fields_of_both_copies():
     for name in ("at_rest", "acc_rejected", "mag_disturbed", "heading_age", "heading_seen"):
         assert name in common.STATE_FIELDS
     if AVAILABLE:
@@ -119,7 +119,7 @@ def test_bridge_keeps_orientation_bias_and_field_and_grows_the_covariance_like_t
 
 
 def test_bridge_leaves_uninitialised_instances_and_bad_gaps_alone():
-    bank = FilterBank(100.0, 2, backend="numpy")
+    bank = FilterBank(100.0, 2, backend="python")
     bank.step([1], GYR[None], ACC[None], None)
     P = bank.P.copy()
     bank.bridge([0, 1], [1.0, np.nan])

@@ -1,8 +1,9 @@
-"""The compiled FilterBank kernel: same results as the numpy path and the scalar reference.
+"""The compiled FilterBank kernel: same results as the scalar reference.
 
-Every test steps a ``backend="c"`` bank beside a ``backend="numpy"`` bank (and, where it says so,
-one ``TwoStageEKF`` per instance) on identical input and holds them to 1e-9.  They are skipped
-only when the kernel is not available (not built, or built from another ``_kernel.c``).
+Every test steps a ``backend="c"`` bank beside a ``backend="python"`` bank (the fallback: one
+scalar reference ``TwoStageEKF`` per instance on the bank's arrays) and, where it says so, one
+stand-alone ``TwoStageEKF`` per instance, on identical input, and holds them to 1e-9.  They are
+skipped only when the kernel is not available (not built, or built from another ``_kernel.c``).
 """
 
 import numpy as np
@@ -86,11 +87,11 @@ def _assert_matches_scalar(bank, i, f, tol=TOL):
 
 
 @needs_kernel
-def test_c_equals_numpy_and_scalar_on_garbage_with_own_dt_subsets_reset_and_add():
+def test_c_equals_the_scalar_fallback_and_reference_on_garbage_with_own_dt_subsets_reset_and_add():
     gyr, acc, mag = _moving()
     bc = FilterBank(100.0, 3, backend="c")
-    bn = FilterBank(100.0, 3, backend="numpy")
-    assert bc.backend == "c" and bn.backend == "numpy"
+    bn = FilterBank(100.0, 3, backend="python")
+    assert bc.backend == "c" and bn.backend == "python"
     ref = [TwoStageEKF(100.0, backend="python") for _ in range(3)]
     seen = set()
     for i in range(len(gyr)):
@@ -142,7 +143,7 @@ def test_per_instance_parameter_arrays_match_scalar_filters_tuned_alike():
     }
     for extra in ({}, {"estimate_bias": False}):
         bc = FilterBank(100.0, 3, backend="c", **tuning, **extra)
-        bn = FilterBank(100.0, 3, backend="numpy", **tuning, **extra)
+        bn = FilterBank(100.0, 3, backend="python", **tuning, **extra)
         ref = [TwoStageEKF(100.0, backend="python", **{k: float(v[j]) for k, v in tuning.items()}, **extra) for j in range(3)]
         for i in range(len(gyr)):
             g, a, m = np.repeat(gyr[i][None], 3, 0), np.repeat(acc[i][None], 3, 0), np.repeat(mag[i][None], 3, 0)
@@ -165,7 +166,7 @@ finite_or_not = st.one_of(
 @given(arrays(float, (40, 10), elements=finite_or_not), st.booleans())
 def test_random_garbage_gives_the_same_finite_unit_quaternions_on_both_backends(data, with_default_dt):
     bc = FilterBank(100.0, 2, backend="c")
-    bn = FilterBank(100.0, 2, backend="numpy")
+    bn = FilterBank(100.0, 2, backend="python")
     for row in data:
         gyr, acc, mag, dt = row[0:3], row[3:6], row[6:9], row[9]
         # instance 1 sees a plausible sample, so both the skip and the fusion paths run
@@ -181,29 +182,43 @@ def test_random_garbage_gives_the_same_finite_unit_quaternions_on_both_backends(
 
 
 @needs_kernel
-def test_repeated_out_of_range_and_negative_indices_behave_as_on_the_numpy_path():
+def test_negative_indices_count_from_the_end_and_bad_index_lists_are_refused_on_both_backends():
     gyr, acc, mag = _moving(30)
     bc = FilterBank(100.0, 3, backend="c")
-    bn = FilterBank(100.0, 3, backend="numpy")
+    bn = FilterBank(100.0, 3, backend="python")
+    ref = [TwoStageEKF(100.0, backend="python") for _ in range(3)]
     for i in range(20):
-        idx = [0, 2, 0] if i % 2 else [-1, 1]  # an index listed twice; a negative index
+        idx = [0, -1] if i % 2 else [-2, 2]  # a negative index: counted from the end
         k = len(idx)
         args = (np.repeat(gyr[i][None], k, 0), np.repeat(acc[i][None], k, 0), np.repeat(mag[i][None], k, 0))
-        np.testing.assert_allclose(bc.step(idx, *args), bn.step(idx, *args), rtol=0, atol=TOL)
+        want = np.array([ref[j].update(gyr[i], acc[i], mag[i]) for j in idx])
+        np.testing.assert_allclose(bc.step(idx, *args), want, rtol=0, atol=TOL)
+        np.testing.assert_allclose(bn.step(idx, *args), want, rtol=0, atol=TOL)
     _assert_banks_equal(bc, bn)
-    before = bc.q.copy(), bc.fused.copy()
+    for j in range(3):
+        _assert_matches_scalar(bc, j, ref[j])
+    before = {name: getattr(bc, name).copy() for name in FilterBank._STATE}
     for b in (bc, bn):
         with pytest.raises(IndexError):
             b.step([0, 3], np.zeros((2, 3)), np.tile([0.0, 0.0, 9.81], (2, 1)))
-    np.testing.assert_array_equal(bc.q, before[0])  # nothing changed by the refused call
-    np.testing.assert_array_equal(bc.fused, before[1])
+        with pytest.raises(IndexError):
+            b.run([-4], np.zeros((5, 1, 3)), np.tile([0.0, 0.0, 9.81], (5, 1, 1)))
+        with pytest.raises(ValueError, match="twice"):
+            b.step([0, 2, 0], np.zeros((3, 3)), np.tile([0.0, 0.0, 9.81], (3, 1)))
+        with pytest.raises(ValueError, match="twice"):
+            b.step([1, -2], np.zeros((2, 3)), np.tile([0.0, 0.0, 9.81], (2, 1)))
+        with pytest.raises(ValueError, match="twice"):
+            b.run([1, 1], np.zeros((5, 2, 3)), np.tile([0.0, 0.0, 9.81], (5, 2, 1)))
+    for name, value in before.items():  # nothing changed by the refused calls
+        np.testing.assert_array_equal(getattr(bc, name), value, err_msg=name)
+    _assert_banks_equal(bc, bn)
 
 
 @needs_kernel
 def test_replaced_or_non_contiguous_state_arrays_are_still_stepped_in_place_correctly():
     gyr, acc, mag = _moving(300)
     bc = FilterBank(100.0, 2, backend="c")
-    bn = FilterBank(100.0, 2, backend="numpy")
+    bn = FilterBank(100.0, 2, backend="python")
     for i in range(len(gyr)):
         if i == 100:  # someone restores a checkpoint with arrays of another layout
             bc.P = np.asfortranarray(bc.P)
@@ -218,12 +233,13 @@ def test_replaced_or_non_contiguous_state_arrays_are_still_stepped_in_place_corr
     _assert_banks_equal(bc, bn)
 
 
-def test_backend_argument_is_checked_and_numpy_is_always_there():
-    with pytest.raises(ValueError, match="backend"):
-        FilterBank(100.0, 1, backend="fortran")
-    assert FilterBank(100.0, 1, backend="numpy").backend == "numpy"
+def test_backend_argument_is_checked_and_the_scalar_fallback_is_always_there():
+    for name in ("fortran", "numpy"):
+        with pytest.raises(ValueError, match="backend"):
+            FilterBank(100.0, 1, backend=name)
+    assert FilterBank(100.0, 1, backend="python").backend == "python"
     auto = FilterBank(100.0, 1)
-    assert auto.backend == ("c" if AVAILABLE else "numpy")
+    assert auto.backend == ("c" if AVAILABLE else "python")
     if not AVAILABLE:
         with pytest.raises(RuntimeError, match="backend='c'"):
             FilterBank(100.0, 1, backend="c")
@@ -249,7 +265,7 @@ def test_a_copied_bank_steps_its_own_arrays_and_not_the_original():
     assert not np.array_equal(twin.q, bank.q)
 
 
-@pytest.mark.parametrize("backend", ["c", "numpy"])
+@pytest.mark.parametrize("backend", ["c", "python"])
 @pytest.mark.parametrize("with_mag_and_dt", [True, False])
 def test_step_series_gives_the_numbers_of_one_step_per_row(backend, with_mag_and_dt):
     if backend == "c" and not AVAILABLE:
@@ -269,8 +285,9 @@ def test_step_series_gives_the_numbers_of_one_step_per_row(backend, with_mag_and
     _assert_banks_equal(series, stepped)
     # the bank steps on normally afterwards (its own argument buffers are back in place)
     np.testing.assert_array_equal(series.step(idx, G[0], A[0]), stepped.step(idx, G[0], A[0]))
-    # an index listed twice: numpy's semantics, as for step()
-    twice = np.array([1, 1])
-    np.testing.assert_array_equal(series.step_series(twice, G[:5, :2], A[:5, :2]),
-                                  np.stack([stepped.step(twice, G[i, :2], A[i, :2]) for i in range(5)]))
+    # negative indices count from the end, as for step()
+    back = np.array([-1, 1])
+    np.testing.assert_array_equal(series.step_series(back, G[:5, :2], A[:5, :2]),
+                                  np.stack([stepped.step(back, G[i, :2], A[i, :2]) for i in range(5)]))
+    _assert_banks_equal(series, stepped)
     assert series.step_series(idx, G[:0], A[:0]).shape == (0, k, 4)

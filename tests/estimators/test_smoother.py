@@ -1,7 +1,7 @@
 """The offline method (fixed-interval RTS smoother in both directions, ``estimators.smoother``):
 never worse than the causal filter on simulated recordings with a known truth — rest periods,
 fast combined motion, magnetic disturbances, other sensors' noise figures — and the kernel's
-recording of the whole covariance equal to the numpy path's."""
+recording of the whole covariance equal to the scalar fallback's."""
 
 import numpy as np
 import pytest
@@ -110,11 +110,11 @@ def test_offline_handles_garbage_samples_and_short_or_empty_input():
 
 
 @pytest.mark.skipif(not kernel_status()[0], reason=f"compiled kernel not built: {kernel_status()[1]}")
-def test_the_kernel_records_the_whole_covariance_as_the_numpy_path_does():
+def test_the_kernel_records_the_whole_covariance_as_the_scalar_fallback_does():
     gyr, acc, mag, _ = simulate(seconds=4.0, seed=9)
     gyr[50] = np.nan
     G, A, M = (np.stack([x, x[::-1]], axis=1) for x in (gyr, acc, mag))
     got = FilterBank(RATE, 2, backend="c").run([0, 1], G, A, M, keep=("P_full", "P_att"))
-    want = FilterBank(RATE, 2, backend="numpy").run([0, 1], G, A, M, keep=("P_full", "P_att"))
+    want = FilterBank(RATE, 2, backend="python").run([0, 1], G, A, M, keep=("P_full", "P_att"))
     np.testing.assert_allclose(got["P_full"], want["P_full"], rtol=0, atol=1e-9)
     np.testing.assert_array_equal(got["P_full"][..., :3, :3], got["P_att"])

@@ -1,19 +1,17 @@
 """A whole recording in one call of the compiled kernel (``FilterBank.run``, ``estimate``) gives
 the numbers of the scalar Python reference fed sample by sample; a kernel that does not fit
-falls back knowingly; the kernel's constants are the Python side's.
+falls back knowingly to the scalar reference (the layout checks are in test_layout.py).
 
 The kernel tests are skipped only when the kernel is not available (not built, or stale).
 """
 
 import logging
-import re
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 import estimators
-from estimators import FilterBank, TwoStageEKF, bank as bank_module, common, frames
+from estimators import FilterBank, TwoStageEKF, bank as bank_module, common
 from estimators.evaluation.simulation import rotation_table
 from tests.estimators.test_kernel import _moving
 
@@ -71,14 +69,14 @@ def test_run_with_own_time_steps_and_tuning_equals_the_scalar_reference_and_keep
 
 
 @needs_kernel
-def test_run_records_what_row_by_row_steps_of_the_numpy_path_see():
+def test_run_records_what_row_by_row_steps_of_the_scalar_fallback_see():
     gyr, acc, mag = _with_gaps(600)
     G = np.stack([gyr, gyr[::-1]], axis=1)
     A = np.stack([acc, acc[::-1]], axis=1)
     M = np.stack([mag, mag[::-1]], axis=1)
     keep = ("q_state", "P_att", "bias")
     got = FilterBank(100.0, 2, backend="c").run([0, 1], G, A, M, keep=keep)
-    want = FilterBank(100.0, 2, backend="numpy").run([0, 1], G, A, M, keep=keep)
+    want = FilterBank(100.0, 2, backend="python").run([0, 1], G, A, M, keep=keep)
     assert set(got) == set(want) == {"q", *keep}
     for name in got:
         np.testing.assert_allclose(got[name], want[name], rtol=0, atol=TOL, err_msg=name)
@@ -110,7 +108,7 @@ def test_a_kernel_whose_layout_does_not_match_is_refused_with_its_reason(misfit_
         assert "does not know this bank's layout" in reason and "not_in_the_kernel" in reason
     with caplog.at_level(logging.WARNING, logger="estimators.bank"):
         banks = [FilterBank(100.0, 1), FilterBank(100.0, 1)]
-    assert [b.backend for b in banks] == ["numpy", "numpy"]
+    assert [b.backend for b in banks] == ["python", "python"]
     warnings = [r for r in caplog.records if r.name == "estimators.bank"]
     assert len(warnings) == 1 and reason in warnings[0].getMessage()  # once, with the reason
     with pytest.raises(RuntimeError, match="not_in_the_kernel" if AVAILABLE else "kernel"):
@@ -124,27 +122,17 @@ def test_estimate_without_a_usable_kernel_gives_the_same_numbers(misfit_kernel):
     want, _ = _reference(gyr, acc, mag, 100.0)
     np.testing.assert_array_equal(got, want)  # the fallback is the reference itself
     series = FilterBank(100.0, 1).run([0], gyr[:, None], acc[:, None], mag[:, None])["q"][:, 0]
-    np.testing.assert_allclose(series, want, rtol=0, atol=TOL)  # the numpy bank, row by row
+    np.testing.assert_allclose(series, want, rtol=0, atol=TOL)  # the bank's scalar fallback, row by row
 
 
-def test_the_scalar_state_the_bank_and_the_kernel_share_one_layout():
-    from estimators.ekf import State
-
-    assert tuple(State.__dataclass_fields__) == common.STATE_FIELDS == tuple(FilterBank._STATE)
-    if AVAILABLE:
-        lib = bank_module._load_kernel()
-        assert lib.c_state == common.STATE_FIELDS and lib.c_params == common.FLOAT_PARAMS
-
-
-def test_the_kernel_defines_the_constants_of_the_python_side():
-    source = (Path(bank_module.__file__).parent / "_kernel.c").read_text()
-    defines = dict(re.findall(r"^#define (\w+) (.+)$", source, flags=re.M))
-    python = {
-        "GRAVITY": frames.GRAVITY, "ACC_RANGE": common.ACC_RANGE, "GYR_RANGE": common.GYR_RANGE,
-        "MAX_DT": common.MAX_DT, "MIN_DT": common.MIN_DT, "NOMINAL_DT": common.NOMINAL_DT,
-        "INIT_TILT_SIGMA": common.INIT_TILT_SIGMA, "INIT_HEADING_SIGMA_MAG": common.INIT_HEADING_SIGMA_MAG,
-        "INIT_HEADING_SIGMA_NOMAG": common.INIT_HEADING_SIGMA_NOMAG, "CALM_AT_START": common.CALM_AT_START,
-        "BODYCAP_KERNEL_ABI": bank_module._KERNEL_ABI,
-    }
-    for name, value in python.items():
-        assert eval(defines[name], {"__builtins__": {}}) == value, name  # noqa: S307 (numbers only)
+@needs_kernel
+def test_the_smoother_on_the_scalar_fallback_gives_the_numbers_of_the_kernel(monkeypatch):
+    """The smoother's records (``run(keep=...)``: states, biases, whole covariances) come from the
+    rows the scalar fallback writes: the same smoothed orientations as on the kernel."""
+    gyr, acc, mag = _with_gaps(500)
+    want = estimators.estimate(gyr, acc, mag, 100.0, method="two-stage-ekf-offline")
+    monkeypatch.setattr(bank_module, "_kernel", bank_module._Kernel())
+    monkeypatch.setattr(bank_module, "_FLOAT_PARAMS", common.FLOAT_PARAMS + ("not_in_the_kernel",))
+    assert not bank_module.kernel_status()[0]
+    got = estimators.estimate(gyr, acc, mag, 100.0, method="two-stage-ekf-offline")
+    np.testing.assert_allclose(got, want, rtol=0, atol=TOL)
