@@ -147,3 +147,21 @@ def test_status_reads_from_another_thread_while_observing_never_fail():
         done.set()
         thread.join()
     assert not errors
+
+
+def test_a_backlog_sent_in_one_burst_at_start_is_not_taken_for_drift():
+    """A node started before its server sends what it buffered at once when it connects: 3 s of
+    samples arriving within 30 ms, then live.  That is not a clock running 100 % fast: the
+    mapping of the live samples is right within 2 ms once the window holds live buckets."""
+    true_s, node_us, arrival = simulate(40.0, drift_ppm=50.0, seed=4)
+    backlog = true_s < SERVER0 + 3.0
+    arrival = arrival.copy()
+    arrival[backlog] = SERVER0 + 3.0 + np.linspace(0.0, 0.03, backlog.sum())
+    aligner = ClockAligner()
+    worst = []
+    for k, (n, a) in enumerate(zip(node_us.tolist(), arrival.tolist())):
+        aligner.observe(n, a)
+        if true_s[k] > SERVER0 + 8.0 and k % 50 == 0:
+            worst.append(float(error_ms(aligner, true_s[k:k + 1], node_us[k:k + 1])[0]))
+    assert max(worst) < 2.0, max(worst)
+    assert abs(aligner.drift_ppm + 50.0) < 20.0, aligner.drift_ppm  # a node clock 50 ppm fast

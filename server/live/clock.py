@@ -18,6 +18,9 @@ that leaves the fit alone; a longer one is taken as a step, and when it ends the
 arrivals re-anchor it back), or at once (``step_count`` in a row) when the run began with the
 node time going backwards (a node clock stepped back by less than ``reset_backwards_s``).  Re-anchoring keeps
 the drift and starts the envelope over from the observations of the step (``steps`` counts it).
+A fitted drift beyond ``max_drift_ppm`` (5 000 ppm: ten times a poor crystal's) is not a clock's
+but a backlog sent in one burst (a node that buffered before its server was there): the fit then
+keeps the earlier drift and takes the offset from the lowest observation alone.
 
 What it cannot know: the minimum one-way transport delay is folded into the offset (without a
 round trip nobody can separate them); on loopback that is tens of microseconds.
@@ -52,12 +55,16 @@ class ClockAligner:
 
     Step detection (see the module docstring): ``step_below_s``/``step_below_span_s`` for
     arrivals earlier than the fit, ``step_above_s``/``step_above_span_s`` for later ones,
-    ``step_count`` observations at least; ``steps`` counts re-anchorings.
+    ``step_count`` observations at least; ``steps`` counts re-anchorings.  ``max_drift_ppm`` bounds
+    what counts as drift: a fitted slope beyond it (a node that sends seconds of buffered samples
+    at once when it connects) is not a clock's, and the fit keeps the drift it had (0 at first)
+    with the offset from the lowest observation, until those observations leave the window.
     """
 
     def __init__(self, window_s: float = 30.0, bucket_s: float = 0.5, min_drift_buckets: int = 3,
                  reset_backwards_s: float = 1.0, *, step_below_s: float = 0.01, step_below_span_s: float = 0.04,
-                 step_above_s: float = 0.02, step_above_span_s: float = 1.0, step_count: int = 5):
+                 step_above_s: float = 0.02, step_above_span_s: float = 1.0, step_count: int = 5,
+                 max_drift_ppm: float = 5000.0):
         if not (bucket_s > 0 and window_s >= 2 * bucket_s):
             raise ValueError("need bucket_s > 0 and window_s >= 2 * bucket_s")
         self.window_s = float(window_s)
@@ -69,6 +76,7 @@ class ClockAligner:
         self.step_above_s = float(step_above_s)
         self.step_above_span_us = int(step_above_span_s * 1e6)
         self.step_count = int(step_count)
+        self.max_drift = float(max_drift_ppm) * 1e-6
         self.resets = 0
         self.steps = 0
         self._prior_b = 0.0  # drift kept over a re-anchoring
@@ -187,6 +195,10 @@ class ClockAligner:
         dx = x[j] - x[i]
         keep = dx > 0.5 * self.bucket_s  # pairs too close in time give noisy slopes
         slope = float(np.median((y[j] - y[i])[keep] / dx[keep])) if keep.any() else 0.0
+        if abs(slope) > self.max_drift:  # no clock drifts so: a backlog burst or a stall in the window
+            slope = self._prior_b
+            self._b, self._a = slope, float(np.min(y - slope * x))  # the lower envelope alone
+            return
         self._b = slope
         self._a = float(np.median(y - slope * x))
 
