@@ -1,10 +1,12 @@
 """Replay a recorded session: republish its raw samples and calibrations over zenoh, with the original timing.
 
-Each ``/raw/<segment>`` message of the file (the wire bytes the server received) is put on
-``bodycap/<suit>/imu/<segment>`` with congestion control BLOCK, in arrival order, spaced like the
-original receive times (divided by ``speed``; ``speed <= 0`` means as fast as possible).  A
-liveliness token per segment is held while it replays, as a node would, so a live server sees
-the suit appear and leave again.  Works on truncated files too.
+Each ``/raw/<segment>`` payload of the file (the wire bytes the server received; one message
+each, or many in a raw pack, ``server.session.rawpack``) is put on
+``bodycap/<suit>/imu/<segment>`` with congestion control BLOCK, in receive-time order
+(``server.session.reader.in_time_order``), spaced like the original receive times (divided by
+``speed``; ``speed <= 0`` means as fast as possible).  A liveliness token per segment is held
+while it replays, as a node would, so a live server sees the suit appear and leave again.
+Works on truncated files too.
 
 **Fresh clock ids.**  Every run publishes each recorded node clock under a new random clock id
 (the header's ``clock_id`` and the CRC are rewritten; samples, timestamps and sequence numbers
@@ -140,7 +142,7 @@ def replay(path: Path, session, *, speed: float = 1.0, suit: str | None = None,
     span_ns = _span_ns(path)
     topics = {"/events"} if calibration else set()
     try:
-        for topic, msg in reader.iter_messages(path, topics, prefixes=("/raw/",)):
+        for topic, msg in reader.in_time_order(reader.iter_messages(path, topics, prefixes=("/raw/",))):
             if stop is not None and stop.is_set():
                 report.stopped = True
                 break

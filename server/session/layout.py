@@ -4,15 +4,19 @@ One MCAP file per suit session, ``<suit>_<UTC start YYYYmmddTHHMMSSZ>[-n].mcap``
 (``server.session.ids``), zstd chunks.  Channels (all JSON unless said otherwise; see
 docs/sessions.md):
 
-- ``/raw/<segment>``: the wire payload exactly as received (no schema, encoding
-  ``bodycap-wire``), one message per batch, ``log_time`` = server receive time, ``sequence`` =
-  the batch's first sample sequence number (mod 2**32).  Replay republishes these bit for bit.
+- ``/raw/<segment>``: the wire payloads exactly as received (no schema).  Format 3: raw packs
+  (encoding ``bodycap-wire-pack``, ``server.session.rawpack``), the payloads of one segment
+  received within ``rawpack.WINDOW_NS`` in one message, each with its receive time; format 2
+  and before (and ``SessionWriter(raw_window_ns=0)``): encoding ``bodycap-wire``, one message
+  per batch, ``log_time`` = server receive time, ``sequence`` = the batch's first sample
+  sequence number (mod 2**32).  ``server.session.reader.iter_messages`` yields one payload per
+  message from either; replay republishes them bit for bit.
 - ``/imu/<segment>`` (``bodycap.ImuSample``): one message per sample (node timestamp, sequence,
   server receive time, values, so Foxglove's Plot panel reads fields) — in files written before
   the live recording dropped it (``RECORD_IMU``; ``/raw`` holds the same samples exactly) and
   with ``SessionWriter(imu=True)``.
 - ``/orientation/<segment>`` (``foxglove.PoseInFrame``): fused orientations, frame ``world``; the
-  live recording keeps one per segment every ``ORIENTATION_EVERY_SAMPLES`` samples (25 Hz).
+  live recording keeps one per segment every ``ORIENTATION_EVERY_SAMPLES`` samples (10 Hz).
 - ``/skeleton`` (``foxglove.FrameTransforms``): world→root→… transforms of every frame
   (:func:`frame_transforms`, :func:`transforms_series`).
 - ``/joints`` (``bodycap.JointAngles``), ``/status`` (``bodycap.SegmentStatus``, on changes),
@@ -44,9 +48,9 @@ import numpy as np
 
 from estimators import quaternion as quat
 
-FORMAT_VERSION = "2"  # 2: the uniform frame series, no /pose or /imu in live recordings; 1: with them
+FORMAT_VERSION = "3"  # 3: /raw in packs; 2: the uniform frame series, no /pose or /imu in live recordings; 1: with them
 PROFILE = "bodycap"
-CHUNK_SIZE = 64 * 1024  # small chunks: a crash loses at most the open one (and ≤ 1 s, see flush)
+CHUNK_SIZE = 64 * 1024  # small chunks: a crash loses at most the open one (and what came since the last flush)
 
 META_SESSION = "bodycap.session"
 META_LABELS = "bodycap.labels"
@@ -58,12 +62,16 @@ RAW_ENCODING = "bodycap-wire"
 # (the precision of the published frames: 1e-6 ≈ 1e-4°; docs/sessions.md, "File layout")
 RECORDED_DECIMALS = (6, 3)
 # the live recording's /orientation/<segment>: a batch's filter output when at least this many
-# samples of its segment came since the last one written (4 at 100 Hz: 25 Hz; every batch of
-# 4 samples or more; the frame channels hold every frame)
-ORIENTATION_EVERY_SAMPLES = 4
+# samples of its segment came since the last one written (10 at 100 Hz: 10 Hz; every batch of
+# 10 samples or more; the frame channels hold every frame, reprocess rebuilds every output)
+ORIENTATION_EVERY_SAMPLES = 10
+# zstd level of the live recording's chunks (9: ~10 % smaller than 3 for a few ms of writer CPU
+# per second; docs/benchmarks.md, "Recorder"); offline writers keep the writer's default
+RECORD_ZSTD_LEVEL = 9
 # the live recording writes no /imu/<segment> (per-sample JSON of what /raw holds exactly)
 RECORD_IMU = False
-EVENT_KINDS = ("calibration", "node_join", "node_leave", "session_start", "session_stop", "note", "filter_health")
+EVENT_KINDS = ("calibration", "node_join", "node_leave", "session_start", "session_stop", "note", "filter_health",
+               "marker")
 
 
 # ------------------------------------------------------------------------------------------

@@ -1,9 +1,10 @@
 """Reading MCAP session files record by record, robust to truncation, and through their indexes.
 
 :func:`iter_records` yields every complete record of a (possibly truncated) file;
-:func:`iter_messages` yields the messages of the channels asked for, through the summary's chunk
-and message indexes when the file is complete, else by scanning; :func:`read_metadata` gives the
-last record of every metadata name.  Reading never modifies a file.  This module must never talk
+:func:`iter_messages` yields the messages of the channels asked for (a raw pack's payloads one
+by one), through the summary's chunk and message indexes when the file is complete, else by
+scanning; :func:`in_time_order` puts them in receive-time order; :func:`read_metadata` gives
+the last record of every metadata name.  Reading never modifies a file.  This module must never talk
 to zenoh or import the API.
 """
 
@@ -20,6 +21,8 @@ import numpy as np
 import zstandard
 from mcap.records import Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
+
+from server.session import rawpack
 
 MAGIC = b"\x89MCAP0\r\n"
 
@@ -76,6 +79,12 @@ class Msg(NamedTuple):
     publish_time: int
     sequence: int
     data: bytes
+
+
+def _unpacked(topic: str, log_time: int, data: bytes) -> Iterator[tuple[str, Msg]]:
+    """The payloads of a raw pack (``server.session.rawpack``), one message each."""
+    for t_ns, payload in rawpack.unpack(data, log_time):
+        yield topic, Msg(t_ns, t_ns, rawpack.payload_sequence(payload), payload)
 
 
 _MSG_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
@@ -161,7 +170,10 @@ def iter_messages(path: Path, topics: set[str] | None = None, prefixes: tuple[st
     decompressed); anything else, or a complete file whose indexes do not account for every
     wanted message, is scanned record by record (:func:`_scan_messages`).  ``metadata`` (if
     given) is filled with the metadata records (last one wins), ``channels`` with topic →
-    channel metadata of the wanted channels.
+    channel metadata of the wanted channels.  A raw pack (channel encoding
+    ``rawpack.ENCODING``) gives one message per payload: its receive time as ``log_time`` and
+    ``publish_time``, its first sample number mod 2**32 as ``sequence`` (what a file of one
+    message per payload holds); ValueError for a malformed pack.
     """
     def want(topic: str) -> bool:
         return (topics is None and not prefixes) or bool(topics and topic in topics) or \
@@ -180,6 +192,7 @@ def _scan_messages(path: Path, want, metadata: dict | None, result: ScanResult |
     stops at a torn or corrupt record."""
     topic_of: dict[int, str] = {}
     wanted: dict[int, bool] = {}
+    packed: set[int] = set()  # channels of raw packs
     for record in _iter_top(path, result):
         if isinstance(record, _RawChunk):
             try:
@@ -200,23 +213,33 @@ def _scan_messages(path: Path, want, metadata: dict | None, result: ScanResult |
                 if op == 0x05:
                     if wanted.get(cid):
                         _, seq, log_time, publish_time = _MSG_HEAD.unpack_from(data, body)
-                        yield topic_of[cid], Msg(log_time, publish_time, seq, bytes(view[body + 22:body + length]))
+                        if cid in packed:
+                            yield from _unpacked(topic_of[cid], log_time, view[body + 22:body + length])
+                        else:
+                            yield topic_of[cid], Msg(log_time, publish_time, seq, bytes(view[body + 22:body + length]))
                 elif op == 0x04:
                     cid = int.from_bytes(view[body:body + 2], "little")  # then schema id (u16)
                     tl = int.from_bytes(view[body + 4:body + 8], "little")
                     topic = bytes(view[body + 8:body + 8 + tl]).decode("utf-8", "replace")
                     topic_of[cid], wanted[cid] = topic, want(topic)
+                    if _channel_encoding(view, body + 8 + tl) == rawpack.ENCODING:
+                        packed.add(cid)
                     if channels is not None and wanted[cid]:
                         channels[topic] = _channel_metadata(view, body + 8 + tl)
                 pos = body + length
         elif isinstance(record, Channel):
             topic_of[record.id], wanted[record.id] = record.topic, want(record.topic)
+            if record.message_encoding == rawpack.ENCODING:
+                packed.add(record.id)
             if channels is not None and wanted[record.id]:
                 channels[record.topic] = dict(record.metadata)
         elif isinstance(record, Message):
             if wanted.get(record.channel_id):
-                yield topic_of[record.channel_id], Msg(record.log_time, record.publish_time,
-                                                       record.sequence, record.data)
+                if record.channel_id in packed:
+                    yield from _unpacked(topic_of[record.channel_id], record.log_time, record.data)
+                else:
+                    yield topic_of[record.channel_id], Msg(record.log_time, record.publish_time,
+                                                           record.sequence, record.data)
         elif isinstance(record, Metadata) and metadata is not None:
             metadata[record.name] = dict(record.metadata)
 
@@ -234,6 +257,7 @@ class _IndexedPlan:
     buf: Any                                  # the file, memory-mapped
     topics: dict[int, str]                    # wanted channel id → topic
     channel_meta: dict[str, dict[str, str]]   # wanted topic → channel metadata
+    packed: set[int]                          # wanted channel ids of raw packs
     chunks: list[tuple[int, list[int]]]       # (chunk offset, offsets of the wanted messages in it, in order)
     metadata: list[int]                       # offsets of the metadata records, in file order
     keep: Any = None                          # the open file behind ``buf``
@@ -283,6 +307,7 @@ def _read_plan(buf, want) -> _IndexedPlan | None:
         return None
     topics: dict[int, str] = {}
     channel_meta: dict[str, dict[str, str]] = {}
+    packed: set[int] = set()
     chunks: list[tuple[int, np.ndarray]] = []  # (chunk offset, its (channel id, message index offset) pairs)
     metadata: list[int] = []
     counts: dict[int, int] | None = None
@@ -298,6 +323,8 @@ def _read_plan(buf, want) -> _IndexedPlan | None:
             if want(topic):
                 topics[cid] = topic
                 channel_meta[topic] = _channel_metadata(memoryview(buf), body + 8 + tl)
+                if _channel_encoding(memoryview(buf), body + 8 + tl) == rawpack.ENCODING:
+                    packed.add(cid)
         elif op == 0x08:  # chunk index: ..., chunk offset, ..., message index offsets (channel id → offset)
             _, _, chunk_offset, _, map_len = _CHUNK_INDEX_HEAD.unpack_from(buf, body)
             chunks.append((chunk_offset, np.frombuffer(buf, dtype=_CID_OFFSET, count=map_len // 10,
@@ -343,7 +370,7 @@ def _read_plan(buf, want) -> _IndexedPlan | None:
                        if bounds[k + 1] > bounds[k]]
     elif any(counts.get(cid, 0) for cid in topics):
         return None
-    return _IndexedPlan(buf, topics, channel_meta, plan_chunks, metadata)
+    return _IndexedPlan(buf, topics, channel_meta, packed, plan_chunks, metadata)
 
 
 def _gather(u8: np.ndarray, at: np.ndarray, dtype: str) -> np.ndarray:
@@ -365,7 +392,7 @@ def _iter_indexed(plan: _IndexedPlan, metadata: dict | None, result: ScanResult 
                 metadata[record.name] = dict(record.metadata)
         if channels is not None:
             channels.update(plan.channel_meta)
-        topics = plan.topics
+        topics, packed = plan.topics, plan.packed
         unzstd = zstandard.ZstdDecompressor()
         for chunk_offset, offsets in plan.chunks:
             _, length = _TOP_HEAD.unpack_from(buf, chunk_offset)
@@ -382,11 +409,20 @@ def _iter_indexed(plan: _IndexedPlan, metadata: dict | None, result: ScanResult 
             view = memoryview(data)
             for pos in offsets:
                 _, length, cid, seq, log_time, publish_time = _MSG_FULL.unpack_from(data, pos)
-                yield topics[cid], Msg(log_time, publish_time, seq, bytes(view[pos + 31:pos + 9 + length]))
+                if cid in packed:
+                    yield from _unpacked(topics[cid], log_time, view[pos + 31:pos + 9 + length])
+                else:
+                    yield topics[cid], Msg(log_time, publish_time, seq, bytes(view[pos + 31:pos + 9 + length]))
         if result is not None:
             result.complete, result.error, result.good_bytes = True, None, len(buf)
     finally:
         plan.close()
+
+
+def _channel_encoding(view: memoryview, pos: int) -> str:
+    """The message encoding of a channel record, which starts at ``pos``."""
+    n = int.from_bytes(view[pos:pos + 4], "little")
+    return bytes(view[pos + 4:pos + 4 + n]).decode("utf-8", "replace")
 
 
 def _channel_metadata(view: memoryview, pos: int) -> dict[str, str]:
@@ -403,6 +439,37 @@ def _channel_metadata(view: memoryview, pos: int) -> dict[str, str]:
         key, pos = text(pos)
         out[key], pos = text(pos)
     return out
+
+
+TIME_ORDER_HORIZON_NS = 3_000_000_000  # > rawpack.MAX_WINDOW_NS + a flush interval + the queue's latency
+
+
+def in_time_order(messages, horizon_ns: int = TIME_ORDER_HORIZON_NS) -> Iterator[tuple[str, Msg]]:
+    """``(topic, Msg)`` of ``messages`` (file order) by ``log_time``, holding at most
+    ``horizon_ns`` of messages back.
+
+    A file holds its messages in the order they were written: a raw pack lands when its window
+    is over, so one segment's payloads of the last ≤ 0.25 s come after another's later ones.
+    Messages are released once one more than ``horizon_ns`` newer was read (and all at the end);
+    each topic keeps its own order (a message whose time goes back within its topic stays after
+    its predecessor), ties keep file order.
+    """
+    import heapq
+
+    heap: list = []
+    last: dict[str, int] = {}
+    newest = None
+    for n, (topic, msg) in enumerate(messages):
+        key = max(msg.log_time, last.get(topic, msg.log_time))
+        last[topic] = key
+        heapq.heappush(heap, (key, n, topic, msg))
+        newest = key if newest is None or key > newest else newest
+        while heap[0][0] <= newest - horizon_ns:
+            _, _, t, m = heapq.heappop(heap)
+            yield t, m
+    while heap:
+        _, _, t, m = heapq.heappop(heap)
+        yield t, m
 
 
 def read_metadata(path: Path) -> dict[str, dict[str, str]]:

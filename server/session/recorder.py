@@ -4,7 +4,8 @@ The runtime calls :class:`Recorder` from its hot threads (zenoh callbacks, the f
 the frame thread).  Those calls only put a tuple on a queue and return: the recorder must never
 block its caller, never raise into it and never slow it.  One writer thread owns every open
 file (``server.session.writer.SessionWriter``), flushes each at least every
-``flush_interval_s`` (a SIGKILL then loses at most about that much) and closes a suit's session
+``flush_interval_s`` (0.2 s by default: a SIGKILL then loses at most about that much, plus the
+queue's latency; docs/reliability.md, "Crash") and closes a suit's session
 after ``idle_timeout_s`` without raw data.
 
 Session life:
@@ -71,6 +72,7 @@ log = logging.getLogger("bodycap.recorder")
 _STOP = object()
 _LIVE = ("pending", "recording", "stopping")
 _FAILED_KEPT = 50  # failed sessions without a file, listed from memory (the newest kept)
+FLUSH_INTERVAL_S = 0.2  # default flush_interval_s: what a SIGKILL may lose (docs/reliability.md, "Crash")
 
 
 @dataclass
@@ -113,7 +115,7 @@ class Recorder:
     """
 
     def __init__(self, sessions_dir: str | os.PathLike, *, idle_timeout_s: float = 5.0,
-                 flush_interval_s: float = 1.0, max_queue: int = 200_000,
+                 flush_interval_s: float = FLUSH_INTERVAL_S, max_queue: int = 200_000,
                  chunk_size: int = layout.CHUNK_SIZE, min_stream_s: float = 1.0,
                  min_stream_rate_hz: float = 20.0, max_recording_suits: int = 64,
                  max_pending_suits: int = 256, max_pending_bytes: int = 64 * 1024 * 1024,
@@ -202,6 +204,11 @@ class Recorder:
             self._count_bad_input()
             return
         self._q.put(item)
+
+    def flush(self) -> None:
+        """Have the writer thread flush every open file once it has written what is queued before
+        this call (as it does every ``flush_interval_s``)."""
+        self._q.put(("flush",))
 
     def set_config(self, suit: str, config: Mapping[str, Any]) -> None:
         """Merge into a suit's configuration (body model, calibration, estimator parameters, …)."""
@@ -416,7 +423,8 @@ class Recorder:
     def _create_writer(self, s: _Session, config: Mapping[str, Any]) -> SessionWriter:
         """Create the file and flush its header (so a full disk says so now); OSError on failure."""
         writer = SessionWriter(s.path, suit=s.suit, session_id=s.id, start_ns=s.start_ns,
-                               labels=s.labels, config=config, chunk_size=self.chunk_size)
+                               labels=s.labels, config=config, chunk_size=self.chunk_size,
+                               zstd_level=layout.RECORD_ZSTD_LEVEL)
         try:
             writer.flush()
         except OSError:
@@ -532,6 +540,10 @@ class Recorder:
                 config = dict(self._config.get(s.suit, {}))
             s.writer.update_config(config)  # what arrived between the file's creation and now
             self._activate(s, self._take_pending(s.suit))
+        elif kind == "flush":
+            for s in list(self._active.values()):
+                if s.state in ("recording", "stopping"):
+                    self._io(s, s.writer.flush)
         elif kind == "stop":
             s = self._sessions.get(item[1])
             if s is not None and self._active.get(s.suit) is s:

@@ -1,8 +1,10 @@
 """The synchronous writer of a session file (the layout: ``server.session.layout``).
 
 :class:`SessionWriter` is single-threaded and raises ``OSError`` on I/O failure; the recorder's
-thread (``server.session.recorder``) writes raw batches and orientations message by message and
-the live recording's frames (``GridFrame`` arrays) a block at a time, offline reprocessing writes
+thread (``server.session.recorder``) writes raw batches into raw packs (``server.session.rawpack``:
+a segment's payloads of a short window in one message, written when the window is over and at
+each flush), orientations message by message and the live recording's frames (``GridFrame``
+arrays) a block at a time, offline reprocessing writes
 blocks of frames at once (:meth:`SessionWriter.write_orientation_series` /
 :meth:`SessionWriter.write_frame_series`: fixed-width JSON rows built with numpy,
 ``server.session.numbers``).  The block writers give the per-frame documents with fixed-point
@@ -29,6 +31,7 @@ from server.session.layout import (
     ORIENTATION_EVERY_SAMPLES, PROFILE, RAW_ENCODING, RECORD_IMU, RECORDED_DECIMALS, SCHEMAS, dumps, frame_transforms_json, meta_strings, stamp,
     transforms_series,
 )
+from server.session import rawpack
 from server.session.mcap_writer import LeanWriter, message_block
 from server.session.numbers import (
     ANGLE_DECIMALS, FIXED_WIDTH, UNIT_DECIMALS, RowTemplate, compact_fields, int_fields, stamp_fields,
@@ -61,7 +64,7 @@ class SessionWriter:
                  chunk_size: int = CHUNK_SIZE, versions: Mapping[str, str] | None = None,
                  zstd_level: int = 3, compress_in_thread: bool = False,
                  zstd_params: Mapping[str, int] | None = None, imu: bool = RECORD_IMU,
-                 orientation_every: int = ORIENTATION_EVERY_SAMPLES):
+                 orientation_every: int = ORIENTATION_EVERY_SAMPLES, raw_window_ns: int = rawpack.WINDOW_NS):
         self.path = Path(path)
         self.suit = suit
         self.session_id = session_id
@@ -79,6 +82,10 @@ class SessionWriter:
         self.imu = bool(imu)  # write_raw also writes /imu/<segment>, one JSON message per sample
         self.orientation_every = int(orientation_every)
         self._since_orientation: dict[str, int] = {}  # segment → samples since its last /orientation
+        # /raw: packs of the payloads of ``raw_window_ns`` (server.session.rawpack); 0: one message
+        # per payload (the layout of format 2 and before)
+        self._packer = rawpack.Packer(raw_window_ns) if raw_window_ns else None
+        self._raw_encoding = rawpack.ENCODING if self._packer is not None else RAW_ENCODING
         self._file = open(self.path, "xb", buffering=256 * 1024)
         try:
             self._writer = LeanWriter(self._file, chunk_size=chunk_size, zstd_level=zstd_level,
@@ -87,7 +94,7 @@ class SessionWriter:
             self._schemas: dict[str, int] = {}
             self._channels: dict[str, int] = {}
             session_meta = {"suit": suit, "id": session_id, "start_time_ns": str(self.start_ns),
-                            "format_version": FORMAT_VERSION, **(versions or default_versions())}
+                            "format_version": FORMAT_VERSION if self._packer is not None else "2", **(versions or default_versions())}
             self._writer.add_metadata(META_SESSION, session_meta)
             self._dirty = {META_LABELS, META_CONFIG}
             self.write_metadata()
@@ -103,7 +110,7 @@ class SessionWriter:
         cid = self._channels.get(topic)
         if cid is None:
             if schema_name is None:
-                cid = self._writer.register_channel(topic, RAW_ENCODING, 0, metadata or {})
+                cid = self._writer.register_channel(topic, self._raw_encoding, 0, metadata or {})
             else:
                 sid = self._schemas.get(schema_name)
                 if sid is None:
@@ -124,8 +131,9 @@ class SessionWriter:
 
     # -- records ---------------------------------------------------------------------------
     def write_raw(self, segment: str, payload: bytes, batch: Any, recv_ns: int) -> None:
-        """One wire batch: the exact bytes on ``/raw/<segment>`` and, with ``imu``, each sample on
-        ``/imu/<segment>``.
+        """One wire batch: the exact bytes on ``/raw/<segment>`` (in the segment's open pack,
+        written when its window is over and at the latest at :meth:`flush`; or a message of its
+        own with ``raw_window_ns`` 0) and, with ``imu``, each sample on ``/imu/<segment>``.
 
         Plain Python per sample (no numpy call per batch): batches are small and many.
         """
@@ -139,7 +147,11 @@ class SessionWriter:
             self.segments.add(segment)
         recv_ns = int(recv_ns)
         seq0 = int(batch.seq)
-        self._add(raw_cid, recv_ns, bytes(payload), seq0)
+        if self._packer is None:
+            self._add(raw_cid, recv_ns, bytes(payload), seq0)
+        else:
+            for times, payloads in self._packer.add(segment, recv_ns, bytes(payload)):
+                self._write_pack(raw_cid, times, payloads)
         t_list = batch.t_us.tolist()
         n = len(t_list)
         self.raw_samples += n
@@ -174,6 +186,16 @@ class SessionWriter:
                     "recv_time_ns": recv_ns, "gyr": _xyz(gi), "acc": _xyz(ai),
                     "mag": _xyz(mi) if mag_ok else None}).encode()
             add(imu_cid, s_ns, data, seq, recv_ns)
+
+    def _write_pack(self, cid: int, times: list[int], payloads: list[bytes]) -> None:
+        log_time, first, data = rawpack.pack(times, payloads)
+        self._add(cid, log_time, data, rawpack.payload_sequence(payloads[0]), first)
+
+    def _write_packs(self) -> None:
+        """Every open raw pack (at a flush and at close)."""
+        if self._packer is not None and len(self._packer):
+            for segment, times, payloads in self._packer.drain():
+                self._write_pack(self._channels["/raw/" + segment], times, payloads)
 
     def write_orientations(self, time_s: float, orientations: Mapping[str, Any]) -> None:
         """``foxglove.PoseInFrame`` per segment (frame ``world``, position 0), components with 9
@@ -402,11 +424,27 @@ class SessionWriter:
         self._block(cid, RowTemplate(parts), values, t_ns, seq)
 
     def copy_messages(self, messages) -> None:
-        """Copy ``(topic, mcap Message)`` of ``/raw/*`` and ``/imu/*`` channels verbatim (in one
-        ``LeanWriter.add_messages`` call: log time, publish time, sequence and data as given)."""
+        """Copy ``(topic, message)`` of ``/raw/*`` and ``/imu/*`` channels (as
+        ``server.session.reader.iter_messages`` yields them: one wire payload per ``/raw``
+        message).  ``/imu`` messages and, with ``raw_window_ns`` 0, ``/raw`` ones are copied
+        verbatim in one ``LeanWriter.add_messages`` call (log time, publish time, sequence and
+        data as given); otherwise the ``/raw`` payloads go into packs by their log times."""
         messages = list(messages)
         if not messages:
             return
+        if self._packer is not None:
+            kept = []
+            for topic, msg in messages:
+                if topic.startswith("/raw/"):
+                    cid = self._copy_channel(topic)
+                    for times, payloads in self._packer.add(topic[5:], max(int(msg.log_time), 0), bytes(msg.data)):
+                        self._write_pack(cid, times, payloads)
+                else:
+                    kept.append((topic, msg))
+            self._write_packs()
+            messages = kept
+            if not messages:
+                return
         topics, msgs = zip(*messages)
         cids = {t: self._copy_channel(t) for t in dict.fromkeys(topics)}
         names = ("log_time", "publish_time", "sequence", "data")
@@ -459,7 +497,9 @@ class SessionWriter:
 
     # -- durability ------------------------------------------------------------------------
     def flush(self) -> None:
-        """Close the open chunk and hand everything to the OS (survives SIGKILL, not power loss)."""
+        """Write the open raw packs and frames, close the open chunk and hand everything to the OS
+        (survives SIGKILL, not power loss)."""
+        self._write_packs()
         if self._grid:
             self._write_grid()
         self.write_metadata()
@@ -471,6 +511,7 @@ class SessionWriter:
             return
         self._closed = True
         try:
+            self._write_packs()
             if self._grid:
                 self._write_grid()
             self.write_metadata()

@@ -1,4 +1,4 @@
-"""Benchmark of the recorder: file size per suit and recording cost, before and after, and the
+"""Benchmark of the recorder: file size per suit and recording cost, per file format, and the
 recorder thread's throughput by batch size.
 
 Run: ``.venv/bin/python tests/bench/bench_recorder.py [--seconds 3] [--suit-seconds 20]``.
@@ -6,17 +6,22 @@ Run: ``.venv/bin/python tests/bench/bench_recorder.py [--seconds 3] [--suit-seco
 **One suit** (what a session costs): a simulated 15-segment suit (``full_body``, walk, 100 Hz)
 goes through a real ``Runtime`` — its ingest, the filter worker's ``process``, the frame tick
 run by hand on simulated time — into a sink that keeps what the runtime records; that stream is
-then written by a ``SessionWriter`` on one thread, flushing every second of data as the
-recorder does:
+then written by a ``SessionWriter`` on one thread, flushing every ``flush`` seconds of data as
+the recorder does every ``flush_interval_s`` of wall-clock time:
 
-- *before*: the writer of the format-1 layout (``git show REV:server/session/writer.py``,
+- *format 1*: the writer of the format-1 layout (``git show REV:server/session/writer.py``,
   ``--before-rev``, default ``ee537b0``, the last commit before the uniform series) fed what
   the runtime recorded then: every published frame
   (document and JSON; ``/pose``, ``/skeleton``, ``/joints`` at shortest exact digits),
-  ``/imu`` per sample and every orientation;
-- *after*: this checkout's writer fed the recorded series (``GridFrame`` arrays on the 100 Hz
-  grid: ``/skeleton``, ``/joints`` fixed-point, ``/status``), no ``/imu``, ``/orientation`` at
-  25 Hz per segment.
+  ``/imu`` per sample and every orientation; flushed every 1 s;
+- *format 2*: the writer of ``--format2-rev`` (default ``0db97c3``, the last commit writing one
+  ``/raw`` message per payload) fed the recorded series (``GridFrame`` arrays on the 100 Hz grid:
+  ``/skeleton``, ``/joints`` fixed-point, ``/status``), no ``/imu``, ``/orientation`` every 4
+  samples (25 Hz), zstd level 3, flushed every 1 s;
+- *format 3*: this checkout's writer as the recorder runs it: ``/raw`` in raw packs
+  (``server.session.rawpack``), ``/orientation`` every ``ORIENTATION_EVERY_SAMPLES`` samples,
+  zstd level ``RECORD_ZSTD_LEVEL``, flushed every ``recorder.FLUSH_INTERVAL_S`` (0.2 s); and
+  the same flushed every 1 s (what the shorter flush costs).
 
 Printed per node batch size (samples per message): kB/s, MB per minute and GB per hour of one
 suit, the writer's CPU per second of recording and per 1 000 samples/s, and the frame thread's
@@ -42,6 +47,7 @@ sys.path.insert(0, str(REPO))
 
 SUIT = "bench"
 BEFORE_REV = "ee537b0"  # the last commit whose recorder wrote /pose, /imu and every orientation
+FORMAT2_REV = "0db97c3"  # the last commit whose recorder wrote one /raw message per payload
 
 
 def throughput(batch: int, seconds: float) -> tuple[float, float, float, int]:
@@ -141,8 +147,8 @@ def load_writer(rev: str):
     return module.SessionWriter
 
 
-def write(writer_cls, items, frames, config, seconds: float) -> tuple[int, float]:
-    """Write the stream as the recorder thread does (flush every second of data): (bytes, CPU s).
+def write(writer_cls, items, frames, config, seconds: float, flush_s: float = 1.0) -> tuple[int, float]:
+    """Write the stream as the recorder thread does (flush every ``flush_s`` of data): (bytes, CPU s).
 
     ``frames``: None to write the frames among ``items``, else these (frame, JSON) instead."""
     with tempfile.TemporaryDirectory() as tmp:
@@ -162,7 +168,7 @@ def write(writer_cls, items, frames, config, seconds: float) -> tuple[int, float
                 w.write_raw(item[1], item[2], item[3], recv_ns)
                 if last_flush is None:
                     last_flush = recv_ns
-                elif recv_ns - last_flush >= 10**9:
+                elif recv_ns - last_flush >= flush_s * 1e9:
                     w.flush()
                     last_flush = recv_ns
             elif kind == "orientations":
@@ -177,19 +183,28 @@ def write(writer_cls, items, frames, config, seconds: float) -> tuple[int, float
         return path.stat().st_size, cpu
 
 
-def suit_figures(batch: int, seconds: float, before_cls) -> None:
+def suit_figures(batch: int, seconds: float, before_cls, format2_cls) -> None:
+    import functools
+
+    from server.session import layout
+    from server.session.recorder import FLUSH_INTERVAL_S
     from server.session.writer import SessionWriter
 
     items, published, config, samples, ticker = simulate(batch, seconds)
     rate = samples / seconds
     ticks = len(published)
+    flush_s = FLUSH_INTERVAL_S
+    live = functools.partial(SessionWriter, zstd_level=layout.RECORD_ZSTD_LEVEL)
     rows = []
     if before_cls is not None:
-        rows.append(("before", *write(before_cls, items, published, config, seconds)))
-    rows.append(("after", *write(SessionWriter, items, None, config, seconds)))
-    for label, size, cpu in rows:
+        rows.append(("1", 1.0, *write(before_cls, items, published, config, seconds)))
+    if format2_cls is not None:
+        rows.append(("2", 1.0, *write(functools.partial(format2_cls, orientation_every=4), items, None, config, seconds)))
+    rows.append(("3", flush_s, *write(live, items, None, config, seconds, flush_s)))
+    rows.append(("3", 1.0, *write(live, items, None, config, seconds, 1.0)))
+    for label, flush, size, cpu in rows:
         kbs = size / seconds / 1e3
-        print(f"{batch:5d} {label:>6s} {kbs:8.1f} {kbs * 60 / 1e3:7.2f} {kbs * 3600 / 1e6:6.3f} "
+        print(f"{batch:5d} {label:>6s} {flush:5.2f} {kbs:8.1f} {kbs * 60 / 1e3:7.2f} {kbs * 3600 / 1e6:6.3f} "
               f"{cpu / seconds * 1e3:9.2f} {cpu / seconds * 1e3 / (rate / 1000):14.2f}")
     print(f"{'':5s} frame thread per tick: live frame {ticker.frame_time_s / ticks * 1e6:6.0f} µs, "
           f"recorded frame {ticker.record_time_s / ticks * 1e6:6.0f} µs "
@@ -200,14 +215,17 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=3.0, help="throughput run per batch size")
     ap.add_argument("--suit-seconds", type=float, default=20.0, help="simulated session length per batch size")
-    ap.add_argument("--before-rev", default=BEFORE_REV, help="git revision of the 'before' writer")
+    ap.add_argument("--before-rev", default=BEFORE_REV, help="git revision of the format-1 writer")
+    ap.add_argument("--format2-rev", default=FORMAT2_REV, help="git revision of the format-2 writer")
     args = ap.parse_args()
     before = load_writer(args.before_rev)
+    format2 = load_writer(args.format2_rev)
     print(f"one 15-segment suit at 100 Hz, {args.suit_seconds:g} s simulated walk "
-          f"(before: writer of {args.before_rev}{'' if before else ' — not available'})")
-    print(f"{'batch':>5s} {'':>6s} {'kB/s':>8s} {'MB/min':>7s} {'GB/h':>6s} {'CPU ms/s':>9s} {'ms/s per 1k/s':>14s}")
+          f"(format 1: writer of {args.before_rev}{'' if before else ' — not available'}; "
+          f"format 2: writer of {args.format2_rev}{'' if format2 else ' — not available'})")
+    print(f"{'batch':>5s} {'format':>6s} {'flush':>5s} {'kB/s':>8s} {'MB/min':>7s} {'GB/h':>6s} {'CPU ms/s':>9s} {'ms/s per 1k/s':>14s}")
     for batch in (1, 5, 10):
-        suit_figures(batch, args.suit_seconds, before)
+        suit_figures(batch, args.suit_seconds, before, format2)
     print()
     print("recorder thread throughput (raw batches only)")
     print(f"{'batch':>5s} {'samples/s':>10s} {'vs 30k target':>14s} {'raw() us':>9s} {'bytes/sample':>13s} {'dropped':>8s}")

@@ -4,11 +4,13 @@ Each round runs a real server (recording into its own folder, no HTTP) and a rea
 suit of 5 segments at 100 Hz, waits until the session file exists, lets it record a random
 1.5–6 s more, sends SIGKILL, recovers the file with the CLI and reads the result with the
 ``mcap`` package's reader.  The seconds lost at the end are the kill's wall-clock time minus the
-newest raw message's log time (the server's receive time) in the recovered file.  2 rounds; 20
-under ``make reliability``.  It checks every recovered file reads (summary, index, every message)
-and each round lost at most ``MAX_LOST_S``: the recorder of ``bodycap serve`` flushes its chunks
-every 1 s (``Recorder(flush_interval_s=1.0)``), so a SIGKILL may lose up to about that much plus
-the ingest's latency; the figures per round are printed (docs/reliability.md).
+newest raw message's log time (the server's receive time of the newest payload: a raw pack's
+log time is its last payload's) in the recovered file.  2 rounds; 20 under ``make reliability``.
+It checks every recovered file reads (summary, index, every message) and each round lost at most
+``MAX_LOST_S``: the recorder of ``bodycap serve`` writes its open raw packs and frames and
+flushes its chunks every 0.2 s (``Recorder``'s ``flush_interval_s``), so a SIGKILL may lose up
+to about that much plus the ingest's and the recorder queue's latency; the figures per round
+are printed (docs/reliability.md).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from reliability_helpers import FULL, report
 ROUNDS = 20 if FULL else 2
 SUIT = "crash"
 SEGMENTS = "pelvis,torso,head,thigh_l,thigh_r"
-MAX_LOST_S = 1.3  # flush interval 1 s + latency; the 0.5 s target is not held (docs/reliability.md)
+MAX_LOST_S = 0.5  # flush interval 0.2 s + latency, with room for a busy machine (docs/reliability.md)
 
 
 def _read_all(path) -> tuple[int, int]:
@@ -80,6 +82,8 @@ def test_kill_9_while_recording_loses_little_and_every_file_recovers(tmp_path, r
     rng = random.Random(99)
     results = [_one_round(tmp_path, k, rng) for k in range(rounds)]
     lost = [r["lost_s"] for r in results]
+    for r in results:
+        print(f"round {r['round']}: recorded {r['recorded_s']} s, lost {r['lost_s']} s, {r['messages']} messages")
     report("crash", rounds=rounds, lost_s=lost, max_lost_s=max(lost), over_half_s=sum(x > 0.5 for x in lost),
            messages=[r["messages"] for r in results])
     assert max(lost) <= MAX_LOST_S, results

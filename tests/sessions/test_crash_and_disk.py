@@ -1,4 +1,4 @@
-"""Crash safety: SIGKILL loses at most about a second, recover rebuilds a valid indexed file, and a
+"""Crash safety: SIGKILL loses at most about the recorder's flush interval, recover rebuilds a valid indexed file, and a
 full disk stops recording loudly without touching the callers or what was already written."""
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
+from server.session import rawpack
 from server.session import reader as session_reader
 from server.session import store as sessions
 from server.protocol import wire
@@ -28,7 +29,7 @@ import sys, time
 from server.protocol import wire
 from server.session.recorder import Recorder
 from tests.sessions.helpers import SEGMENTS15, make_payload
-rec = Recorder(sys.argv[1], flush_interval_s=1.0)
+rec = Recorder(sys.argv[1])  # flush_interval_s: its default
 seq, k, t0 = 0, 0, time.monotonic()
 while True:
     for i, seg in enumerate(SEGMENTS15):
@@ -70,7 +71,7 @@ def _killed_session(tmp_path: Path) -> tuple[Path, int]:
     return files[0], submitted
 
 
-def test_sigkill_loses_at_most_about_one_second_and_recover_makes_a_valid_indexed_file(tmp_path):
+def test_sigkill_loses_at_most_about_the_flush_interval_and_recover_makes_a_valid_indexed_file(tmp_path):
     path, submitted = _killed_session(tmp_path)
     assert not session_reader.is_complete(path)
     listed = sessions.list_sessions(tmp_path)
@@ -81,7 +82,8 @@ def test_sigkill_loses_at_most_about_one_second_and_recover_makes_a_valid_indexe
     for seg, got in seqs.items():
         assert got == list(range(len(got))), f"{seg}: recorded samples are not a contiguous prefix"
         lost_s = (submitted - len(got)) / 100.0
-        assert lost_s <= 1.3, f"{seg}: lost {lost_s:.2f} s of data"
+        # the flush interval (0.2 s) + one 0.1 s batch, with room for a busy machine
+        assert lost_s <= 0.8, f"{seg}: lost {lost_s:.2f} s of data"
 
     report = sessions.recover(path)
     out = Path(report.output)
@@ -92,7 +94,7 @@ def test_sigkill_loses_at_most_about_one_second_and_recover_makes_a_valid_indexe
         summary = reader.get_summary()
         assert summary is not None and summary.chunk_indexes, "recovered file has no index"
         assert summary.statistics.message_count == report.messages
-        n_raw = sum(1 for _ in reader.iter_messages(topics=["/raw/pelvis"]))
+        n_raw = sum(len(rawpack.unpack(m.data, m.log_time)) for _, _, m in reader.iter_messages(topics=["/raw/pelvis"]))
         assert {m.name for m in reader.iter_metadata()} >= {"bodycap.session", "bodycap.labels"}
     assert n_raw * 10 == len(seqs["pelvis"])
     assert _recorded_seqs(out) == seqs

@@ -18,7 +18,7 @@ import zenoh
 from mcap.reader import make_reader
 
 from server.protocol import keys
-from server.session import load
+from server.session import layout, load
 from server.session import reader as session_reader
 from server.session import store as sessions
 from server.protocol import zenoh_config
@@ -216,12 +216,14 @@ def test_reprocessing_with_the_live_settings_gives_the_live_orientations(recorde
     live = orientations(path)
     est = reprocess.estimate(load.load_session(path, frames=False, orientations=False))
     for seg, q_live in live.items():
-        q = est.q[seg][4::5][: len(q_live)]  # the live server records the last sample of each 5-sample batch
+        # the live server records the last sample of a 5-sample batch once ORIENTATION_EVERY_SAMPLES came
+        step = -(-layout.ORIENTATION_EVERY_SAMPLES // 5) * 5
+        q = est.q[seg][4::step][: len(q_live)]
         assert q.shape == q_live.shape
         assert np.max(np.abs(q - q_live)) < 1e-6, seg
 
 
-def test_sigkilled_server_loses_at_most_about_a_second_and_the_file_recovers(tmp_path):
+def test_sigkilled_server_loses_at_most_about_the_flush_interval_and_the_file_recovers(tmp_path):
     port, own = free_port(), free_port()
     server = serve(port, tmp_path / "k")
     seen: dict[str, list[tuple[float, bytes]]] = {}
@@ -265,7 +267,7 @@ def test_sigkilled_server_loses_at_most_about_a_second_and_the_file_recovers(tmp
         before_kill = [p for t, p in seen[seg] if t < killed_at]
         assert recorded == before_kill[: len(recorded)], f"{seg}: the file is not a prefix of what was sent"
         lost_s = (len(before_kill) - len(recorded)) * 5 / 100.0
-        assert lost_s <= 1.5, f"{seg}: {lost_s:.2f} s lost"
+        assert lost_s <= 0.8, f"{seg}: {lost_s:.2f} s lost"  # flush every 0.2 s + latency, on a busy machine
     report = sessions.recover(path)
     assert report.messages > 0 and sessions.read_session_info(Path(report.output)).state == "finished"
 

@@ -1,7 +1,8 @@
-"""What a live recording holds, compactly: every raw sample, the full-rate frame series as
-fixed-point text (no ``/pose``, no per-sample ``/imu``), orientations at 25 Hz per segment —
-within 0.5 GB an hour for one suit — and ``load_session`` rebuilds full frames from it, as it
-reads files recorded before (``/pose``, ``/imu``)."""
+"""What a live recording holds, compactly: every raw sample (in raw packs), the full-rate frame
+series as fixed-point text (no ``/pose``, no per-sample ``/imu``), orientations at 10 Hz per
+segment — within 0.5 GB an hour for one suit, with one sample per message as with ten — and
+``load_session`` rebuilds full frames from it, as it reads files recorded before (``/pose``,
+``/imu``, one ``/raw`` message per payload)."""
 
 from __future__ import annotations
 
@@ -13,8 +14,8 @@ from server.live.config import RuntimeConfig
 from server.live.runtime import Runtime
 from server.protocol import wire
 from server.schemas import SkeletonFrame
-from server.session import load, numbers, reader
-from server.session.recorder import Recorder
+from server.session import layout, load, numbers, rawpack, reader
+from server.session.recorder import FLUSH_INTERVAL_S, Recorder
 from server.session.writer import SessionWriter
 from skeleton.simulate import simulate_suit
 
@@ -22,13 +23,17 @@ T0 = 1_800_000_000.0
 SECONDS = 8.0
 
 
-def record_suit(directory, batch: int, seconds: float = SECONDS):
+def record_suit(directory, batch: int, seconds: float = SECONDS, flush_every_s: float | None = None):
     """A simulated 15-segment suit through a real Runtime (ingest, filter, frame tick by hand on
-    simulated time) into a real Recorder; returns (file, runtime)."""
+    simulated time) into a real Recorder; returns (file, runtime).  ``flush_every_s``: the
+    recorder flushes after every that much simulated time instead of wall-clock time (what its
+    own flush interval does to a suit streaming in real time; the simulation runs at its own
+    pace)."""
     chunks = simulate_suit(skeleton.load_preset("full_body"), "walk", seconds, rate_hz=100.0, seed=2)
     names = list(chunks)
     n = len(chunks[names[0]].t)
-    with Recorder(directory, min_stream_s=0, idle_timeout_s=600) as rec:
+    clock = {"flush_interval_s": 3600.0} if flush_every_s else {}
+    with Recorder(directory, min_stream_s=0, idle_timeout_s=600, **clock) as rec:
         rt = Runtime(None, RuntimeConfig(), recorder=rec)
         for k in range(n):
             if (k + 1) % batch == 0:
@@ -40,6 +45,8 @@ def record_suit(directory, batch: int, seconds: float = SECONDS):
                     assert rt.ingest.handle_payload(f"bodycap/big/imu/{name}", p, T0 + c.t[k] + 0.002)
                 rt.process(rt.queue.drain(0))
             rt.tick(T0 + k / 100.0 + 0.003)
+            if flush_every_s and (k + 1) % round(flush_every_s * 100) == 0:
+                rec.flush()
     (path,) = directory.glob("big_*.mcap")
     return path, rt
 
@@ -63,21 +70,35 @@ def test_a_live_recording_keeps_every_raw_sample_and_frame_without_repeating_cha
     data = load.load_session(path)
     assert sum(len(s.t_us) for s in data.segments.values()) == 15 * int(SECONDS * 100)  # every sample
     assert counts["/skeleton"] == counts["/joints"] == len(data.frames) == rt.ticker.frames_recorded
-    # /orientation: every 5-sample batch's (one per 4 samples or more)
-    assert counts["/orientation/pelvis"] == int(SECONDS * 100) // 5
+    # /orientation: the first 5-sample batch's, then one once ORIENTATION_EVERY_SAMPLES came
+    every_batches = -(-layout.ORIENTATION_EVERY_SAMPLES // 5)
+    assert counts["/orientation/pelvis"] == len(range(0, int(SECONDS * 100) // 5, every_batches))
 
 
-def test_one_sample_messages_keep_every_fourth_orientation(tmp_path):
+def test_one_sample_messages_keep_every_tenth_orientation(tmp_path):
     path, _ = record_suit(tmp_path, 1, seconds=2.0)
-    assert _counts(path)["/orientation/pelvis"] == 200 // 4
+    assert layout.ORIENTATION_EVERY_SAMPLES == 10
+    assert _counts(path)["/orientation/pelvis"] == 200 // 10
 
 
-def test_one_suit_records_within_half_a_gigabyte_an_hour(tmp_path):
-    """With 10-sample messages (a serial node's default); one-sample messages cost more per
-    sample in the file (docs/sessions.md, "File size")."""
-    path, _ = record_suit(tmp_path, 10)
+@pytest.mark.parametrize("batch", [1, 10])
+def test_one_suit_records_within_half_a_gigabyte_an_hour(tmp_path, batch):
+    """With one sample per message (the simulated node's default) and with ten (a serial node's),
+    flushed as often as the recorder does in real time (docs/sessions.md, "File size")."""
+    path, _ = record_suit(tmp_path, batch, flush_every_s=FLUSH_INTERVAL_S)
     per_hour = path.stat().st_size / SECONDS * 3600
+    print(f"{batch} samples per message: {path.stat().st_size / SECONDS / 1e3:.1f} kB/s, {per_hour / 1e9:.3f} GB/h")
     assert per_hour <= 0.5e9, f"{per_hour / 1e9:.3f} GB/h"
+    channels = {c.topic: c.message_encoding for c in _summary(path).channels.values()}
+    assert {e for t, e in channels.items() if t.startswith("/raw/")} == {rawpack.ENCODING}
+    assert sum(len(s.t_us) for s in load.load_session(path, frames=False).segments.values()) == 15 * int(SECONDS * 100)
+
+
+def _summary(path):
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        return make_reader(f).get_summary()
 
 
 def test_load_session_rebuilds_full_frames_of_the_recorded_series(batch5):
@@ -97,7 +118,7 @@ def test_load_session_rebuilds_full_frames_of_the_recorded_series(batch5):
 
 def test_files_recorded_before_with_pose_and_imu_still_load(tmp_path):
     """A file in the earlier layout (``/pose`` documents, ``/imu`` per sample) reads as before."""
-    w = SessionWriter(tmp_path / "old.mcap", suit="old", session_id="old", start_ns=1, imu=True,
+    w = SessionWriter(tmp_path / "old.mcap", suit="old", session_id="old", start_ns=1, imu=True, raw_window_ns=0,
                       config={"segment_parents": {"pelvis": None, "thigh_l": "pelvis"}})
     payload = wire.encode_batch(1, 0, np.arange(3) * 10_000, np.zeros((3, 3)), np.ones((3, 3)))
     w.write_raw("pelvis", payload, wire.decode_batch(payload), 2_000_000_000)
@@ -109,6 +130,8 @@ def test_files_recorded_before_with_pose_and_imu_still_load(tmp_path):
     w.close()
     counts = _counts(tmp_path / "old.mcap")
     assert counts["/pose"] == 3 and counts["/imu/pelvis"] == 3
+    (raw,) = [c for c in _summary(tmp_path / "old.mcap").channels.values() if c.topic == "/raw/pelvis"]
+    assert raw.message_encoding == layout.RAW_ENCODING  # one message per payload, as before format 3
     data = load.load_session(tmp_path / "old.mcap")
     assert [f["seq"] for f in data.frames] == [0, 1, 2]
     assert data.frames[1]["segments"]["thigh_l"]["status"] == "stale"
