@@ -5,11 +5,13 @@
  *   bodycap-c-node --suit S --segments a,b,... --connect ENDPOINT [--rate HZ] [--batch N]
  *                  [--duration S] [--source sim|csv:FILE|serial:DEV] [--buffer-s S]
  *                  [--clock-id N] [--first-seq N] [--samples N] [--seed N]
- *                  [--fault nan|saturate] [--no-mag] [--baud B]
+ *                  [--fault nan|saturate] [--no-mag] [--baud B] [--trace FILE]
  *
  * ENDPOINT is a zenoh endpoint (tcp/HOST:PORT) or record:FILE, which writes every message to
  * FILE instead (u16 key length, key, u32 payload length, payload; little-endian) for tests.
  * Prints its configuration at start and its counters ("counters k=v ...") at exit.
+ * --trace FILE (benchmarks): after each message zenoh-pico accepted, one line
+ * "<segment index> <seq of its first sample> <CLOCK_MONOTONIC us after the put>" in FILE.
  */
 #define _POSIX_C_SOURCE 200809L
 
@@ -74,6 +76,7 @@ typedef struct {
     int64_t connected_at_us;
     int64_t next_query_us;
     int server_seen;
+    FILE *trace; /* --trace: one line per message put, or NULL */
 } zp_link;
 
 #define WATCH_PERIOD_US 250000
@@ -211,7 +214,19 @@ static int zp_publish(void *ctx, size_t segment, const char *key, const uint8_t 
     if (z_bytes_copy_from_buf(&bytes, payload, len) < 0) {
         return -1;
     }
-    return z_publisher_put(z_loan(z->pub[segment]), z_move(bytes), NULL) < 0 ? -1 : 0;
+    if (z_publisher_put(z_loan(z->pub[segment]), z_move(bytes), NULL) < 0) {
+        return -1;
+    }
+    if (z->trace != NULL && len >= 20u) {
+        uint64_t seq = 0;
+        int b;
+        for (b = 7; b >= 0; --b) { /* wire format: uint64 little-endian seq at offset 12 */
+            seq = (seq << 8) | payload[12 + b];
+        }
+        fprintf(z->trace, "%lu %llu %lld\n", (unsigned long)segment, (unsigned long long)seq,
+                (long long)mono_us(NULL));
+    }
+    return 0;
 }
 
 static int zp_liveliness(void *ctx, size_t segment, const char *key, int alive)
@@ -306,7 +321,7 @@ static void usage(void)
             "usage: bodycap-c-node --suit S --segments a,b,... --connect ENDPOINT [--rate HZ] [--batch N]\n"
             "                      [--duration S] [--source sim|csv:FILE|serial:DEV] [--buffer-s S]\n"
             "                      [--clock-id N] [--first-seq N] [--samples N] [--seed N] [--fault nan|saturate]\n"
-            "                      [--no-mag] [--baud B]\n");
+            "                      [--no-mag] [--baud B] [--trace FILE]\n");
 }
 
 static uint32_t random_clock_id(void)
@@ -342,7 +357,7 @@ static size_t split_segments(char *list, const char **out, size_t max)
 
 int main(int argc, char **argv)
 {
-    const char *suit = NULL, *connect = NULL, *source_arg = "sim", *fault = NULL;
+    const char *suit = NULL, *connect = NULL, *source_arg = "sim", *fault = NULL, *trace = NULL;
     char *segments_arg = NULL;
     const char *names[BODYCAP_NODE_MAX_SEGMENTS + 1];
     double rate = 100.0, duration = -1.0, buffer_s = 10.0;
@@ -407,6 +422,8 @@ int main(int argc, char **argv)
             fault = v;
         } else if (strcmp(a, "--baud") == 0) {
             baud = (unsigned)atoi(v);
+        } else if (strcmp(a, "--trace") == 0) {
+            trace = v;
         } else {
             fprintf(stderr, "bodycap-c-node: unknown option %s\n", a);
             usage();
@@ -472,6 +489,10 @@ int main(int argc, char **argv)
         memset(&zl, 0, sizeof zl);
         zl.endpoint = connect;
         zl.last_reply_us = -1;
+        if (trace != NULL && (zl.trace = fopen(trace, "w")) == NULL) {
+            fprintf(stderr, "bodycap-c-node: cannot open --trace %s: %s\n", trace, strerror(errno));
+            return 2;
+        }
         snprintf(zl.status_key, sizeof zl.status_key, "bodycap/%s/node/%s", suit, n_segments ? names[0] : "");
         platform.link_up = zp_link_up;
         platform.connect = zp_connect;
@@ -552,6 +573,9 @@ int main(int argc, char **argv)
     fflush(stdout);
     if (strcmp(source_arg, "sim") != 0) {
         bodycap_line_source_close(&lines);
+    }
+    if (strncmp(connect, "record:", 7) != 0 && zl.trace != NULL) {
+        fclose(zl.trace);
     }
     free(storage);
     return 0;
