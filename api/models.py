@@ -8,12 +8,13 @@ redefine a model that :mod:`server.schemas` already has.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from server.schemas import (MAX_HEIGHT_M, MIN_HEIGHT_M, NAME_MAX_LEN, NAME_PATTERN, CalibrationPose, SegmentPose,
-                            SegmentStats)
+from server.schemas import (MAX_HEIGHT_M, MAX_LENGTH_M, MAX_LENGTHS, MIN_HEIGHT_M, MIN_LENGTH_M, NAME_MAX_LEN,
+                            NAME_PATTERN, CalibrationPose, SegmentPose, SegmentStats)
+
 
 
 class ErrorBody(BaseModel):
@@ -48,7 +49,8 @@ class CalibrateRequest(BaseModel):
 
 
 class BodyModelSpec(BaseModel):
-    """A suit's body model: a preset of the skeleton package scaled to the subject's height."""
+    """A suit's body model: a preset of the skeleton package scaled to the subject's height, with
+    measured segment lengths in place of the height-scaled ones."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -60,6 +62,24 @@ class BodyModelSpec(BaseModel):
     )
     height_m: float = Field(ge=MIN_HEIGHT_M, le=MAX_HEIGHT_M,
                             description=f"subject height in metres, {MIN_HEIGHT_M:g}–{MAX_HEIGHT_M:g}")
+    # segment names are checked by the runtime against the preset (422 invalid_body_model naming it)
+    lengths: dict[str, Annotated[float, Field(ge=MIN_LENGTH_M, le=MAX_LENGTH_M)]] | None = Field(
+        default=None, max_length=MAX_LENGTHS,
+        description=f"measured segment lengths, segment → metres ({MIN_LENGTH_M:g}–{MAX_LENGTH_M:g}), at most "
+                    f"{MAX_LENGTHS}, segments of the preset only; the others stay height-scaled.  Left out: "
+                    f"the lengths measured before stay while the preset stays; {{}}: none",
+        examples=[{"thigh_l": 0.46, "thigh_r": 0.46}],
+    )
+
+
+class BodyModelState(BaseModel):
+    """A suit's body model as the runtime uses it: every segment's length and which are measured."""
+
+    preset: str = Field(description="body model preset", examples=["full_body"])
+    height_m: float = Field(description="subject height in metres")
+    lengths: dict[str, float] = Field(description="every segment of the model → its length in metres "
+                                                  "(measured, else scaled to height_m)")
+    measured: list[str] = Field(description="the segments whose length in lengths was measured")
 
 
 class SegmentDetail(BaseModel):

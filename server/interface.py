@@ -28,6 +28,14 @@ class CalibrationRefused(RuntimeError):
     """Calibration was refused (subject moving, sensor missing); ``str(err)`` says why."""
 
 
+class TooManyMarkers(RuntimeError):
+    """A marker was refused: the suit had as many markers in the last second as allowed."""
+
+    def __init__(self, message: str, retry_after_s: float = 1.0):
+        super().__init__(message)
+        self.retry_after_s = float(retry_after_s)
+
+
 class RuntimeView(Protocol):
     def suits(self) -> list[SuitStatus]:
         """Every suit this server owns, with live segment statistics."""
@@ -47,8 +55,21 @@ class RuntimeView(Protocol):
     def body(self, suit: str) -> tuple[str, float]:
         """``(body model preset name, height_m)`` of a suit; raises UnknownSuit."""
 
-    def set_body(self, suit: str, preset: str, height_m: float) -> None:
-        """Change a suit's body model; raises UnknownSuit or ValueError (unknown preset, bad height)."""
+    def body_lengths(self, suit: str) -> tuple[dict[str, float], list[str]]:
+        """``(segment → length in m of every segment of the suit's body model, the segments whose
+        length was measured)``; raises UnknownSuit."""
+
+    def set_body(self, suit: str, preset: str, height_m: float, lengths: dict[str, float] | None = None) -> None:
+        """Change a suit's body model; ``lengths`` (segment → m) are measured lengths in place of
+        the height-scaled ones (``None``: keep those measured before while the preset stays;
+        ``{}``: none).  Raises UnknownSuit or ValueError (unknown preset or segment, bad height
+        or length, naming it).  The calibration stays while the preset stays."""
+
+    def mark(self, suit: str, label: str, time_s: float | None = None) -> dict[str, Any]:
+        """Record a ``marker`` event (``source`` ``api``) for a suit at ``time_s`` (server time, s
+        since the Unix epoch; ``None``: now); returns the event recorded (``suit``, ``kind``,
+        ``time``, ``data``).  Raises UnknownSuit, ValueError (bad label, time far from now) or
+        :class:`TooManyMarkers`."""
 
     def metrics(self) -> dict[str, float | dict[str, float]]:
         """Counters and gauges for ``/metrics``: name → value, or name → {label: value}."""
@@ -160,6 +181,10 @@ class RecordingCapacity(RecordingFailed):
     """No new session now: as many suits are recording as the recorder allows."""
 
 
+class InvalidComparison(ValueError):
+    """Sessions that cannot be compared as asked (count, repeated session, labels); ``str(err)`` says why."""
+
+
 class JobsBusy(RuntimeError):
     """Every worker for heavy reads is busy and the waiting list is full; retry later."""
 
@@ -236,6 +261,11 @@ class SessionService(SessionStore, Protocol):
     def analysis_job(self, session_id: str) -> HeavyJob:
         """The analysis as a :class:`HeavyJob` (its result: what ``session_analysis`` returns);
         raises UnknownSession, or :class:`JobsBusy`."""
+
+    def comparison_job(self, session_ids: list[str], labels: list[str] | None = None) -> HeavyJob:
+        """The comparison of the sessions, the first the reference, as a :class:`HeavyJob` (its
+        result: the ``server.schemas.SessionComparison`` dict); raises UnknownSession or
+        :class:`InvalidComparison`."""
 
     def export_job(self, session_id: str, fmt: str) -> HeavyJob:
         """The export as a :class:`HeavyJob` (its result: the file's path); raises

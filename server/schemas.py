@@ -16,6 +16,7 @@ from pydantic import BaseModel, Field
 
 from server.protocol.keys import NAME_MAX_LEN, NAME_PATTERN  # noqa: F401  (the one name rule)
 from skeleton.model import MAX_HEIGHT_M, MIN_HEIGHT_M  # noqa: F401  (the one subject-height range)
+from skeleton.model import MAX_LENGTH_M, MAX_LENGTHS, MIN_LENGTH_M  # noqa: F401  (measured segment lengths)
 
 SegmentStatusName = Literal["ok", "stale", "uncalibrated", "missing"]
 CalibrationPose = Literal["n-pose", "t-pose", "heading-reset"]
@@ -239,3 +240,30 @@ class SessionAnalysis(BaseModel):
         "gait analysis: per foot strides, stride time, stance/swing %, stride length, speed; cadence, symmetry "
         "indices, contact events (s from the first frame), gait-cycle-normalised curves (101 points, mean and SD), "
         "root translation status, jumps (take-off, landing, flight time, height), notes on what could not be computed"))
+    body_model: str | None = Field(default=None, description="the recorded body model preset")
+    markers: list[dict[str, Any]] = Field(default_factory=list, description=(
+        "recorded markers in time order: time_s (s from the first frame), label, source (api | sync)"))
+
+
+COMPARE_MAX_SESSIONS = 8  # sessions one comparison takes at most
+COMPARE_LABEL_MAX = 60    # characters of a session's label in a comparison
+
+
+class SessionComparison(BaseModel):
+    """Sessions side by side (``GET /api/v1/sessions/compare``); differences are to the first session."""
+
+    reference: str = Field(description="label of the first session, the one the differences are to")
+    sessions: list[dict[str, Any]] = Field(description=(
+        "per session, in the order asked: label, session id, suit, body_model, duration_s, complete_file, labels"))
+    notes: list[str] = Field(default_factory=list, description="caveats of the comparison, in words")
+    curves: dict[str, dict[str, Any]] = Field(description=(
+        "per <joint>_<side> (hip, knee, ankle; l, r): angle, curves (per session the normalised curve — strides, "
+        "mean_deg, sd_deg, 101 points — or null), difference_rms_deg and difference_mean_deg (per session, to the "
+        "first; null for the first or where not comparable), reasons (per session: why there is no value, or null)"))
+    rom: list[dict[str, Any]] = Field(description=(
+        "range of motion per joint angle: joint, angle, unit, values, difference, difference_pct, reasons (lists in "
+        "session order; null where not computed, the reason saying why)"))
+    gait: list[dict[str, Any]] = Field(description=(
+        "per foot strides, stride_time_s, stance_pct, swing_pct, stride_length_m, speed_m_s, then cadence_spm and "
+        "symmetry indices: item, foot, parameter, unit, values, difference, difference_pct, reasons"))
+    markers: dict[str, list[dict[str, Any]]] = Field(default_factory=dict, description="label → that session's markers")

@@ -7,9 +7,10 @@ x forward, y left in the body heading frame): for every segment in the given ord
 measured orientation in a frame (status ``stale``/``missing``) is written as C3D marks an
 invalid point: residual −1.  Per-frame per-segment status goes into one analog channel per
 segment, ``<segment>_status``, sampled at the point rate (0 ok, 1 uncalibrated, 2 stale,
-3 missing), since C3D has no text per frame.  Events (e.g. calibrations) go into the ``EVENT``
-group; ``metadata`` (frame of the orientations, resampling, source) into a ``BODYCAP``
-parameter group.  The rate is written as given (``POINT:RATE``).
+3 missing), since C3D has no text per frame.  Events (e.g. calibrations, labelled markers) go
+into the ``EVENT`` group (context ``General``, label and description as given); ``metadata``
+(frame of the orientations, resampling, source) into a ``BODYCAP`` parameter group.  The rate
+is written as given (``POINT:RATE``).
 """
 
 from __future__ import annotations

@@ -160,10 +160,12 @@ def write_bvh(target: str | Path | IO[str], model: BodyModel, q_segments: dict[s
 
 def write_csv(target: str | Path | IO[str], t: np.ndarray, q_segments: dict[str, np.ndarray],
               angles: dict[str, JointAngleSeries] | None = None, *,
-              status: dict[str, np.ndarray] | None = None, metadata: dict[str, object] | None = None) -> None:
+              status: dict[str, np.ndarray] | None = None, metadata: dict[str, object] | None = None,
+              markers: list[str] | None = None) -> None:
     """CSV: ``# key: value`` metadata lines (if any), a header row, then one row per frame: time,
     per-segment quaternion (+ status), per-joint angles (degrees).  With ``status``, a segment's
-    quaternion cells are empty in its ``stale``/``missing`` rows; NaN angles are empty cells."""
+    quaternion cells are empty in its ``stale``/``missing`` rows; NaN angles are empty cells.
+    With ``markers`` (one text per frame, empty for none), a last ``marker`` column."""
     q_in, frames = _series(q_segments)
     t = _check_time(t, frames)
     status = _check_status(status, q_in, frames)
@@ -193,6 +195,11 @@ def write_csv(target: str | Path | IO[str], t: np.ndarray, q_segments: dict[str,
             for k in range(4):
                 columns.append(["" if e else _fmt(v, 6) for v, e in zip(q[:, k], empty)])
             columns.append([str(v) for v in st])
+    if markers is not None:
+        if len(markers) != frames:
+            raise ValueError(f"markers have {len(markers)} entries but the orientations have {frames} frames")
+        header.append("marker")
+        columns.append([str(m) for m in markers])
     with _text_out(target) as f:
         for key, value in (metadata or {}).items():
             f.write(f"# {key}: {_metadata_value(value)}\n")

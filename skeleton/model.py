@@ -4,7 +4,10 @@ A body model is validated with pydantic; a bad file raises :class:`BodyModelErro
 message names the field (and, for a file, the line) that is wrong.  The presets in
 ``skeleton/presets/`` are written for a subject 1 m tall (lengths are fractions of body height,
 Drillis & Contini 1966 as tabulated by Winter; see docs/skeleton.md) and are scaled to the
-subject's height by :func:`load_preset`.
+subject's height by :func:`load_preset`.  Lengths measured on the subject replace scaled ones
+with :meth:`BodyModel.with_lengths` (checked by :func:`check_lengths`; the model lists them in
+``measured`` and keeps them in metres when rescaled); anthropometry files that carry them are
+:mod:`skeleton.anthropometry`.
 
 Segment frames (docs/skeleton.md): with the subject standing in the N-pose, every segment frame
 is aligned with the body heading frame — x forward, y to the subject's left, z up.  A segment's
@@ -22,7 +25,7 @@ import re
 import tomllib
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -32,6 +35,9 @@ PRESETS = ("full_body", "lower_body", "upper_body", "arm")
 NAME_RE = r"^[a-z0-9_]+$"
 MIN_HEIGHT_M = 0.5  # subject heights a body model is scaled to (the API and the runtime use these)
 MAX_HEIGHT_M = 2.5
+MIN_LENGTH_M = 0.02  # a measured segment length (the API, the runtime and anthropometry files use these)
+MAX_LENGTH_M = 1.2
+MAX_LENGTHS = 64     # measured lengths given at once (more segments than any preset has)
 
 Vec3 = tuple[float, float, float]
 
@@ -107,6 +113,11 @@ class BodyModel(BaseModel):
         description="height above the floor of the root segment's proximal joint in the N-pose, metres",
     )
     segments: tuple[Segment, ...] = Field(min_length=1)
+    measured: tuple[str, ...] | None = Field(
+        default=None,
+        description="segments whose length was measured on the subject (kept, in metres, when the model "
+                    "is rescaled); None or absent: every length is proportional to height_m",
+    )
 
     @model_validator(mode="after")
     def _check_tree(self) -> "BodyModel":
@@ -134,6 +145,9 @@ class BodyModel(BaseModel):
                     raise _TreeError(i, seg.name, f"cycle in the parent chain through {cur!r}")
                 seen.add(cur)
                 cur = self.segments[index[cur]].parent
+        for name in self.measured or ():
+            if name not in index:
+                raise ValueError(f"measured names {name!r}, which is no segment of the model")
         return self
 
     # --- queries ----------------------------------------------------------------------------
@@ -204,7 +218,8 @@ class BodyModel(BaseModel):
         return self.root
 
     def scaled(self, height_m: float) -> "BodyModel":
-        """The same model for a subject ``height_m`` tall (every length in proportion)."""
+        """The same model for a subject ``height_m`` tall: every length in proportion, except
+        the ``measured`` ones, which keep their metres (:meth:`with_lengths`)."""
         height_m = check_height(height_m)
         k = height_m / self.height_m
         segs = []
@@ -213,7 +228,53 @@ class BodyModel(BaseModel):
                 "length": s.length * k,
                 "offset": None if s.offset is None else tuple(c * k for c in s.offset),
             }))
-        return self.model_copy(update={"height_m": height_m, "root_height": self.root_height * k, "segments": tuple(segs)})
+        out = self.model_copy(update={"height_m": height_m, "root_height": self.root_height * k,
+                                      "segments": tuple(segs), "measured": None})
+        if self.measured:
+            out = out.with_lengths({name: self.segment(name).length for name in self.measured})
+        return out
+
+    @property
+    def lengths(self) -> dict[str, float]:
+        """Segment → length (m), in model order."""
+        return {s.name: s.length for s in self.segments}
+
+    def with_lengths(self, lengths: Mapping[str, Any]) -> "BodyModel":
+        """This model with the segment lengths ``lengths`` (segment → metres, each checked by
+        :func:`check_lengths`) in place of its own; the other lengths stay as they are.
+
+        What a length carries along: an explicit ``offset`` of a child (a shoulder on the
+        torso) keeps its place relative to the parent's length along the parent's axis (the
+        shoulder stays at the top of a longer torso; the part across the axis, e.g. the
+        shoulder width, stays); a child without an offset hangs from the parent's distal end
+        as always.  When the model has feet (segments named ``foot*``), ``root_height`` moves
+        by the change of the lowest ankle below the root in the N-pose, so the feet stay on
+        the floor.  The segments given are added to ``measured``; ``{}`` returns the model as
+        it is.
+        """
+        lengths = check_lengths(self, lengths)
+        if not lengths:
+            return self
+        old = self.lengths
+        segs = []
+        for s in self.segments:
+            update: dict[str, Any] = {}
+            if s.name in lengths:
+                update["length"] = lengths[s.name]
+            if s.offset is not None and s.parent in lengths:
+                axis = np.asarray(self.segment(s.parent).axis, dtype=float)
+                off = np.asarray(s.offset, dtype=float)
+                along = float(off @ axis)
+                off = off + along * (lengths[s.parent] / old[s.parent] - 1.0) * axis
+                update["offset"] = tuple(float(c) for c in off)
+            segs.append(s.model_copy(update=update) if update else s)
+        measured = tuple(n for n in self.names if n in lengths or n in (self.measured or ()))
+        out = self.model_copy(update={"segments": tuple(segs), "measured": measured})
+        low_before, low_after = _lowest_ankle(self), _lowest_ankle(out)
+        if low_before is not None and low_after is not None:
+            root = max(0.0, self.root_height + low_before - low_after)
+            out = out.model_copy(update={"root_height": root})
+        return out
 
     def to_dict(self) -> dict[str, Any]:
         return self.model_dump(mode="json", exclude_none=True)
@@ -229,6 +290,45 @@ def check_height(height_m: Any) -> float:
     if not math.isfinite(h) or not (MIN_HEIGHT_M <= h <= MAX_HEIGHT_M):
         raise BodyModelError(f"height_m must be between {MIN_HEIGHT_M} and {MAX_HEIGHT_M} m, got {height_m!r}")
     return h
+
+
+def check_lengths(model: BodyModel, lengths: Any) -> dict[str, float]:
+    """``lengths`` (segment → metres) as a dict of floats if every segment is one of ``model``'s
+    and every length lies in ``MIN_LENGTH_M``–``MAX_LENGTH_M``, else :class:`BodyModelError`
+    naming the first segment that is wrong."""
+    if lengths is None:
+        return {}
+    if not isinstance(lengths, Mapping):
+        raise BodyModelError(f"lengths must be a table of segment = metres, got {type(lengths).__name__}")
+    if len(lengths) > MAX_LENGTHS:
+        raise BodyModelError(f"lengths: at most {MAX_LENGTHS} segments, got {len(lengths)}")
+    out: dict[str, float] = {}
+    for name, value in lengths.items():
+        if name not in model:
+            shown = name[:64] if isinstance(name, str) else name
+            raise BodyModelError(f"lengths.{shown}: {model.name!r} has no segment {shown!r} "
+                                 f"(segments: {', '.join(model.names)})")
+        if isinstance(value, bool):
+            value = None
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            raise BodyModelError(f"lengths.{name} must be a number of metres, got {value!r}") from None
+        if not math.isfinite(v) or not (MIN_LENGTH_M <= v <= MAX_LENGTH_M):
+            raise BodyModelError(f"lengths.{name} must be between {MIN_LENGTH_M} and {MAX_LENGTH_M} m, got {value!r}")
+        out[name] = v
+    return out
+
+
+def _lowest_ankle(model: BodyModel) -> float | None:
+    """Height, relative to the root's proximal joint, of the lowest proximal joint of a ``foot*``
+    segment in the N-pose (every segment frame aligned); ``None`` without feet."""
+    pos: dict[str, np.ndarray] = {}
+    for name in model.order:
+        seg = model.segment(name)
+        pos[name] = np.zeros(3) if seg.parent is None else pos[seg.parent] + model.offset_of(name)
+    feet = [pos[n][2] for n in model.names if n.startswith("foot")]
+    return float(min(feet)) if feet else None
 
 
 def _line_of_segment(text: str | None, data: Any, index: int) -> int | None:

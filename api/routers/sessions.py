@@ -1,4 +1,4 @@
-"""``/api/v1/sessions``: list, inspect, label, start, stop, download, delete and analyse sessions.
+"""``/api/v1/sessions``: list, inspect, label, start, stop, download, delete, analyse and compare sessions.
 
 Routes only translate HTTP to the ``server.interface.SessionService`` protocol (the store is the
 :data:`api.deps.Sessions` dependency: 503 while the server records nothing): ids are validated
@@ -6,11 +6,12 @@ by the path pattern and again by the store (no path traversal), errors become JS
 Reads need the read token (when one is configured), changes the admin token.  This module must
 never open session files itself except through the path the store returns.
 
-Heavy reads (analysis, export, file download) are rate-limited per token (per client address
-without one): a token bucket of :class:`HeavyRateLimit` (``app.state.heavy_rate_limit``,
-default 20 requests a minute), 429 with ``Retry-After`` beyond it.  Analyses and exports run as
-the service's jobs in child processes; the route waits for the job and kills it when the client
-disconnects.
+Heavy reads (analysis, comparison, export, file download) are rate-limited per token (per client
+address without one): a token bucket of :class:`HeavyRateLimit` (``app.state.heavy_rate_limit``,
+default 20 requests a minute), 429 with ``Retry-After`` beyond it.  Analyses, comparisons and
+exports run as the service's jobs in child processes; the route waits for the job and kills it
+when the client disconnects.  ``/sessions/compare`` is declared before ``/sessions/{id}``, which
+would otherwise take ``compare`` for a session id.
 """
 
 from __future__ import annotations
@@ -35,16 +36,21 @@ from api.deps import ERR_ADMIN, ERR_READ, Sessions, View
 from api.errors import ApiError
 from api.models import ErrorBody
 from server.interface import (
-    JobsBusy, RecordingCapacity, RecordingFailed, SessionBusy, SessionInfo, SessionLabels, UnknownSession,
+    InvalidComparison, JobsBusy, RecordingCapacity, RecordingFailed, SessionBusy, SessionInfo, SessionLabels, UnknownSession,
 )
-from server.schemas import NAME_MAX_LEN, NAME_PATTERN, SessionAnalysis
+from server.schemas import (
+    COMPARE_MAX_SESSIONS, NAME_MAX_LEN, NAME_PATTERN, SessionAnalysis, SessionComparison,
+)
 
 log = logging.getLogger("bodycap.api.sessions")
 
 router = APIRouter(tags=["sessions"])
 
-SessionId = Annotated[str, Path(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,200}$", max_length=201,
+_ID = r"[A-Za-z0-9][A-Za-z0-9_.-]{0,200}"
+SessionId = Annotated[str, Path(pattern=f"^{_ID}$", max_length=201,
                                 description="session id (the MCAP file name without .mcap)")]
+# 2 to COMPARE_MAX_SESSIONS ids, comma-separated: the count is part of the schema
+COMPARE_IDS_PATTERN = f"^{_ID}(,{_ID}){{1,{COMPARE_MAX_SESSIONS - 1}}}$"
 
 _OFF = {503: {"model": ErrorBody, "description": "this server does not record sessions"}}
 _ERR_LIST = {**ERR_READ, **_OFF}
@@ -61,6 +67,9 @@ _ERR_HEAVY = {**_ERR_SESSION_READ,
                     "retry after Retry-After seconds"},
               503: {"model": ErrorBody, "description": "every worker for heavy reads is busy (Retry-After), "
                     "the job needed more memory than allowed, or no session store"}}
+_ERR_COMPARE = {**_ERR_HEAVY, 422: {"model": ErrorBody, "description": (
+    f"fewer than 2 or more than {COMPARE_MAX_SESSIONS} sessions, a malformed or repeated id, or labels "
+    "not one per session")}}
 
 
 class StartSession(BaseModel):
@@ -146,7 +155,7 @@ async def heavy_limit(request: Request) -> None:
     if wait > 0:
         limit = _buckets(request).limit
         raise ApiError(429, "too_many_requests",
-                       f"more than {limit.requests} heavy requests (analysis, export, file) in "
+                       f"more than {limit.requests} heavy requests (analysis, comparison, export, file) in "
                        f"{limit.per_s:g} s with this token: retry in {math.ceil(wait)} s",
                        headers={"Retry-After": str(max(1, math.ceil(wait)))})
 
@@ -169,6 +178,8 @@ async def call(fn, *args):
         raise ApiError(409, "session_busy", str(exc)) from None
     except JobsBusy as exc:
         raise ApiError(503, "busy", str(exc), headers={"Retry-After": str(max(1, math.ceil(exc.retry_after_s)))}) from None
+    except InvalidComparison as exc:
+        raise ApiError(422, "invalid_comparison", str(exc)) from None
     except (ValueError, OSError) as exc:  # e.g. a file that is not a readable session
         raise ApiError(409, "session_unreadable", f"the session file cannot be read: {exc}") from None
 
@@ -227,6 +238,24 @@ async def start_session(body: StartSession, s: Sessions, view: View) -> SessionI
         raise ApiError(503, "recording_failed", str(exc)) from None
     except ValueError as exc:
         raise ApiError(422, "invalid_suit", str(exc)) from None
+
+
+@router.get("/sessions/compare", response_model=SessionComparison, responses=_ERR_COMPARE,
+            dependencies=[Depends(require_read), Depends(heavy_limit)],
+            summary="Sessions side by side: normalised curves, ROM and gait tables with differences to the first")
+async def compare_sessions(
+        request: Request, s: Sessions,
+        ids: str = Query(pattern=COMPARE_IDS_PATTERN, max_length=COMPARE_MAX_SESSIONS * 202, description=(
+            f"session ids, comma-separated, 2 to {COMPARE_MAX_SESSIONS} distinct ones; the first is the reference")),
+        labels: str | None = Query(default=None, max_length=1024, description=(
+            "labels of the sessions, comma-separated, one per id (default: subject / trial, else the id)"))
+) -> SessionComparison:
+    wanted = ids.split(",")  # the pattern holds their form and count; unknown ones are 404 first
+    for i in wanted:
+        await _finished(s, i, "it can be compared")
+    names = [x.strip() for x in labels.split(",")] if labels is not None else None
+    comparison = await run_job(request, s.comparison_job, wanted, names)
+    return SessionComparison.model_validate(comparison)
 
 
 @router.get("/sessions/{session_id}", response_model=SessionInfo, responses=_ERR_SESSION_READ,

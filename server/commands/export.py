@@ -25,7 +25,9 @@ def register(subparsers) -> None:
     p.add_argument("--format", required=True, choices=FORMATS)
     p.add_argument("-o", "--output", type=Path, default=None, metavar="OUT",
                    help="output file (default FILE with the format's extension)")
-    p.add_argument("--body", default=None, metavar="PRESET", help="body model preset (default: the recorded one)")
+    p.add_argument("--body", default=None, metavar="PRESET|FILE",
+                   help="body model: a preset name, or an anthropometry file (TOML or JSON: preset, height_m, "
+                        "[lengths] measured in m; docs/skeleton.md) over the recorded one (default: as recorded)")
     p.add_argument("--include-uncalibrated", action="store_true",
                    help="keep the frames before the first calibration (flagged uncalibrated)")
     p.add_argument("--opensim-model", choices=sorted(MODELS), default=None,

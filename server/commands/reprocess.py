@@ -26,7 +26,9 @@ def register(subparsers) -> None:
                    help="auto (default): recompute from the recorded calibration events' windows, "
                         "else the recorded calibration; events; recorded; none")
     p.add_argument("--frame-rate", type=float, default=None, help="frame rate of the output (default: recorded)")
-    p.add_argument("--body", default=None, metavar="PRESET", help="body model preset (default: the recorded one)")
+    p.add_argument("--body", default=None, metavar="PRESET|FILE",
+                   help="body model: a preset name, or an anthropometry file (TOML or JSON: preset, height_m, "
+                        "[lengths] measured in m; docs/skeleton.md) over the recorded one (default: as recorded)")
     p.add_argument("--copy-imu", action="store_true", help="also copy the per-sample /imu channels")
     p.set_defaults(func=run)
 

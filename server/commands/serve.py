@@ -22,8 +22,8 @@ import time
 from collections.abc import Callable
 from contextlib import ExitStack
 
-from server.commands.serve_options import (add_server_arguments, admission_config, check_suits, parse_http,
-                                           parse_suit_presets, recorder_options, tuning_config)
+from server.commands.serve_options import (add_server_arguments, admission_config, body_config, check_suits,
+                                           parse_http, parse_suit_presets, recorder_options, tuning_config)
 from server.protocol import zenoh_config
 
 log = logging.getLogger("bodycap.serve")
@@ -92,10 +92,10 @@ def run_server(args: argparse.Namespace, *, demo: bool = False,
         check_suits(args.suits)
         http = parse_http(args.http)
         conf = zenoh_config.from_args(args, "server")
+        suit_presets = parse_suit_presets(args.suit_preset)
         config = RuntimeConfig(suits=args.suits, frame_rate_hz=args.rate, frame_delay_s=args.frame_delay,
-                               orientation_rate_hz=args.orientation_rate, preset=args.preset,
-                               height_m=args.height, auto_calibrate=args.auto_calibrate,
-                               suit_presets=parse_suit_presets(args.suit_preset),
+                               orientation_rate_hz=args.orientation_rate, auto_calibrate=args.auto_calibrate,
+                               suit_presets=suit_presets, **body_config(args, suit_presets),
                                **admission_config(args), **tuning_config(args))
         recorder_kwargs = recorder_options(args)
         from server.live.ownership import resolve_server_id

@@ -29,6 +29,10 @@ def add_server_arguments(p: argparse.ArgumentParser, *, demo: bool = False) -> N
     p.add_argument("--suit-preset", action="append", default=[], metavar="SUIT=PRESET",
                    help="body model of one suit (repeatable), e.g. broad=arm")
     p.add_argument("--height", type=float, default=1.75, metavar="M", help="subject height (default 1.75)")
+    p.add_argument("--body", default=None, metavar="FILE",
+                   help="anthropometry file (TOML or JSON: preset, height_m, [lengths] of measured segment "
+                        "lengths in m; [suits.NAME] tables per suit; docs/skeleton.md); its values replace "
+                        "--preset and --height")
     p.add_argument("--allow-suit", action="append", default=None, metavar="SUIT",
                    help="admit only these suits (repeatable; default: every suit matching --suits)")
     p.add_argument("--max-suits", type=int, default=32, metavar="N",
@@ -79,6 +83,9 @@ def add_tuning_arguments(p: argparse.ArgumentParser) -> None:
                    help="a suit's session file opens once it has streamed this long (default 1)")
     p.add_argument("--max-recording-suits", type=int, default=64, metavar="N",
                    help="suits recorded at once (default 64)")
+    p.add_argument("--lsl", action="store_true",
+                   help="also send each suit's markers on a Lab Streaming Layer stream (needs pylsl: "
+                        "pip install 'bodycap[lsl]')")
 
 
 def parse_http(value: str) -> tuple[str, int] | None:
@@ -102,6 +109,49 @@ def parse_suit_presets(values: list[str]) -> dict[str, str]:
         if preset not in skeleton.PRESETS:
             raise ValueError(f"--suit-preset {value!r}: unknown preset {preset!r} (known: {', '.join(skeleton.PRESETS)})")
         out[keys.check_name(suit, "suit")] = preset
+    return out
+
+
+def body_config(args: argparse.Namespace, suit_presets: dict[str, str]) -> dict:
+    """The body fields of ``RuntimeConfig`` (``preset``, ``height_m``, ``lengths``,
+    ``suit_bodies``) from ``--preset``, ``--height`` and ``--body FILE`` (ValueError naming the
+    file and the key if invalid)."""
+    from skeleton import anthropometry
+    from skeleton.model import BodyModelError, check_height
+
+    import skeleton
+
+    if args.preset not in skeleton.PRESETS:
+        raise ValueError(f"--preset: unknown preset {args.preset!r} (known: {', '.join(skeleton.PRESETS)})")
+    try:
+        height = check_height(args.height)
+    except BodyModelError as err:
+        raise ValueError(f"--height: {err}") from None
+    out = {"preset": args.preset, "height_m": height, "lengths": {}, "suit_bodies": {}}
+    path = getattr(args, "body", None)
+    if not path:
+        return out
+    try:
+        found = anthropometry.load(path, preset=args.preset)
+        top = found.default
+        preset = top.preset or args.preset
+        height = top.height_m if top.height_m is not None else height
+        anthropometry.body_model(preset, height, top.lengths)  # the lengths fit the preset
+        lengths = dict(top.lengths or {})
+        out.update(preset=preset, height_m=height, lengths=lengths)
+        for name in found.suits:
+            keys.check_name(name, "suit")
+            spec = found.for_suit(name)
+            suit_preset = spec.preset or suit_presets.get(name, preset)
+            suit_height = spec.height_m if spec.height_m is not None else height
+            suit_lengths = spec.lengths if spec.lengths is not None else (lengths if suit_preset == preset else {})
+            try:
+                anthropometry.body_model(suit_preset, suit_height, suit_lengths)
+            except BodyModelError as err:
+                raise BodyModelError(f"{found.source}: suits.{name}.{err}") from None
+            out["suit_bodies"][name] = (suit_preset, suit_height, dict(suit_lengths))
+    except BodyModelError as err:
+        raise ValueError(f"--body {path}: {err}") from None
     return out
 
 
@@ -142,12 +192,19 @@ def parse_filter_params(values: list[str]) -> dict[str, float | bool]:
 
 
 def tuning_config(args: argparse.Namespace) -> dict:
-    """The filter, staleness, calibration and history fields of ``RuntimeConfig`` (ValueError if invalid)."""
+    """The filter, staleness, calibration, history and LSL fields of ``RuntimeConfig`` (ValueError if invalid)."""
     for name in ("stale_after", "calibration_window", "history"):
         if getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    if getattr(args, "lsl", False):
+        from server.live.lsl import available
+
+        problem = available()
+        if problem:
+            raise ValueError(f"--lsl: {problem}")
     return {"stale_after_s": args.stale_after, "calibration_window_s": args.calibration_window,
-            "history_capacity": args.history, "filter_params": parse_filter_params(args.filter_param)}
+            "history_capacity": args.history, "filter_params": parse_filter_params(args.filter_param),
+            "lsl_markers": bool(getattr(args, "lsl", False))}
 
 
 def recorder_options(args: argparse.Namespace) -> dict:

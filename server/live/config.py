@@ -41,7 +41,11 @@ class RuntimeConfig:
     preset: str = "full_body"              # body model of a new suit
     height_m: float = 1.75
     suit_presets: dict[str, str] = field(default_factory=dict)  # body model of named suits
+    lengths: dict[str, float] = field(default_factory=dict)  # measured lengths (m) of new suits of ``preset``
+    # named suits' whole body (``--body FILE``): suit → (preset, height_m, measured lengths)
+    suit_bodies: dict[str, tuple[str, float, dict[str, float]]] = field(default_factory=dict)
     auto_calibrate: str | None = None      # "n-pose" / "t-pose": calibrate each suit once, when still
+    lsl_markers: bool = False              # markers also on a Lab Streaming Layer stream (server.live.lsl)
     filter_params: dict = field(default_factory=dict)
     # admission and bounds (docs/architecture.md, "Admission and eviction")
     allowed_suits: tuple[str, ...] | None = None  # suit names admitted besides matching ``suits``; None: any

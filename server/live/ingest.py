@@ -362,6 +362,12 @@ class Ingest:
         with self._lock:
             return len(self._per_suit), len(self._streams)
 
+    def clock_id(self, suit: str, segment: str) -> int | None:
+        """The clock id of the node holding ``suit``/``segment`` (``None``: no batch taken yet)."""
+        with self._lock:
+            stream = self._streams.get((suit, segment))
+            return None if stream is None else stream.checker.clock_id
+
     def conflicts(self, suit: str, now: float | None = None) -> dict[str, int]:
         """Segments of ``suit`` with a second source within ``CONFLICT_HOLD_S`` → its batches dropped."""
         now = time.time() if now is None else now

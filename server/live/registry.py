@@ -34,7 +34,7 @@ import numpy as np
 
 import estimators
 import skeleton
-from skeleton.model import check_height
+from skeleton.model import check_height, check_lengths
 from server.interface import UnknownSuit
 from server.live.clock import ClockAligner
 from server.live.config import HEADING_UNOBSERVED_S, PROBATION_EVICT_S, PROBATION_SAMPLES, RATE_WINDOW_S, \
@@ -46,6 +46,9 @@ if TYPE_CHECKING:
     from server.interface import RecordingSink
     from server.live.ingest import Ingest
     from server.live.ownership import Ownership
+
+
+MODEL_CACHE = 64  # body models (preset, height, measured lengths) kept for reuse besides those in use
 
 
 class CapacityError(ValueError):
@@ -92,6 +95,7 @@ class Suit:
         self.model = model
         self.assembler = assembler
         self.order = [s.name for s in model.segments]
+        self.lengths: dict[str, float] = {}     # measured segment lengths (m) in the model
         self.segments: dict[str, Segment] = {}
         self.calibration = None
         self.calibrated: frozenset[str] = frozenset()  # segments of the calibration
@@ -125,7 +129,7 @@ class Registry:
         self.evicted_suits = 0
         self.evicted_segments = 0
         self._free: list[int] = []  # filter instances of evicted segments, given to new ones
-        self._models: dict[tuple[str, float], tuple[object, FrameAssembler]] = {}
+        self._models: dict[tuple, tuple[object, FrameAssembler]] = {}  # (preset, height, lengths) → …
         self._names: dict[str, frozenset[str]] = {}  # segment names per preset
 
     def attach(self, ingest: Ingest) -> None:
@@ -144,7 +148,7 @@ class Registry:
         if self.ownership is not None and not self.ownership.owns(suit):
             return frozenset()
         s = self.suits.get(suit) or self.parked.get(suit)
-        preset = s.preset if s is not None else self.config.suit_presets.get(suit, self.config.preset)
+        preset = s.preset if s is not None else self._configured_body(suit)[0]
         names = self._names.get(preset)
         if names is None:  # once per preset (a file read: not under the lock)
             names = frozenset(seg.name for seg in skeleton.load_preset(preset).segments)
@@ -152,14 +156,28 @@ class Registry:
         return names
 
     # -- creation (callers hold the lock) -------------------------------------------------------
-    def _model(self, preset: str, height_m: float):
-        key = (preset, float(height_m))
+    def _model(self, preset: str, height_m: float, lengths: dict[str, float] | None = None):
+        """The body model and its assembler (shared by every suit with the same body); the
+        cache keeps at most ``MODEL_CACHE`` bodies besides those in use."""
+        key = (preset, float(height_m), tuple(sorted((lengths or {}).items())))
         found = self._models.get(key)
         if found is None:
-            model = skeleton.load_preset(preset, height_m=height_m)
+            model = skeleton.load_preset(preset, height_m=height_m).with_lengths(lengths or {})
             found = (model, FrameAssembler(model))
+            if len(self._models) >= MODEL_CACHE:
+                used = {id(s.model) for s in (*self.suits.values(), *self.parked.values())}
+                for old in [k for k, (m, _a) in self._models.items() if id(m) not in used]:
+                    del self._models[old]
             self._models[key] = found
         return found
+
+    def _configured_body(self, name: str) -> tuple[str, float, dict[str, float]]:
+        """``(preset, height_m, measured lengths)`` a new suit ``name`` starts with."""
+        given = self.config.suit_bodies.get(name)
+        if given is not None:
+            return given[0], given[1], dict(given[2])
+        preset = self.config.suit_presets.get(name, self.config.preset)
+        return preset, self.config.height_m, dict(self.config.lengths) if preset == self.config.preset else {}
 
     def suit_state(self, name: str) -> Suit:
         """The suit called ``name`` (a parked one back to the frame thread), created (default or
@@ -172,9 +190,10 @@ class Registry:
                 return suit
             if len(self.suits) + len(self.parked) >= self.config.max_suits:
                 raise CapacityError("suit_cap", f"suit {name!r} refused: {self.config.max_suits} suits already")
-            preset = self.config.suit_presets.get(name, self.config.preset)
-            model, assembler = self._model(preset, self.config.height_m)
-            suit = Suit(name, preset, self.config.height_m, model, assembler)
+            preset, height, lengths = self._configured_body(name)
+            model, assembler = self._model(preset, height, lengths)
+            suit = Suit(name, preset, height, model, assembler)
+            suit.lengths = lengths
             suit.created = time.monotonic()
             self.suits[name] = suit
             self.sink.set_config(name, self.suit_config(suit))
@@ -253,9 +272,11 @@ class Registry:
     def suit_config(self, suit: Suit) -> dict:
         """The recorded configuration of a suit (body model, estimator, frame rate)."""
         config = {
+            "suit": suit.name,
             "body_model": suit.preset,
             "height_m": suit.height_m,
             "body": suit.model.to_dict() if hasattr(suit.model, "to_dict") else None,
+            "body_lengths": dict(suit.lengths),
             "estimator": {"method": "two-stage-ekf", "params": dict(self.config.filter_params)},
             "frame_rate_hz": self.config.frame_rate_hz,
         }
@@ -336,21 +357,32 @@ class Registry:
             s = self.require(suit)
             return s.preset, s.height_m
 
-    def set_body(self, suit: str, preset: str, height_m: float) -> None:
-        """Change a suit's body model; a different preset drops its calibration."""
+    def body_lengths(self, suit: str) -> tuple[dict[str, float], list[str]]:
+        """``(every segment's length in m, the measured segments)`` of a suit's body model."""
+        with self.lock:
+            s = self.require(suit)
+            return dict(s.model.lengths), list(s.model.measured or ())
+
+    def set_body(self, suit: str, preset: str, height_m: float, lengths: dict[str, float] | None = None) -> None:
+        """Change a suit's body model; a different preset drops its calibration.  ``lengths``
+        (segment → m) are the measured lengths; ``None`` keeps the measured ones while the
+        preset stays (a different preset has none), ``{}`` forgets them."""
         height = check_height(height_m)
         with self.lock:
             s = self.require(suit)
-            try:
-                model, assembler = self._model(preset, height)
-            except (KeyError, FileNotFoundError, ValueError) as err:
-                raise ValueError(f"unknown body model preset {preset!r}: {err}") from err
+            if preset not in skeleton.PRESETS:
+                raise ValueError(f"unknown body model preset {preset!r}; choose one of {', '.join(skeleton.PRESETS)}")
+            if lengths is None:
+                lengths = dict(s.lengths) if preset == s.preset else {}
+            measured = check_lengths(self._model(preset, height)[0], lengths)
+            model, assembler = self._model(preset, height, measured)
             if preset != s.preset:
                 s.calibration = None  # a different segment tree: the old calibration does not apply
                 s.calibrated = frozenset()
                 s.calibration_pose = None
                 s.mounts = None
             s.preset, s.height_m, s.model, s.assembler = preset, height, model, assembler
+            s.lengths = measured
             s.order = [seg.name for seg in model.segments]
             config = self.suit_config(s)
         self.sink.set_config(suit, config)

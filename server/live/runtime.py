@@ -12,6 +12,9 @@ in its own module:
 - :class:`server.live.calibration.LiveCalibration` calibrates suits on request and, with
   ``auto_calibrate``, after frame ticks; a calibration document sent to the queryable
   ``bodycap/<suit>/calibration`` (by ``bodycap replay``) is installed as it is, and answered;
+- :class:`server.live.sync.Markers` records labelled ``marker`` events (the API's :meth:`Runtime.mark`)
+  and :class:`server.live.sync.SyncInput` those a trigger device publishes on ``bodycap/<suit>/sync``
+  (with ``lsl_markers``, also on a Lab Streaming Layer stream: :mod:`server.live.lsl`);
 - :class:`server.live.registry.Registry` holds the suit and segment state they share;
 - :class:`server.live.ownership.Ownership` (with a zenoh session) declares an owner token per
   suit this server fuses, stands by for suits another server owns, takes them over when their
@@ -45,6 +48,7 @@ from server.live.ingest import Ingest, WorkQueue, undeclare_all
 from server.live.ownership import Ownership, generated_server_id
 from server.live.registry import Registry
 from server.live.sink import NULL_SINK
+from server.live.sync import Markers, SyncInput
 from server.live.ticker import FrameTicker
 from server.live.worker import FilterWorker
 from server.schemas import CalibrationPose, CalibrationReport, Directory, SkeletonFrame, SuitStatus
@@ -83,9 +87,17 @@ class Runtime:
         self.worker = FilterWorker(self.config, self.queue, self.bank, self.registry, sink)
         self.ticker = FrameTicker(self.config, self.registry, sink)
         self.calibration = LiveCalibration(self.config, self.registry, sink)
+        self.markers = Markers(self.registry, sink)
+        self.sync = SyncInput(self.markers, self._clock_of, suits=self.config.suits)
         self.ownership = Ownership(server_id or generated_server_id(), self.config.suits, api_url,
                                    on_lost=self.registry.release)
         self.server_id = self.ownership.server_id
+        self.lsl = None
+        if self.config.lsl_markers:  # RuntimeError (saying why) when pylsl is missing
+            from server.live.lsl import LslMarkers
+
+            self.lsl = LslMarkers(self.server_id, self.config.max_suits)
+            self.markers.outputs.append(self.lsl)
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._subscribers: list = []
@@ -103,6 +115,7 @@ class Runtime:
 
             self.ticker.publishers = Publishers(self.session, self, suits=self.config.suits)
             self.ingest.declare(self.session)
+            self.sync.declare(self.session)
             self._subscribers.append(self.session.declare_queryable(
                 keys.calibration_pattern(self.config.suits), self.on_calibration))
         tick = self.tick
@@ -116,6 +129,9 @@ class Runtime:
     def close(self) -> None:
         """Stop the threads and undeclare zenoh entities (the session itself is the caller's)."""
         self.ingest.undeclare()
+        self.sync.undeclare()
+        if self.lsl is not None:
+            self.lsl.close()
         self.ownership.close()
         undeclare_all(self._subscribers)
         self._stop.set()
@@ -189,8 +205,22 @@ class Runtime:
     def body(self, suit: str) -> tuple[str, float]:
         return self.registry.body(suit)
 
-    def set_body(self, suit: str, preset: str, height_m: float) -> None:
-        self.registry.set_body(suit, preset, height_m)
+    def body_lengths(self, suit: str) -> tuple[dict[str, float], list[str]]:
+        return self.registry.body_lengths(suit)
+
+    def set_body(self, suit: str, preset: str, height_m: float, lengths: dict[str, float] | None = None) -> None:
+        self.registry.set_body(suit, preset, height_m, lengths)
+
+    def mark(self, suit: str, label: str, time_s: float | None = None) -> dict:
+        return self.markers.mark(suit, label, time_s)
+
+    def _clock_of(self, suit: str, segment: str) -> tuple[int | None, object]:
+        """``(clock id, clock aligner)`` of a segment's node (``None`` for what is not known)."""
+        with self.registry.lock:
+            s = self.registry.suits.get(suit) or self.registry.parked.get(suit)
+            seg = None if s is None else s.segments.get(segment)
+            aligner = None if seg is None else seg.aligner
+        return self.ingest.clock_id(suit, segment), aligner
 
     def metrics(self) -> dict[str, float | dict[str, float]]:
         counters = self.ingest.counters
@@ -227,4 +257,5 @@ class Runtime:
             "standby_suits": float(len(self.ownership.standby())),
             "ownership_takeovers_total": float(self.ownership.takeovers),
             "ownership_yields_total": float(self.ownership.yielded),
+            **self.sync.metrics(),
         }

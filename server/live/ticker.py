@@ -196,7 +196,7 @@ class FrameTicker:
                 entry = (suit, names, np.array(q0s).reshape(-1, 4), np.array(q1s).reshape(-1, 4), us, status,
                          suit.seq, suit.mounts)
                 suit.seq += 1
-                groups.setdefault((suit.preset, suit.height_m), []).append(entry)
+                groups.setdefault(id(suit.assembler), []).append(entry)  # one per body model
         made = []
         for entries in groups.values():
             q = slerp_many(np.concatenate([e[2] for e in entries]), np.concatenate([e[3] for e in entries]),

@@ -19,6 +19,7 @@ velocity| from differences between consecutive grid frames.
 **Segments**, from the raw samples: samples received vs expected from the sequence numbers
 (drops), time gaps, measured rate, grid frames ``ok`` and frame gaps (runs of grid frames
 without data), and magnetic disturbance (:func:`server.offline.magnetic.magnetic_disturbance`).
+**Markers** (``server.offline.markers``): listed, and drawn on the time plots.
 
 :func:`summary` gives the JSON of ``GET /api/v1/sessions/{id}/analysis`` (no plotting);
 :func:`write_report` writes ``report.html`` (PNG plots embedded, matplotlib, Agg backend) plus
@@ -37,7 +38,7 @@ import numpy as np
 
 from server.offline.magnetic import (MAG_DIP_MAX_RATE, MAG_DIP_TOLERANCE_DEG, MAG_NORM_TOLERANCE,
                                      magnetic_disturbance, sensor_ups)
-from server.offline import figures, gait_report
+from server.offline import figures, gait_report, markers
 from server.session import load
 from server.session.store import FileVersionCache
 
@@ -125,11 +126,14 @@ class Analysis:
     frames: FrameSeries | None = None
     conventions: dict[str, str] = field(default_factory=dict)  # joint → its angle convention
     gait: dict[str, Any] | None = None  # server.offline.gait_report.gait_section
+    body_model: str | None = None   # the recorded body model preset
+    markers: list[dict[str, Any]] = field(default_factory=list)  # server.offline.markers.session_markers
     # series for the plots (not in the JSON)
     _t: np.ndarray | None = None
     _angles: dict[str, tuple[list[str], np.ndarray]] | None = None
     _mag: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None
     _gait_plot: dict[str, Any] | None = None
+    _marker_t: list[float] = field(default_factory=list)  # the markers' absolute times
 
     def to_dict(self) -> dict[str, Any]:
         return {k: v for k, v in asdict(self).items() if not k.startswith("_")}
@@ -266,7 +270,7 @@ def _angle_stats(rate_hz: float, joint: str, convention: str, names: list[str], 
     return out
 
 
-def _series(data, notes: list[str]):
+def _series(data, notes: list[str], body: str | None = None):
     """``(series, source, FrameSeries)`` of the session (series None when it has no usable frames).
 
     Frames on the grid are used as recorded.  Irregular frames of a file with raw samples (a
@@ -288,12 +292,12 @@ def _series(data, notes: list[str]):
         info = frame_irregularity(data.frames, rate)
         shown = {s for f in data.frames for s in (f.get("segments") or {})}
         if info.resampled and data.segments and shown <= set(data.segments):
-            series = _raw_series(data, notes, recorded_calibration=True)
+            series = _raw_series(data, notes, recorded_calibration=True, body=body)
             info.grid_frames = len(series.t)
             info.from_raw = True
             return series, "reprocessed", info
         try:
-            series = export.series_from_frames(data)
+            series = export.series_from_frames(data, body)
         except export.ExportError as err:
             notes.append(f"no joint statistics: {err}")
             return None, "recorded frames", info
@@ -309,7 +313,7 @@ def _series(data, notes: list[str]):
         notes.append("no recorded frames: joint angles computed by reprocessing the raw samples "
                      "(two-stage-ekf, calibration from the recorded events)")
         try:
-            series = _raw_series(data, notes, recorded_calibration=False)
+            series = _raw_series(data, notes, recorded_calibration=False, body=body)
         except ValueError as err:
             notes.append(f"no joint statistics: {err}")
             return None, "reprocessed", FrameSeries(0, 0, rate, True)
@@ -327,7 +331,7 @@ class _Series:
     rate_hz: float
 
 
-def _raw_series(data, notes: list[str], *, recorded_calibration: bool) -> _Series:
+def _raw_series(data, notes: list[str], *, recorded_calibration: bool, body: str | None = None) -> _Series:
     """The raw samples through the live filter onto the grid; calibrations: the recorded
     documents (``recorded_calibration``, when the session has them), else recomputed from the
     recorded events' windows (``server.offline.reprocess.calibrate``)."""
@@ -336,7 +340,7 @@ def _raw_series(data, notes: list[str], *, recorded_calibration: bool) -> _Serie
 
     rate = float(data.config.get("frame_rate_hz") or 100.0)
     est = reprocess.estimate(data)
-    model = session_model(data.config, est.segments)
+    model = session_model(data.config, est.segments, body)
     steps: list = []
     if recorded_calibration:
         steps, cal_notes = reprocess.calibrate(data, est, model, mode="recorded")
@@ -399,15 +403,16 @@ def _as_recorded(frames: list[dict], series):
     return series
 
 
-def analyze(path: Path) -> Analysis:
-    """Compute the analysis of a session file (complete or truncated)."""
+def analyze(path: Path, body: str | None = None) -> Analysis:
+    """Compute the analysis of a session file (complete or truncated); ``body``: a preset or an
+    anthropometry file over the recorded body model (``server.session.body.session_model``)."""
     path = Path(path)
     data = load.load_session(path, frames=True, orientations=False)
     notes: list[str] = []
     if not data.complete:
         notes.append("the file has no summary (interrupted recording): analysed up to its last complete "
                      "chunk; `bodycap sessions recover` makes it a valid file")
-    series, source, info = _series(data, notes)
+    series, source, info = _series(data, notes, body)
     joints: list[AngleStats] = []
     angles: dict = {}
     conventions: dict[str, str] = {}
@@ -439,8 +444,11 @@ def analyze(path: Path) -> Analysis:
     duration = float(max(x[-1] for x in all_t) - min(x[0] for x in all_t)) if all_t else 0.0
     labels = {k: v for k, v in data.metadata.get("bodycap.labels", {}).items() if v}
     gait, gait_plot = gait_report.gait_section(data, series, angles, t)
-    return Analysis(path.stem, data.suit, duration, data.complete, source, joints, segs, labels, notes,
-                    info, conventions, gait, _t=t, _angles=angles, _mag=mag_series, _gait_plot=gait_plot)
+    first_t = float(series.t[0]) if series is not None and len(series.t) else min((x[0] for x in all_t), default=None)
+    marks, marker_t, marker_notes = markers.session_markers(data.events, first_t)
+    return Analysis(path.stem, data.suit, duration, data.complete, source, joints, segs, labels, notes + marker_notes,
+                    info, conventions, gait, str(data.config.get("body_model") or "") or None, marks,
+                    _t=t, _angles=angles, _mag=mag_series, _gait_plot=gait_plot, _marker_t=marker_t)
 
 
 _summary_cache = FileVersionCache()
@@ -491,6 +499,7 @@ def _plots(a: Analysis) -> list[tuple[str, str]]:
             names, deg = a._angles[j]
             for k, n in enumerate(names):
                 ax.plot(t, deg[:, k], lw=0.8, label=n)
+            markers.draw(ax, a._marker_t, a.markers, float(a._t[0]) if len(a._t) else 0.0)
             ax.set_title(j, fontsize=9)
             ax.set_ylabel("deg", fontsize=8)
             ax.legend(fontsize=7, loc="upper right")
@@ -498,7 +507,7 @@ def _plots(a: Analysis) -> list[tuple[str, str]]:
             ax.axis("off")
         for ax in axes[-1]:
             ax.set_xlabel("time (s)")
-        plots.append(("Joint angles", figures.png(fig)))
+        plots.append(("Joint angles" + (" (dashed: markers)" if a.markers else ""), figures.png(fig)))
         rom = [(f"{s.joint} {s.angle}", s.range_of_motion_deg) for s in a.joints]
         if rom:
             fig, ax = plt.subplots(figsize=(12, max(3, 0.22 * len(rom))))
@@ -515,6 +524,7 @@ def _plots(a: Analysis) -> list[tuple[str, str]]:
             if flags.any():
                 ax.plot((t - t0)[flags], rel[flags], ".", ms=2, color=line.get_color())
         ax.axhspan(1 - MAG_NORM_TOLERANCE, 1 + MAG_NORM_TOLERANCE, color="0.9", zorder=0)
+        markers.draw(ax, a._marker_t, a.markers, t0)
         ax.set_xlabel("time (s)")
         ax.set_ylabel("|mag| / median")
         ax.legend(fontsize=6, ncol=5)
@@ -540,12 +550,12 @@ def _table(rows, cls, skip: tuple[str, ...] = ()) -> str:
     return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
 
-def write_report(path: Path, out_dir: Path | None = None) -> dict[str, Path]:
+def write_report(path: Path, out_dir: Path | None = None, body: str | None = None) -> dict[str, Path]:
     """``report.html``, ``joints.csv``, ``segments.csv`` in ``out_dir`` (default ``<stem>_analysis``)."""
     path = Path(path)
     out_dir = Path(out_dir) if out_dir else path.with_name(f"{path.stem}_analysis")
     out_dir.mkdir(parents=True, exist_ok=True)
-    a = analyze(path)
+    a = analyze(path, body)
     joints_csv, segments_csv = write_csv(a, out_dir)
     gait_csv, gait_html = gait_report.write_csv(a.gait or {}, out_dir), gait_report.html_section(a.gait or {}, gait_report.plots(a))
     plots = _plots(a)
@@ -580,6 +590,7 @@ Frame gaps: runs of frames of the uniform series in which the segment had no dat
 Magnetic disturbance: |field| off the session median by more than {MAG_NORM_TOLERANCE:.0%}, or, while the sensor
 turns slower than {MAG_DIP_MAX_RATE:g} rad/s, the dip angle (field vs the horizontal plane of the filter's
 gyroscope + accelerometer inclination) off its median by more than {MAG_DIP_TOLERANCE_DEG:g}°.</p>
+<h2>Markers</h2>{markers.html_table(a.markers, "Times in seconds from the first frame. ")}
 {gait_html}
 <h2>Plots</h2>{figures}
 </body></html>"""

@@ -19,6 +19,11 @@ Every export is built from one uniform frame series (docs/skeleton.md, "Exports"
   (calibrated with that calibration), which is what OpenSense's IMU placer takes as its pose.
 - **Status.** Per frame and segment: columns in CSV, analog channels in C3D, a companion
   ``<stem>.status.csv`` beside ``.sto`` and BVH (neither can hold text per frame).
+- **Markers** (``marker`` events: API, viewer, sync input).  C3D: one ``EVENT`` each, labelled with
+  the marker's label (other events keep their kind as label).  CSV: a last ``marker`` column
+  (written when the session holds markers) with the label at the row nearest the marker time,
+  empty elsewhere (markers at one row joined by ``; ``); a marker more than half a frame outside
+  the exported rows is left out and the metadata says how many.
 - **Bad input** raises :class:`ExportError` with what is missing: no frames and no raw samples,
   no calibration ever (unless ``include_uncalibrated``), fewer than two segments with data for a
   skeleton format (BVH, C3D), frame times that step back (a server clock step).
@@ -72,6 +77,7 @@ class Series:
     q_sensor: dict | None = None           # reprocessed: sensor orientations (the calibration window's rows)
     suit: str = ""
     complete: bool = True                  # False: a truncated (recovered) file
+    markers: list = field(default_factory=list)        # (time_s, label, source) of the marker events
 
 
 @dataclass
@@ -99,6 +105,32 @@ def _events(data) -> list[tuple[float, str, str]]:
         desc = ", ".join(f"{k}={v}" for k, v in (ev.get("data") or {}).items() if not isinstance(v, (dict, list)))
         out.append((ev["log_time_ns"] / 1e9, str(ev.get("kind", "event")), desc))
     return out
+
+
+def _markers(data) -> list[tuple[float, str, str]]:
+    out = []
+    for ev in data.events:
+        d = ev.get("data") or {}
+        if ev.get("kind") == "marker" and isinstance(d.get("label"), str) and d["label"]:
+            out.append((ev["log_time_ns"] / 1e9, d["label"], str(d.get("source", ""))))
+    return sorted(out)
+
+
+def marker_rows(t: np.ndarray, markers: list[tuple[float, str, str]], rate_hz: float) -> tuple[list[str], int]:
+    """Per row of ``t`` the labels of the markers nearest it (``; ``-joined, empty for none), and how
+    many markers fell more than half a frame outside ``t``."""
+    cells: list[list[str]] = [[] for _ in range(len(t))]
+    outside = 0
+    half = 0.5 / rate_hz + 1e-9
+    for mt, label, _source in markers:
+        if not len(t) or mt < t[0] - half or mt > t[-1] + half:
+            outside += 1
+            continue
+        k = int(np.clip(np.searchsorted(t, mt), 1, max(1, len(t) - 1)))
+        if len(t) > 1 and abs(t[k - 1] - mt) <= abs(t[k] - mt):
+            k -= 1
+        cells[min(k, len(t) - 1)].append(label)
+    return ["; ".join(c) for c in cells], outside
 
 
 def _calibration_docs(data, window_s: float) -> list:
@@ -229,7 +261,8 @@ def series_from_frames(data, preset: str | None = None) -> Series:
                      f"{intervals.max() * 1e3:.1f} ms, {repeats} repeating the previous frame) resampled per "
                      f"segment onto a uniform grid at {rate_from} (slerp between the frames with data, "
                      f"exact repeats dropped, holes over {BRIDGE_S:g} s stale)")
-    return Series(grid, q_out, s_out, rate, model, "recorded frames", resampled, calibrations, _events(data), no_data)
+    return Series(grid, q_out, s_out, rate, model, "recorded frames", resampled, calibrations, _events(data), no_data,
+                  markers=_markers(data))
 
 
 def series_from_raw(data, preset: str | None = None) -> Series:
@@ -252,7 +285,7 @@ def series_from_raw(data, preset: str | None = None) -> Series:
                     f"no: reprocessed from the raw samples onto a uniform grid at {rate:g} Hz",
                     [(st.time_s, window_s, st.calibration) for st in steps if np.isfinite(st.time_s)],
                   _events(data), [s for s in model.anatomical_order if s not in segments],
-                  q_sensor={s: fs.q_sensor[s] for s in segments})
+                  q_sensor={s: fs.q_sensor[s] for s in segments}, markers=_markers(data))
 
 
 def load_series(path: Path, preset: str | None = None) -> Series:
@@ -410,7 +443,14 @@ def export_session(path: Path, fmt: str, out: Path, preset: str | None = None, *
     files = [out]
     if fmt == "csv":
         angles = _joint_angles_masked(model, q, status)
-        writers.write_csv(out, rel, q, angles, status=status, metadata=meta)
+        cells = None
+        if series.markers:
+            cells, outside = marker_rows(t, series.markers, series.rate_hz)
+            meta["markers"] = (f"{len(series.markers) - outside} in the marker column (label at the row nearest the "
+                               f"marker time)" + (f"; {outside} outside the exported rows left out" if outside else ""))
+            if outside:
+                notes.append(f"{outside} marker(s) outside the exported rows left out")
+        writers.write_csv(out, rel, q, angles, status=status, metadata=meta, markers=cells)
     elif fmt == "bvh":
         writers.write_bvh(out, model, q, series.rate_hz, root_positions=root)
         files.append(_companion(out, ".status.csv"))
@@ -420,7 +460,14 @@ def export_session(path: Path, fmt: str, out: Path, preset: str | None = None, *
 
         # an event up to one frame before the first row (the calibration that starts it) is at 0
         events = [(max(0.0, et - t[0]), kind, desc) for et, kind, desc in series.events
-                  if t[0] - 1.5 / series.rate_hz <= et <= t[-1]]
+                  if t[0] - 1.5 / series.rate_hz <= et <= t[-1] and kind != "marker"]
+        half = 0.5 / series.rate_hz
+        in_rows = [(mt, label, source) for mt, label, source in series.markers if t[0] - half <= mt <= t[-1] + half]
+        events += [(min(max(0.0, mt - t[0]), float(t[-1] - t[0])), label, f"marker ({source})" if source else "marker")
+                   for mt, label, source in in_rows]
+        events.sort(key=lambda e: e[0])
+        if len(in_rows) < len(series.markers):
+            notes.append(f"{len(series.markers) - len(in_rows)} marker(s) outside the exported frames left out")
         write_c3d(out, model, q, series.rate_hz, status=status, events=events, root_positions=root,
                   metadata={k: v for k, v in meta.items() if k in ("source", "resampled", "quaternion_frame", "rows",
                                                                     "session", "body_model", "status")})

@@ -173,6 +173,7 @@ def plots(a) -> list[tuple[str, str]]:
     import matplotlib.pyplot as plt
 
     from server.offline.figures import png
+    from server.offline.markers import draw as marker_draw
 
     section, plot_data, angles = a.gait or {}, a._gait_plot or {}, a._angles or {}
     angle_t = a._t if a._t is not None else np.zeros(0)
@@ -208,9 +209,11 @@ def plots(a) -> list[tuple[str, str]]:
                     ax.axvline(x - t0, color=colour, lw=0.5, ls="-")
                 for x in ev.to:
                     ax.axvline(x - t0, color=colour, lw=0.5, ls=":")
+        marker_draw(ax, a._marker_t, a.markers, t0)
         ax.set_xlabel("s")
         ax.set_ylabel("deg")
-        ax.set_title("knee flexion with initial contacts (solid) and toe-offs (dotted)")
+        ax.set_title("knee flexion with initial contacts (solid) and toe-offs (dotted)"
+                     + (", markers (dashed)" if a.markers else ""))
         ax.legend(fontsize=7)
         out.append(("gait events", png(fig)))
     return out

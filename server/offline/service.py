@@ -2,16 +2,18 @@
 
 :class:`RecordedSessions` implements ``server.interface.SessionService`` over any
 ``SessionStore`` (the live recorder): listing, labels, start/stop and delete go to the store;
-``session_analysis`` and ``session_export`` run the offline tools on the file the store names.
+``session_analysis``, ``session_comparison`` and ``session_export`` run the offline tools on the
+files the store names.
 
 Heavy reads run outside the server process, so they never take the live path's CPU, memory or
-GIL: each analysis or export is a child process (``python -m server.offline.service``) started
+GIL: each analysis, comparison or export is a child process (``python -m server.offline.service``) started
 by a :class:`JobPool` — at most ``max_workers`` at once (others wait in a list of at most
 ``max_waiting``, beyond which :class:`server.interface.JobsBusy` is raised), each with its
 address space capped (``resource.setrlimit(RLIMIT_AS)``, ``memory_limit_bytes``), a lower CPU
 priority (``nice``) and a run-time limit; :meth:`HeavyJob.cancel` kills the child at once (the
 API does when its client goes).  Results are cached in the parent: analyses per file version,
-exports beside the sessions (``<sessions>/.exports/``) until the session file changes.
+comparisons per set of file versions (and labels; the newest :data:`COMPARISONS_KEPT`), exports
+beside the sessions (``<sessions>/.exports/``) until the session file changes.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ from server.interface import HeavyJob, JobsBusy, SessionInfo, SessionLabels, Ses
 from server.session.store import FileVersionCache
 
 _ROOT = Path(__file__).resolve().parents[2]  # the directory holding the ``server`` package
+COMPARISONS_KEPT = 32
 
 
 # ------------------------------------------------------------------------------------------
@@ -279,6 +282,8 @@ class RecordedSessions:
         self.sessions_dir = Path(sessions_dir)
         self.jobs = jobs if jobs is not None else JobPool()
         self._analyses = FileVersionCache()
+        self._comparisons: collections.OrderedDict[tuple, dict] = collections.OrderedDict()
+        self._comparisons_lock = threading.Lock()
 
     # --- the store's own operations ---------------------------------------------------------
     def list_sessions(self) -> list[SessionInfo]:
@@ -319,6 +324,35 @@ class RecordedSessions:
 
         return self.jobs.submit("analysis", (str(path),), keep)
 
+    def comparison_job(self, session_ids: list[str], labels: list[str] | None = None) -> HeavyJob:
+        """The comparison of the sessions (``server.offline.compare``, the first the reference);
+        raises :class:`server.interface.InvalidComparison` for a count outside 2 to
+        ``server.schemas.COMPARE_MAX_SESSIONS``, a repeated id or bad labels, ``UnknownSession``
+        for an unknown id."""
+        from server.offline import compare
+
+        ids = list(session_ids)
+        compare.check_count(len(ids))
+        if len(set(ids)) != len(ids):
+            raise compare.CompareError("a session is named twice: compare distinct sessions")
+        if labels is not None:
+            labels = compare.check_labels(labels, len(ids))
+        paths = [self.session_path(i) for i in ids]
+        key = (tuple((str(p), FileVersionCache.version(p)) for p in paths), tuple(labels) if labels is not None else None)
+        with self._comparisons_lock:
+            if key in self._comparisons:
+                self._comparisons.move_to_end(key)
+                return DoneJob(self._comparisons[key])
+
+        def keep(comparison: dict) -> dict:
+            with self._comparisons_lock:
+                self._comparisons[key] = comparison
+                while len(self._comparisons) > COMPARISONS_KEPT:
+                    self._comparisons.popitem(last=False)
+            return comparison
+
+        return self.jobs.submit("comparison", ([str(p) for p in paths], labels), keep)
+
     def export_job(self, session_id: str, fmt: str) -> HeavyJob:
         from server.offline.export import FORMATS
 
@@ -341,6 +375,9 @@ class RecordedSessions:
 
     def session_analysis(self, session_id: str) -> dict:
         return self.analysis_job(session_id).result()
+
+    def session_comparison(self, session_ids: list[str], labels: list[str] | None = None) -> dict:
+        return self.comparison_job(session_ids, labels).result()
 
     def session_export(self, session_id: str, fmt: str) -> Path:
         return self.export_job(session_id, fmt).result()
@@ -383,13 +420,19 @@ def _task_analysis(path: str) -> dict:
     return analyze.summary(Path(path))
 
 
+def _task_comparison(paths: list[str], labels: list[str] | None) -> dict:
+    from server.offline import compare
+
+    return compare.summary([Path(p) for p in paths], labels)
+
+
 def _task_export(path: str, fmt: str, out: str) -> None:
     from server.offline.export import export
 
     export(Path(path), fmt, Path(out))
 
 
-_TASKS = {"analysis": _task_analysis, "export": _task_export}
+_TASKS = {"analysis": _task_analysis, "comparison": _task_comparison, "export": _task_export}
 
 
 def _child_main(argv: list[str]) -> int:

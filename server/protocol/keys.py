@@ -60,6 +60,15 @@ def calibration_pattern(suits: str = "*") -> str:
     return f"{PREFIX}/{suits}/calibration"
 
 
+def sync(suit: str) -> str:
+    """Sync/trigger markers (small JSON, docs/wire-format.md "Sync markers"), trigger device → server."""
+    return f"{PREFIX}/{check_name(suit, 'suit')}/sync"
+
+
+def sync_pattern(suits: str = "*") -> str:
+    return f"{PREFIX}/{suits}/sync"
+
+
 def imu_pattern(suits: str = "*") -> str:
     """Subscription pattern for raw samples of the suits matched by ``suits`` (a chunk expression)."""
     return f"{PREFIX}/{suits}/imu/*"

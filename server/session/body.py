@@ -5,7 +5,15 @@ each segment's parent (``/skeleton`` transforms), offline work needs the whole m
 configuration names its model by, in this order: ``body`` (a body-model document, as
 ``skeleton.model_from_dict`` reads it; JSON text is accepted), ``body_model`` (a preset name,
 scaled to ``height_m``).  ``segment_parents`` (segment → parent), when given, is the tree the
-writer uses.  This module must never touch zenoh, the API or the filters.
+writer uses.  A ``body`` document carries the measured segment lengths (``measured``; the
+runtime also records them as ``body_lengths``), so a recording resolves to the skeleton it was
+recorded with, and a different height rescales only the lengths that were not measured.
+
+Offline commands may override the recording (``--body``): a preset name, or an anthropometry
+file (``skeleton.anthropometry``; its top-level entry, or the ``[suits.NAME]`` table of the
+recorded suit) over the recorded preset, height and measured lengths — what the override leaves
+out stays, measured lengths only while the preset stays.  This module must never touch zenoh,
+the API or the filters.
 """
 
 from __future__ import annotations
@@ -42,18 +50,69 @@ def recorded_model(config: Mapping[str, Any], height_m: float | None = None):
 
 
 def session_model(config: Mapping[str, Any], segments: list[str], preset: str | None = None,
-                  height_m: float | None = None):
-    """The body model of a session: ``preset`` if given, else the recorded one
-    (:func:`recorded_model`), else the first preset (arm, lower body, upper body, full body)
-    that holds every recorded segment."""
+                  height_m: float | None = None, suit: str | None = None):
+    """The body model of a session: the recorded one (:func:`recorded_model`), else the first
+    preset (arm, lower body, upper body, full body) that holds every recorded segment; with
+    ``preset`` (a preset name or the path of an anthropometry file, see the module docstring)
+    and/or ``height_m`` over it.  ``suit`` picks an anthropometry file's ``[suits.NAME]`` table
+    (default: ``config['suit']`` when recorded)."""
     import skeleton
 
+    if preset and str(preset) not in skeleton.PRESETS:
+        return _override(config, segments, _anthropometry(preset, config, suit), height_m)
     if preset:
-        return skeleton.load_preset(preset, height_m or _height(config))
+        from skeleton.anthropometry import BodySpec
+
+        return _override(config, segments, BodySpec(preset=str(preset)), height_m)
     model = recorded_model(config, height_m)
     if model is not None:
         return model
-    height = height_m or _height(config)
+    return _fallback(segments, height_m or _height(config))
+
+
+def recorded_lengths(config: Mapping[str, Any]) -> dict[str, float]:
+    """The measured segment lengths of a recording (``body_lengths``, else the ``body``
+    document's ``measured`` segments); ``{}`` when none were measured."""
+    given = config.get("body_lengths")
+    if isinstance(given, str):
+        given = json_or_text(given)
+    if isinstance(given, dict):
+        return {str(k): float(v) for k, v in given.items() if isinstance(v, (int, float))}
+    body = config.get("body")
+    if isinstance(body, str):
+        body = json_or_text(body)
+    if isinstance(body, dict) and isinstance(body.get("measured"), list):
+        lengths = {s.get("name"): s.get("length") for s in body.get("segments", []) if isinstance(s, dict)}
+        return {n: float(lengths[n]) for n in body["measured"] if isinstance(lengths.get(n), (int, float))}
+    return {}
+
+
+def _anthropometry(path, config: Mapping[str, Any], suit: str | None):
+    from skeleton import anthropometry
+
+    base = config.get("body_model") if isinstance(config.get("body_model"), str) else "full_body"
+    found = anthropometry.load(path, preset=base if base in anthropometry.PRESETS else "full_body")
+    name = suit or (config.get("suit") if isinstance(config.get("suit"), str) else None)
+    return found.for_suit(name)
+
+
+def _override(config: Mapping[str, Any], segments: list[str], spec, height_m: float | None):
+    """``spec`` (a ``skeleton.anthropometry.BodySpec``) over the recorded body; ``height_m``, when
+    given, over both."""
+    import skeleton
+    from skeleton import anthropometry
+
+    recorded = config.get("body_model")
+    if not (isinstance(recorded, str) and recorded in skeleton.PRESETS):
+        recorded = spec.preset or _fallback(segments, 1.75).name
+    height = height_m or spec.height_m or _height(config)
+    return anthropometry.resolve(anthropometry.BodySpec(spec.preset, height, spec.lengths), recorded, height,
+                                 recorded_lengths(config))
+
+
+def _fallback(segments: list[str], height: float):
+    import skeleton
+
     for name in _FALLBACK_PRESETS:
         model = skeleton.load_preset(name, height)
         if set(segments) <= set(model.names):

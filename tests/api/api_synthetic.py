@@ -22,7 +22,7 @@ from server.schemas import (CalibrationPose, CalibrationReport, Directory,
                             DirectoryServer, DirectorySuit, JointAngles,
                             SegmentCalibrationQuality, SegmentPose, SegmentStats, SkeletonFrame, SuitStatus)
 from skeleton import PRESETS
-from skeleton.model import check_height
+from skeleton.model import check_height, check_lengths, load_preset
 
 SEGMENTS = ("pelvis", "torso", "head", "upper_arm_l", "upper_arm_r", "forearm_l", "forearm_r",
             "hand_l", "hand_r", "thigh_l", "thigh_r", "shank_l", "shank_r", "foot_l", "foot_r")
@@ -39,8 +39,12 @@ class SyntheticView:
         self._latest: dict[str, SkeletonFrame | None] = {s: None for s in suits}
         self._seq = {s: 0 for s in suits}
         self._body = {s: ("full_body", 1.75) for s in suits}
+        self._lengths: dict[str, dict[str, float]] = {}  # measured segment lengths per suit
         self._calibration: dict[str, str | None] = {s: None for s in suits}
         self.calibrate_calls: list[tuple[str, str]] = []
+        from server.live.sync import MAX_PER_SECOND, RateLimit
+
+        self._marks = RateLimit(MAX_PER_SECOND)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.server_id = "synthetic"
@@ -144,12 +148,32 @@ class SyntheticView:
         self._check(suit)
         return self._body[suit]
 
-    def set_body(self, suit: str, preset: str, height_m: float) -> None:
+    def body_lengths(self, suit: str) -> tuple[dict[str, float], list[str]]:
+        self._check(suit)
+        preset, height = self._body[suit]
+        model = load_preset(preset, height).with_lengths(self._lengths.get(suit, {}))
+        return dict(model.lengths), list(model.measured or ())
+
+    def set_body(self, suit: str, preset: str, height_m: float, lengths: dict[str, float] | None = None) -> None:
         height = check_height(height_m)
         self._check(suit)
         if preset not in PRESETS:
             raise ValueError(f"unknown body model preset {preset!r}; use one of {', '.join(PRESETS)}")
+        if lengths is None:
+            lengths = self._lengths.get(suit, {}) if preset == self._body[suit][0] else {}
+        self._lengths[suit] = check_lengths(load_preset(preset), lengths)
         self._body[suit] = (preset, height)
+
+    def mark(self, suit: str, label: str, time_s: float | None = None) -> dict:
+        """The runtime's checks (``server.live.sync``); records nothing."""
+        from server.live import sync
+
+        self._check(suit)
+        sync.check_label(label)
+        time_s = sync.check_time(time_s, time.time())
+        if self._marks.take(suit, time.monotonic()) > 0:
+            raise sync.too_many(suit, self._marks.per_second)
+        return {"suit": suit, "kind": "marker", "time": time_s, "data": {"label": label, "source": "api"}}
 
     def metrics(self) -> dict[str, float | dict[str, float]]:
         return {"samples_in_total": float(sum(self._seq.values()) * len(self.segment_names)),

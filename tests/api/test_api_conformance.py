@@ -18,10 +18,11 @@ import pytest
 from api_synthetic import SyntheticView
 
 import skeleton
-from server.interface import CalibrationRefused, RuntimeView, UnknownSuit
+from server.interface import CalibrationRefused, RuntimeView, TooManyMarkers, UnknownSuit
 from server.live.runtime import Runtime, RuntimeConfig
 from server.protocol import keys, wire
 from server.schemas import MAX_HEIGHT_M, MIN_HEIGHT_M, CalibrationReport, Directory, SuitStatus
+from tests.pipeline_helpers import wait_until
 
 SUIT = "s1"
 
@@ -30,13 +31,7 @@ PROTOCOL_METHODS = sorted(name for name, member in vars(RuntimeView).items()
 
 
 def _wait_until(predicate, timeout_s: float = 5.0):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.02)
-    return predicate()
+    return wait_until(predicate, timeout_s, 0.02)
 
 
 @pytest.fixture
@@ -65,8 +60,8 @@ def _parameters(method) -> list[tuple]:
 
 
 def test_the_protocol_is_what_the_api_uses():
-    assert PROTOCOL_METHODS == ["add_frame_listener", "body", "calibrate", "directory", "latest_frame",
-                                "metrics", "set_body", "suit", "suits"]
+    assert PROTOCOL_METHODS == ["add_frame_listener", "body", "body_lengths", "calibrate", "directory",
+                                "latest_frame", "mark", "metrics", "set_body", "suit", "suits"]
 
 
 @pytest.mark.parametrize("name", PROTOCOL_METHODS)
@@ -83,7 +78,8 @@ def test_both_views_have_each_protocol_method_with_its_parameters(name):
     lambda v: v.set_body("nosuch", "full_body", 1.7),
     lambda v: v.set_body("nosuch", "octopus", 1.7),
     lambda v: v.calibrate("nosuch", "n-pose"),
-], ids=["suit", "latest_frame", "body", "set_body", "set_body-bad-preset", "calibrate"])
+    lambda v: v.mark("nosuch", "jump"),
+], ids=["suit", "latest_frame", "body", "set_body", "set_body-bad-preset", "calibrate", "mark"])
 def test_an_unknown_suit_is_refused_with_unknown_suit(view, call):
     with pytest.raises(UnknownSuit):
         call(view)
@@ -136,6 +132,24 @@ def test_a_refused_calibration_is_calibration_refused(runtime, synthetic):
         synthetic.calibrate(SUIT, "t-pose")
     assert isinstance(synthetic.calibrate(SUIT, "n-pose"), CalibrationReport)
     assert isinstance(synthetic.calibrate(SUIT, "heading-reset"), CalibrationReport)
+
+
+@pytest.mark.parametrize("label, time_offset_s", [("", 0.0), ("x" * 65, 0.0), ("a\nb", 0.0), ("late", -301.0),
+                                                  ("early", 301.0), ("nan", math.nan)])
+def test_a_bad_marker_is_refused_with_value_error(view, label, time_offset_s):
+    with pytest.raises(ValueError):
+        view.mark(SUIT, label, time.time() + time_offset_s)
+
+
+def test_markers_are_echoed_and_a_flood_is_too_many_markers(view):
+    t = time.time() - 2.0
+    event = view.mark(SUIT, "jump", t)
+    assert event == {"suit": SUIT, "kind": "marker", "time": t, "data": {"label": "jump", "source": "api"}}
+    assert view.mark(SUIT, "now")["time"] >= t
+    with pytest.raises(TooManyMarkers) as err:
+        for _ in range(1000):  # far more than a second's allowance, however slow the machine
+            view.mark(SUIT, "flood")
+    assert 0 < err.value.retry_after_s <= 1.0
 
 
 def test_reads_answer_the_published_models(view):

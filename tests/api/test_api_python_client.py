@@ -53,7 +53,8 @@ def test_rest_helpers_return_data_and_raise_actionable_errors(view, serve):
         with pytest.raises(BodycapError) as err:
             admin.calibrate("s1", "t-pose")
         assert err.value.status == 409
-        assert admin.set_body("s1", "arm", 1.7) == {"preset": "arm", "height_m": 1.7}
+        body = admin.set_body("s1", "arm", 1.7)
+        assert (body["preset"], body["height_m"], body["measured"]) == ("arm", 1.7, [])
 
 
 def test_sync_frames_are_typed_in_order_and_selected(view, serve):

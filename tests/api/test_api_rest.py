@@ -80,7 +80,8 @@ def test_body_model_put_then_get_and_runtime_refusal_is_422(view, serve):
     server = serve(view, demo=True)
     r = httpx.put(server.url + "/api/v1/suits/s1/body", json={"preset": "lower_body", "height_m": 1.62})
     assert r.status_code == 200
-    assert get(server, "/api/v1/suits/s1/body").json() == {"preset": "lower_body", "height_m": 1.62}
+    body = get(server, "/api/v1/suits/s1/body").json()
+    assert (body["preset"], body["height_m"], body["measured"]) == ("lower_body", 1.62, [])
     r = httpx.put(server.url + "/api/v1/suits/s1/body", json={"preset": "octopus", "height_m": 1.6})
     assert r.status_code == 422 and "octopus" in r.json()["message"]
 

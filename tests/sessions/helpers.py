@@ -10,6 +10,8 @@ import numpy as np
 from mcap.reader import make_reader
 
 from server.protocol import wire
+from server.session import rawpack
+from server.session.reader import Msg
 from tests.pipeline_helpers import wait_until
 
 SEGMENTS15 = ["pelvis", "torso", "head", "upper_arm_l", "upper_arm_r", "forearm_l", "forearm_r",
@@ -40,11 +42,17 @@ def feed(recorder, suit: str, segments: list[str], batches: int, per_batch: int 
 
 
 def messages(path: Path) -> dict[str, list]:
-    """topic → [(schema name, message)] from a complete file."""
+    """topic → [(schema name, message)] from a complete file, through the ``mcap`` package's
+    reader; a raw pack (``server.session.rawpack``) gives one message per payload."""
     out: dict[str, list] = {}
     with open(path, "rb") as f:
         for schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
-            out.setdefault(channel.topic, []).append((schema.name if schema else None, message))
+            name = schema.name if schema else None
+            if channel.message_encoding == rawpack.ENCODING:
+                out.setdefault(channel.topic, []).extend(
+                    (name, Msg(t, t, rawpack.payload_sequence(p), p)) for t, p in rawpack.unpack(message.data, message.log_time))
+            else:
+                out.setdefault(channel.topic, []).append((name, message))
     return out
 
 
@@ -58,16 +66,19 @@ def wait_for(predicate, timeout_s: float = 10.0, interval_s: float = 0.02):
 
 def simulated_session(directory: Path, *, suit: str = "sim", preset: str = "full_body",
                       motion: str = "walk", duration_s: float = 8.0, batch: int = 10,
-                      calibrate_at_s: float | None = 2.5, seed: int = 1) -> Path:
+                      calibrate_at_s: float | None = 2.5, seed: int = 1,
+                      events: tuple[tuple[float, str, dict], ...] = (), **simulation) -> Path:
     """Record a simulated suit (skeleton.simulate) through the Recorder as fast as possible, with
-    synthetic receive times (batch end + 3 ms); a calibration event at ``calibrate_at_s``."""
+    synthetic receive times (batch end + 3 ms); a calibration event at ``calibrate_at_s``, and
+    ``events`` ``(time s, kind, data)`` at their times.  ``simulation``: further arguments of
+    ``skeleton.simulate.SuitSimulator`` (``speed_m_s``, ``cadence_spm``, ...)."""
     import skeleton
     from skeleton.simulate import simulate_suit
 
     from server.session.recorder import Recorder
 
     model = skeleton.load_preset(preset)
-    chunks = simulate_suit(model, motion, duration_s, rate_hz=100.0, seed=seed)
+    chunks = simulate_suit(model, motion, duration_s, rate_hz=100.0, seed=seed, **simulation)
     t0_ns = time.time_ns()
     names = list(chunks)
     n = len(chunks[names[0]].t)
@@ -84,4 +95,7 @@ def simulated_session(directory: Path, *, suit: str = "sim", preset: str = "full
                 rec.raw(suit, seg, p, wire.decode_batch(p), recv)
             if calibrate_at_s is not None and start <= calibrate_at_s * 100 < start + batch:
                 rec.event(suit, "calibration", {"pose": "n-pose"}, time_ns=t0_ns + int(calibrate_at_s * 1e9))
+            for at_s, kind, data in events:
+                if start <= at_s * 100 < start + batch:
+                    rec.event(suit, kind, data, time_ns=t0_ns + int(at_s * 1e9))
     return next(Path(directory).glob(f"{suit}_*.mcap"))

@@ -1,5 +1,5 @@
 // bodycap web viewer: one card per suit with a live 3D skeleton (three.js), segment status
-// colours, rate/drop/latency figures, calibration buttons and a joint-angle plot.
+// colours, rate/drop/latency figures, calibration buttons, a marker button and a joint-angle plot.
 // It only talks to the bodycap HTTP API (docs/api.md); it must never hold more than the newest
 // frame per suit (frames are acknowledged as they are drawn, so the server sends only fresh ones).
 import * as THREE from 'three';
@@ -23,7 +23,7 @@ const SEGMENTS = {
   thigh_r: ['pelvis', [0, 0, -1], 0.245], shank_r: ['thigh_r', [0, 0, -1], 0.246], foot_r: ['shank_r', [1, 0, 0], 0.152],
 };
 
-window.bodycap = { frames: {}, calibrations: [], renders: 0 };  // read by tests and curious users
+window.bodycap = { frames: {}, calibrations: [], markers: [], renders: 0 };  // read by tests and curious users
 
 function authHeaders(extra = {}) {
   return TOKEN ? { ...extra, Authorization: `Bearer ${TOKEN}` } : extra;
@@ -229,6 +229,7 @@ class SuitCard {
     for (const button of node.querySelectorAll('button[data-pose]')) {
       button.addEventListener('click', () => this.calibrate(button));
     }
+    this.$('.mark-form').addEventListener('submit', (e) => { e.preventDefault(); this.mark(); });
     this.connect();
   }
 
@@ -273,6 +274,33 @@ class SuitCard {
       out.textContent = `${button.textContent} failed: ${err}`;
     } finally {
       for (const b of this.node.querySelectorAll('button[data-pose]')) b.disabled = false;
+    }
+  }
+
+  // a labelled marker in the suit's recording (POST /suits/{suit}/events, admin token), stamped now
+  async mark() {
+    const input = this.$('.mark-label'), button = this.$('button.mark'), out = this.$('.mark-result');
+    const label = input.value.trim() || 'mark';
+    button.disabled = true;
+    try {
+      const { status, body } = await api(`/suits/${this.name}/events`, {
+        method: 'POST', headers: { 'Content-Type': 'application/json' }, body: JSON.stringify({ label }),
+      });
+      window.bodycap.markers.push({ suit: this.name, label, status });
+      if (status === 201) {
+        out.className = 'mark-result ok';
+        out.textContent = `marker "${body.data.label}" at ${new Date(body.time * 1000).toLocaleTimeString()}`;
+        input.value = '';
+      } else {
+        out.className = 'mark-result bad';
+        const hint = status === 401 || status === 403 ? ' (open this page with ?token=<admin token>)' : '';
+        out.textContent = `marker refused (${status}): ${body?.message ?? 'no answer'}${hint}`;
+      }
+    } catch (err) {
+      out.className = 'mark-result bad';
+      out.textContent = `marker failed: ${err}`;
+    } finally {
+      button.disabled = false;
     }
   }
 
