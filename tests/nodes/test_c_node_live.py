@@ -139,3 +139,32 @@ def test_unreachable_endpoint_at_start_retries_with_a_clear_message(c_node, tmp_
     c = counters(log)
     assert c["connect_failures"] >= 2 and c["connects"] == 1
     assert c["overflow_dropped"] >= 0
+
+
+def test_the_first_batches_of_a_session_reach_the_peer(c_node, tmp_path):
+    """A node that has just connected holds its batches until its peer answers (at most 2 s):
+    a subscriber that was there first sees every segment from sequence 0 and every message."""
+    from server.protocol import wire, zenoh_config
+    import zenoh
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    peer = zenoh.open(zenoh_config.build_config("server", listen=[endpoint]))
+    seqs: dict[str, list[int]] = {}
+    segments = FULL_BODY[:5]
+
+    def on_sample(sample):
+        batch = wire.decode_batch(bytes(sample.payload.to_bytes()))
+        seqs.setdefault(str(sample.key_expr).rsplit("/", 1)[1], []).append(batch.seq)
+
+    sub = peer.declare_subscriber(f"bodycap/{SUIT}/imu/*", on_sample)
+    try:
+        node = start_c_node(c_node, tmp_path / "node.log", "--suit", SUIT, "--segments", ",".join(segments),
+                            "--connect", endpoint, "--rate", "100", "--batch", "1", "--samples", "200")
+        assert node.wait(60) == 0, (tmp_path / "node.log").read_text()
+        assert wait_until(lambda: all(len(seqs.get(s, [])) >= 200 for s in segments), 10.0), \
+            {s: len(v) for s, v in seqs.items()}
+        for name in segments:
+            assert sorted(seqs[name]) == list(range(200)), (name, seqs[name][:5])
+    finally:
+        sub.undeclare()
+        peer.close()

@@ -203,10 +203,11 @@ static int zp_publish(void *ctx, size_t segment, const char *key, const uint8_t 
     if (!z->open) {
         return -1;
     }
-    if (z->server_seen && mono_us(NULL) - z->connected_at_us < HOLD_MAX_US &&
+    if (mono_us(NULL) - z->connected_at_us < HOLD_MAX_US &&
         (!zp_answered(z) || mono_us(NULL) - z->first_reply_us < SETTLE_US)) {
-        return 1; /* reconnected, the server not back (or its subscriptions not yet known to
-                   * this session's publishers): hold the batches in the ring */
+        return 1; /* (re)connected, the peer not answering yet (or its subscriptions not yet
+                   * known to this session's publishers): hold the batches in the ring — the
+                   * first ones of a session were lost otherwise */
     }
     if (zp_declare_publisher(z, segment, key) < 0) {
         return -1;
