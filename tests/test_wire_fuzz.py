@@ -46,7 +46,7 @@ def assert_decodes_or_rejects(payload) -> Batch | None:
     if batch.kept is not None:
         assert len(batch.kept) == n and np.all(np.diff(batch.kept) > 0) and batch.kept[-1] < batch.count
     assert batch.t_us.shape == (n,) and batch.t_us.dtype == np.int64
-    assert np.all(np.diff(batch.t_us) > 0)
+    assert np.all(batch.t_us[1:] > batch.t_us[:-1])  # compared, not subtracted: int64 extremes
     assert batch.gyr.shape == batch.acc.shape == (n, 3)
     assert np.isfinite(batch.gyr).all() and np.isfinite(batch.acc).all()
     if batch.mag is not None:
