@@ -2,7 +2,8 @@
 
 The subject first stands still in the N-pose (or, with ``start_pose="t-pose"``, the T-pose)
 for ``n_pose_s`` seconds, then blends (over one second) into a periodic motion — ``walk``
-(gait), ``arm-swing``, ``squat`` or ``still`` — that goes on forever.  Joint motions are scripted as short Fourier series of the anatomical joint
+(gait), ``run``, ``arm-swing``, ``squat``, ``still``, ``cmj`` (countermovement jumps) or
+``drop-jump`` (drop jumps off a box) — that goes on forever.  Joint motions are scripted as short Fourier series of the anatomical joint
 angles of :data:`skeleton.kinematics.JOINTS`, so the truth is exact and in the same
 conventions as :func:`skeleton.joint_angles`.
 
@@ -28,10 +29,16 @@ and ``cadence_spm`` set the walk (default 0.495 × height m/s at 108 steps/min).
 :meth:`SuitSimulator.pelvis_position`, :meth:`SuitSimulator.gait_events` (initial contact and
 toe-off per foot), :attr:`SuitSimulator.stride_length_m`, ``speed_m_s``, ``cadence_spm``.
 
+Running (``run``): the same planted-foot inverse kinematics with a flight phase in every step
+(see :meth:`SuitSimulator._setup_run`); default 3 m/s (× height / 1.75 m) at 170 steps/min.
+Jumps: ``cmj`` and ``drop-jump`` (``box_height_m``, ``contact_time_s``, ``jump_height_m``) with
+their true events in :meth:`SuitSimulator.jump_events`.
+
 This module must never import the server or the API (the IMU node in ``clients/`` reuses it).
 
-Long file: one job — the simulated suit — whose walking geometry (foot paths, pelvis height,
-leg inverse kinematics) and streaming (tabulated steady motion) share the motion state.
+Long file: one job — the simulated suit — whose motion geometry (walking, running and jumping
+foot paths and pelvis heights, leg inverse kinematics) and streaming (tabulated steady motion)
+share the motion state.
 """
 
 from __future__ import annotations
@@ -47,12 +54,22 @@ from skeleton.kinematics import JOINT_OF_CHILD
 from skeleton.model import BodyModel
 from skeleton.rotations import AXES, yaw_quaternion
 
-MOTIONS = ("walk", "arm-swing", "squat", "still", "cmj")
+MOTIONS = ("walk", "run", "arm-swing", "squat", "still", "cmj", "drop-jump")
 CMJ_PERIOD_S = 4.0  # a countermovement jump every 4 s: stand, dip and push, fly, land, stand
 CMJ_STAND_S, CMJ_PUSH_S, CMJ_LAND_S = 1.0, 0.8, 1.2
 CMJ_LAND_TAU_S = 0.1  # landing: the downward velocity dies away as τ·e^(−τ/T) (peak ≈ 5 g at 0.3 m)
 CMJ_TAKEOFF_DROP_M = 0.03  # the pelvis leaves the ground this far below standing (knees not locked)
 CMJ_FOOT_LAG_S = 0.02  # the feet leave (and meet) the ground smoothly over this time, lagging the pelvis
+RUN_CONTACT_M = 0.6  # running: the body travels this far over each stance foot (0.2 s at 3 m/s) ...
+RUN_MIN_CONTACT_S = 0.16  # ... but a contact lasts at least this long; the rest of the step is flight
+RUN_FORCE = (1.0, 1.0 / 3.0, 1.0 / 5.0)  # running: stance force profile, a flat-topped sine series
+RUN_STANCE_REACH = 0.96  # running: the stance leg's longest hip-ankle distance, share of its reach
+RUN_SWING_REACH = 0.985  # running: the swing foot target is drawn in to within this share of the reach ...
+RUN_REACH_SOFT_M = 0.01  # ... by a smooth limit this wide (m) ...
+RUN_PULL_RAMP = 0.06  # ... that fades in after toe-off and out before contact over this share of the swing
+RUN_SWING_LIFT = 0.30  # running: peak heel lift of the swing foot, per m of leg length
+DROP_PERIOD_S = 6.0  # a drop jump every 6 s: step up on the box, stand, drop, contact, rebound, land
+DROP_RISE_S, DROP_STAND_S = 1.5, 1.0
 RAMP_S = 1.0  # blend from the N-pose into the motion
 DIFF_H = 1e-3  # s, central differences for angular velocity and acceleration
 SENSOR_SURFACE_M = 0.04  # sensor position: this far out of the segment axis
@@ -108,6 +125,14 @@ _WALK: dict[str, Spec] = {
     "elbow": {"flexion": (20.0, [(1, 10.0, -90.0)]), "pronation": (30.0, [])},
     "wrist": {"flexion": (5.0, [(1, 3.0, -90.0)])},
 }
+_RUN: dict[str, Spec] = {
+    "pelvis": {"y": (8.0, [(2, 2.0, 0.0)]), "x": (0.0, [(1, 2.0, 0.0)]), "z": (0.0, [(1, 3.0, 90.0)])},
+    "trunk": {"flexion": (5.0, [(2, 2.0, 0.0)]), "axial_rotation": (0.0, [(1, 8.0, -90.0)])},
+    "neck": {"flexion": (-8.0, [(2, 1.0, 0.0)])},
+    "shoulder": {"abduction": (10.0, []), "flexion": (5.0, [(1, 30.0, -90.0)]), "internal_rotation": (20.0, [])},
+    "elbow": {"flexion": (85.0, [(1, 10.0, -90.0)]), "pronation": (40.0, [])},
+    "wrist": {"flexion": (5.0, [])},
+}
 _ARM_SWING: dict[str, Spec] = {
     "trunk": {"axial_rotation": (0.0, [(1, 5.0, 0.0)])},
     "shoulder": {"abduction": (10.0, [(2, 5.0, 0.0)]), "flexion": (10.0, [(1, 45.0, 0.0)]),
@@ -136,10 +161,12 @@ _SQUAT: dict[str, Spec] = {
 # motion -> (spec, base frequency Hz, right side half a cycle later, forward speed m/s per m of height)
 _MOTIONS: dict[str, tuple[dict[str, Spec], float, bool, float]] = {
     "walk": (_WALK, 0.9, True, 0.495),
+    "run": (_RUN, 85.0 / 60.0, True, 3.0 / 1.75),
     "arm-swing": (_ARM_SWING, 1.0, True, 0.0),
     "squat": (_SQUAT, 0.4, False, 0.0),
     "still": ({}, 1.0, False, 0.0),
     "cmj": ({}, 1.0 / CMJ_PERIOD_S, False, 0.0),
+    "drop-jump": ({}, 1.0 / DROP_PERIOD_S, False, 0.0),
 }
 
 
@@ -194,7 +221,8 @@ class SuitSimulator:
     def __init__(self, model: BodyModel, motion: str = "walk", rate_hz: float = 100.0, seed: int = 0,
                  n_pose_s: float = 3.0, noise: bool = True, sensor_noise: SensorNoise = SensorNoise(),
                  earth_field_ut: tuple[float, float, float] = EARTH_FIELD_UT, start_pose: str = "n-pose",
-                 speed_m_s: float | None = None, cadence_spm: float | None = None, jump_height_m: float = 0.3):
+                 speed_m_s: float | None = None, cadence_spm: float | None = None, jump_height_m: float = 0.3,
+                 box_height_m: float = 0.3, contact_time_s: float = 0.25):
         if motion not in _MOTIONS:
             raise ValueError(f"unknown motion {motion!r}; choose one of {', '.join(MOTIONS)}")
         if not (math.isfinite(rate_hz) and rate_hz > 0):
@@ -233,9 +261,12 @@ class SuitSimulator:
 
         # --- motion channels: 3 angles per segment (the root's are raw y, x, z angles) -----
         spec, self._freq, alternate, speed = _MOTIONS[motion]
-        if motion == "walk" and cadence_spm is not None:
+        if motion in ("walk", "run") and cadence_spm is not None:
             self._freq = float(cadence_spm) / 120.0  # two steps per stride
-        self._speed = speed * model.height_m * self._freq / 0.9 if speed_m_s is None or motion != "walk" else float(speed_m_s)
+        if motion == "run":
+            self._speed = speed * model.height_m if speed_m_s is None else float(speed_m_s)
+        else:
+            self._speed = speed * model.height_m * self._freq / 0.9 if speed_m_s is None or motion != "walk" else float(speed_m_s)
         harmonics = 3
         self._mean = np.zeros((s_count, 3))
         self._amp = np.zeros((s_count, 3, harmonics))
@@ -305,12 +336,21 @@ class SuitSimulator:
             self._anchor_index = idx["foot_l"]
             _, _, pos = self._pose(np.array([0.0]), anchored=False)
             self._anchor = pos[0, self._anchor_index].copy()
-        self._legs = self._leg_chains(idx) if motion in ("walk", "cmj") else []
+        self._legs = self._leg_chains(idx) if motion in ("walk", "cmj", "run", "drop-jump") else []
         if self._legs:
             self._setup_gait()
-        self.jump_height_m = float(jump_height_m) if motion == "cmj" else 0.0
-        if motion == "cmj" and not (math.isfinite(jump_height_m) and 0.0 < jump_height_m < 1.0):
+        self.jump_height_m = float(jump_height_m) if motion in ("cmj", "drop-jump") else 0.0
+        if motion in ("cmj", "drop-jump") and not (math.isfinite(jump_height_m) and 0.0 < jump_height_m < 1.0):
             raise ValueError(f"jump_height_m must be in (0, 1) m, got {jump_height_m!r}")
+        self.box_height_m = float(box_height_m) if motion == "drop-jump" else 0.0
+        self.contact_time_s = float(contact_time_s) if motion == "drop-jump" else 0.0
+        if motion == "drop-jump":
+            if not (math.isfinite(box_height_m) and 0.05 <= box_height_m <= 1.0):
+                raise ValueError(f"box_height_m must be in [0.05, 1] m, got {box_height_m!r}")
+            if not (math.isfinite(contact_time_s) and 0.1 <= contact_time_s <= 0.6):
+                raise ValueError(f"contact_time_s must be in [0.1, 0.6] s, got {contact_time_s!r}")
+        if motion == "run" and self._legs:
+            self._setup_run()
 
     # --- walking with planted feet --------------------------------------------------------------
     def _leg_chains(self, idx: dict[str, int]) -> list[tuple[int, int, int, float, float]]:
@@ -397,7 +437,7 @@ class SuitSimulator:
     @property
     def flight_time_s(self) -> float:
         """True flight time of each simulated jump (s): ``2 v0 / g``."""
-        return 2.0 * self._v0 / GRAVITY if self.motion == "cmj" else 0.0
+        return 2.0 * self._v0 / GRAVITY if self.motion in ("cmj", "drop-jump") else 0.0
 
     def _jump_height_curve(self, c: np.ndarray) -> np.ndarray:
         """Pelvis height relative to standing (m) at cycle times ``c`` (s): a quintic dip-and-push
@@ -420,7 +460,15 @@ class SuitSimulator:
         return y
 
     def jump_events(self, duration_s: float) -> dict[str, np.ndarray]:
-        """True take-off and landing times (s) of the jumps up to ``duration_s``."""
+        """True take-off and landing times (s) of the jumps up to ``duration_s``; for drop jumps
+        also the step-off from the box (``drop_off``) and the ground contact (``drop_landing``)
+        before each rebound take-off."""
+        if self.motion == "drop-jump":
+            start = self.n_pose_s + RAMP_S
+            k = np.arange(0, int(duration_s / DROP_PERIOD_S) + 2) * DROP_PERIOD_S + start
+            off, contact, takeoff, landing = (k + x for x in self._drop_times())
+            keep = landing <= duration_s
+            return {"drop_off": off[keep], "drop_landing": contact[keep], "takeoff": takeoff[keep], "landing": landing[keep]}
         if self.motion != "cmj":
             return {"takeoff": np.empty(0), "landing": np.empty(0)}
         start = self.n_pose_s + RAMP_S
@@ -444,6 +492,206 @@ class SuitSimulator:
         legs = []
         for thigh, shank, foot, _, _ in self._legs:
             stand = self._offsets[thigh] + self._offsets[shank] + self._offsets[foot]  # N-pose ankle, pelvis frame
+            ankle = np.zeros(tau.shape + (3,))
+            ankle[:, 0], ankle[:, 1] = stand[0], stand[1]
+            ankle[:, 2] = self._root_height + stand[2] + lift
+            legs.append((ankle, np.zeros(tau.shape), np.zeros(tau.shape)))
+        return gait, gait, legs
+
+    # --- running ----------------------------------------------------------------------------------
+    def _setup_run(self) -> None:
+        """Running geometry: each foot is planted (foot flat) while the body travels
+        ``RUN_CONTACT_M`` over it (at least ``RUN_MIN_CONTACT_S``, at most 80 % of a step) of its stride
+        (initial contact at stride fraction 0, toe-off at the duty factor ``D``), the two stances
+        half a stride apart and shorter than a step, so every step ends in a flight with both feet
+        off the ground.  The pelvis's vertical motion is that of a body in free fall in flight
+        and pushed, in stance, by a flat-topped force (a short odd sine series, ``RUN_FORCE``)
+        whose impulse turns the landing velocity into the take-off velocity; its height at
+        contact is the highest that keeps the stance ankle within ``RUN_STANCE_REACH`` of
+        the leg's reach throughout the stance, so the stance foot never slides.  That margin
+        leaves the leg room to stop lengthening after toe-off (the hips move away from a foot
+        that leaves the ground at rest) without the knee passing near full extension, where the
+        two-link solution turns abruptly; it costs mid-stance knee flexion (≈ 65° at 3 m/s)."""
+        f = self._freq
+        step = 0.5 / f
+        self._run_tc = min(max(RUN_CONTACT_M / self._speed, RUN_MIN_CONTACT_S), 0.8 * step)
+        self._duty = self._run_tc * f
+        self._stride = self._speed / f
+        self._lift = RUN_SWING_LIFT * (self._l1 + self._l2)
+        self._toe_pitch = math.radians(35.0)
+        tc, g = self._run_tc, GRAVITY
+        self._run_v = 0.5 * g * (step - tc)  # vertical landing (and take-off) speed
+        ks = np.arange(1, 2 * len(RUN_FORCE), 2, dtype=float)
+        impulse = tc * sum(c * 2.0 / (k * math.pi) for c, k in zip(RUN_FORCE, ks))
+        self._run_p = (2.0 * self._run_v + g * tc) / impulse  # force peak scale (m/s²)
+        phi = np.linspace(0.0, 2.0 * math.pi, 1440, endpoint=False)
+        r_root = self._steady_root_rotation(phi)
+        reach2 = (RUN_STANCE_REACH * (self._l1 + self._l2)) ** 2
+        rel_z = self._run_height(phi / (2.0 * math.pi * f))
+        sway = self._run_sway(phi)
+        need = []
+        self._run_zc = self._root_height  # provisional: only the stance's forward places are used here
+        for thigh, _, _, sign, shift in self._legs:
+            u = np.mod((phi + shift) / (2.0 * math.pi), 1.0)
+            stance = u < self._duty
+            dx, _, _ = self._run_foot_path(u)
+            off = r_root @ self._offsets[thigh]
+            horizontal2 = (dx - off[:, 0]) ** 2 + (self._hip_y[sign] - sway - off[:, 1]) ** 2
+            z = self._ankle_z + np.sqrt(np.maximum(reach2 - horizontal2, 0.0)) - off[:, 2] - rel_z
+            need.append(z[stance])
+        self._run_zc = float(min(n.min() for n in need))
+
+    def _steady_root_rotation(self, phi: np.ndarray) -> np.ndarray:
+        """Rotation matrices (T, 3, 3) of the root relative to the heading in the steady motion
+        at phases ``phi``."""
+        angles = self._mean[0] + np.sum(self._amp[0][None] * np.sin(self._hnum[0][None] * phi[:, None, None] + self._phase[0][None]), axis=-1)
+        half = 0.5 * angles * self._signs[0]
+        elem = np.zeros(half.shape + (4,))
+        elem[..., 0] = np.cos(half)
+        elem[..., 1:] = np.sin(half)[..., None] * self._onehot[0][None]
+        return _matrix(quat.multiply(quat.multiply(elem[:, 0], elem[:, 1]), elem[:, 2]))
+
+    def _run_sway(self, phi: np.ndarray) -> np.ndarray:
+        return 0.004 * self.model.height_m * np.sin(phi)
+
+    def _run_height(self, tau: np.ndarray) -> np.ndarray:
+        """Pelvis height relative to its height at contact (m) at times ``tau`` of the steady run."""
+        f, tc, g, v, p = self._freq, self._run_tc, GRAVITY, self._run_v, self._run_p
+        w = np.mod(tau * f, 0.5) / f  # time since the last initial contact (either foot)
+        stance = w < tc
+        ws = np.minimum(w, tc)
+        z_st = -v * ws - 0.5 * g * ws ** 2
+        for i, c in enumerate(RUN_FORCE):
+            kp = (2 * i + 1) * math.pi / tc
+            z_st = z_st + p * c / kp * (ws - np.sin(kp * ws) / kp)
+        wf = w - tc
+        return np.where(stance, z_st, v * wf - 0.5 * g * wf ** 2)
+
+    def _run_foot_path(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """At stride fractions ``u`` (0 = initial contact, the duty factor ``D`` = toe-off): the
+        ankle's forward position relative to the pelvis (m), its height relative to the pelvis
+        in swing (m; stance: the ankle is on the ground) and the foot pitch (rad, toes down).
+        The swing is a cubic Hermite curve, relative to the pelvis, from the stance's end (place
+        and velocity at toe-off) to the next stance's start (at contact), so the foot leaves and
+        meets the ground at rest, plus a heel kick (a smooth bump that folds the knee)."""
+        d, f, v, speed = self._duty, self._freq, self._run_v, self._speed
+        half = 0.5 * speed * self._run_tc
+        z0 = self._ankle_z - self._run_zc
+        s = np.clip((u - d) / (1.0 - d), 0.0, 1.0)
+        span = (1.0 - d) / f  # swing duration (s)
+        h00, h10 = 2 * s ** 3 - 3 * s ** 2 + 1, s ** 3 - 2 * s ** 2 + s
+        h01, h11 = -2 * s ** 3 + 3 * s ** 2, s ** 3 - s ** 2
+        x_sw = -half * h00 - speed * span * h10 + half * h01 - speed * span * h11
+        z_sw = z0 * (h00 + h01) - v * span * h10 + v * span * h11
+        z_sw = z_sw + self._lift * np.sin(math.pi * s) ** 2 * (1.0 + 0.6 * np.cos(math.pi * s))  # the heel peaks early
+        stance = u < d
+        rel_x = np.where(stance, half - speed * u / f, x_sw)
+        rel_z = np.where(stance, z0, z_sw)
+        pitch = np.where(stance, 0.0, self._toe_pitch * np.sin(math.pi * s) ** 2)
+        return rel_x, rel_z, pitch
+
+    def _run_targets(self, tau: np.ndarray, env, steady: bool) -> tuple[np.ndarray, np.ndarray, list]:
+        """As :meth:`_walk_targets` for running."""
+        f = self._freq
+        travel = (tau - 0.5 * RAMP_S) if steady else _envelope_integral(tau)
+        tt = tau if steady else np.maximum(tau, 0.0)
+        phi = 2.0 * math.pi * f * tt
+        gait = np.empty(tau.shape + (3,))
+        gait[:, 0] = self._stride * f * travel
+        gait[:, 1] = self._run_sway(phi)
+        gait[:, 2] = self._run_zc + self._run_height(tt)
+        if steady:
+            pelvis = gait
+        else:
+            pelvis = gait.copy()
+            pelvis[:, 1:] = np.where(env[:, None] >= 1.0, gait[:, 1:],
+                                     np.array([0.0, self._root_height]) + env[:, None] * (gait[:, 1:] - np.array([0.0, self._root_height])))
+        legs = []
+        r_root = self._steady_root_rotation(phi)
+        limit = RUN_SWING_REACH * (self._l1 + self._l2)
+        for thigh, _, _, sign, shift in self._legs:
+            u = np.mod((phi + shift) / (2.0 * math.pi), 1.0)
+            rel_x, rel_z, pitch = self._run_foot_path(u)
+            ankle = np.empty(tau.shape + (3,))
+            ankle[:, 0] = gait[:, 0] + rel_x
+            ankle[:, 1] = self._hip_y[sign]
+            ankle[:, 2] = np.where(u < self._duty, self._ankle_z, gait[:, 2] + rel_z)
+            # the swing curve reaches out of the leg's reach behind the body after toe-off and in
+            # front of it before contact: in swing only, the target is drawn in towards the hip,
+            # smoothly, to within RUN_SWING_REACH (the pull fades in and out at the swing's ends)
+            hip = gait + r_root @ self._offsets[thigh]
+            v = ankle - hip
+            dist = np.linalg.norm(v, axis=-1, keepdims=True)
+            drawn = limit - RUN_REACH_SOFT_M * np.logaddexp(0.0, (limit - dist) / RUN_REACH_SOFT_M)
+            x = np.clip(np.minimum(u - self._duty, 1.0 - u) / ((1.0 - self._duty) * RUN_PULL_RAMP), 0.0, 1.0)
+            w = np.where(u >= self._duty, x ** 3 * (x * (6.0 * x - 15.0) + 10.0), 0.0)[:, None]
+            ankle = hip + v * (1.0 + w * (drawn / dist - 1.0))
+            legs.append((ankle, pitch, np.zeros(tau.shape)))
+        return pelvis, gait, legs
+
+    # --- drop jumps ---------------------------------------------------------------------------------
+    @property
+    def fall_time_s(self) -> float:
+        """True fall time from the box to the ground (s): ``√(2 h_box / g)``; 0 for other motions."""
+        return math.sqrt(2.0 * self.box_height_m / GRAVITY) if self.motion == "drop-jump" else 0.0
+
+    def _drop_times(self) -> tuple[float, float, float, float]:
+        """Cycle times (s) of the step-off, the ground contact, the rebound take-off and landing."""
+        off = DROP_RISE_S + DROP_STAND_S
+        contact = off + self.fall_time_s
+        takeoff = contact + self.contact_time_s
+        return off, contact, takeoff, takeoff + self.flight_time_s
+
+    def _drop_curve(self, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pelvis height relative to standing and the feet's lift above the ground (m) at cycle
+        times ``c``: step up on the box (slow quintic), stand on it (knees as at take-off), drop
+        in free fall from rest, a ground contact of ``contact_time_s`` (a quintic from the
+        landing velocity to the take-off velocity), a ballistic rebound, the landing of a cmj."""
+        e, g, box, v0 = CMJ_TAKEOFF_DROP_M, GRAVITY, self.box_height_m, self._v0
+        t_off, t_contact, t_to, t_land = self._drop_times()
+        y = np.zeros_like(c)
+        lift = np.zeros_like(c)
+        rise = c < DROP_RISE_S
+        s = c[rise] / DROP_RISE_S
+        smooth = s ** 3 * (s * (6.0 * s - 15.0) + 10.0)
+        y[rise], lift[rise] = (box - e) * smooth, box * smooth
+        stand = (c >= DROP_RISE_S) & (c < t_off)
+        y[stand], lift[stand] = box - e, box
+        fall = (c >= t_off) & (c < t_contact)
+        tf = c[fall] - t_off
+        y[fall] = box - e - 0.5 * g * tf ** 2
+        xl = np.clip((t_contact - c[fall]) / CMJ_FOOT_LAG_S, 0.0, 1.0)
+        lift[fall] = (y[fall] + e) * xl * xl * (3.0 - 2.0 * xl)
+        push = (c >= t_contact) & (c < t_to)
+        tc = self.contact_time_s
+        v_in = g * self.fall_time_s
+        sp = (c[push] - t_contact) / tc  # y(0)=−e, y'(0)=−v_in, y''(0)=0, y(1)=−e, y'(1)=v0, y''(1)=0
+        a = np.linalg.solve(np.array([[1, 1, 1], [3, 4, 5], [6, 12, 20]], float),
+                            np.array([v_in * tc, v0 * tc + v_in * tc, 0.0]))
+        y[push] = -e - v_in * tc * sp + a[0] * sp ** 3 + a[1] * sp ** 4 + a[2] * sp ** 5
+        fly = (c >= t_to) & (c < t_land)
+        tau = c[fly] - t_to
+        y[fly] = -e + v0 * tau - 0.5 * g * tau ** 2
+        x = np.clip(np.minimum(tau, t_land - c[fly]) / CMJ_FOOT_LAG_S, 0.0, 1.0)
+        lift[fly] = np.maximum(y[fly] + e, 0.0) * x * x * (3.0 - 2.0 * x)
+        land = (c >= t_land) & (c < t_land + CMJ_LAND_S)
+        tl = c[land] - t_land
+        sl = tl / CMJ_LAND_S
+        y[land] = -e * (1.0 - sl ** 3 * (sl * (6.0 * sl - 15.0) + 10.0)) - v0 * tl * np.exp(-tl / CMJ_LAND_TAU_S)
+        return y, lift
+
+    def _drop_targets(self, tau: np.ndarray, env, steady: bool) -> tuple[np.ndarray, np.ndarray, list]:
+        """As :meth:`_jump_targets` for drop jumps from a box in front of the landing spot's
+        height (the box is under the feet where they stand)."""
+        c = np.mod(np.maximum(tau - RAMP_S, 0.0), DROP_PERIOD_S) if not steady else np.mod(tau - RAMP_S, DROP_PERIOD_S)
+        y, lift = self._drop_curve(c)
+        y = np.where(tau >= RAMP_S, y, 0.0)
+        lift = np.where(tau >= RAMP_S, lift, 0.0)
+        gait = np.zeros(tau.shape + (3,))
+        gait[:, 2] = self._root_height + y
+        legs = []
+        for thigh, shank, foot, _, _ in self._legs:
+            stand = self._offsets[thigh] + self._offsets[shank] + self._offsets[foot]
             ankle = np.zeros(tau.shape + (3,))
             ankle[:, 0], ankle[:, 1] = stand[0], stand[1]
             ankle[:, 2] = self._root_height + stand[2] + lift
@@ -548,7 +796,7 @@ class SuitSimulator:
             q[:, level] = quat.multiply(q[:, self._parent[level]], rel[:, level])
         pos = np.empty(rel.shape[:-1] + (3,))
         if self._legs:
-            targets = self._jump_targets if self.motion == "cmj" else self._walk_targets
+            targets = {"cmj": self._jump_targets, "run": self._run_targets, "drop-jump": self._drop_targets}.get(self.motion, self._walk_targets)
             pelvis_h, gait_h, legs = targets(tau, env, steady)
             r_h = quat.to_matrix(self._q_heading)
             pos[:, 0] = pelvis_h @ r_h.T
@@ -585,7 +833,7 @@ class SuitSimulator:
         for (_, _, foot, _, shift) in self._legs:
             name = self.segments[foot]
             events = {}
-            for key, frac in (("ic", 0.0), ("to", 0.6)):
+            for key, frac in (("ic", 0.0), ("to", self._duty if self.motion == "run" else 0.6)):
                 k = np.arange(0, int(duration_s * f) + 2)
                 times = self.n_pose_s + (k + frac - shift / (2.0 * math.pi)) / f
                 events[key] = times[(times >= start) & (times <= duration_s)]

@@ -26,7 +26,7 @@ def register(subparsers) -> None:
                      help="segments to publish (repeatable or comma-separated; default every segment)")
     sim.add_argument("--preset", default="full_body", help="body model (default full_body)")
     sim.add_argument("--height", type=float, default=1.75, metavar="M")
-    sim.add_argument("--motion", default="walk", help="walk | arm-swing | squat | still | rotation-table (default walk)")
+    sim.add_argument("--motion", default="walk", help="walk | run | arm-swing | squat | still | cmj | drop-jump | rotation-table (default walk)")
     sim.add_argument("--rate", type=float, default=100.0, metavar="HZ", help="sample rate (default 100)")
     sim.add_argument("--batch", type=int, default=1, metavar="N", help="samples per message (default 1)")
     sim.add_argument("--seed", type=int, default=0, help="simulation seed (mounting rotations, noise)")

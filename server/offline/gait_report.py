@@ -103,9 +103,11 @@ def jump_section(data) -> dict[str, Any]:
     res = detect_jumps(seg.time_s, seg.acc) if seg is not None and len(seg.time_s) > 2 else detect_jumps(np.zeros(0), None)
     t0 = float(seg.time_s[0]) if seg is not None and len(seg.time_s) else 0.0
     rows = [{"takeoff_s": round(j.takeoff_s - t0, 4), "landing_s": round(j.landing_s - t0, 4), "flight_s": round(j.flight_s, 4),
-             "height_flight_m": round(j.height_flight_m, 4), "contact_s": j.contact_s, "rsi": j.rsi} for j in res.jumps]
-    return {"method": "free fall of the pelvis accelerometer; h = g·t²/8", "jumps": rows,
-            "notes": res.notes + (["take-off velocity height not computed (needs the pelvis sensor orientation)"] if rows else [])}
+             "height_flight_m": round(j.height_flight_m, 4), "contact_s": None if j.contact_s is None else round(j.contact_s, 4),
+             "rsi": None if j.rsi is None else round(j.rsi, 3), "after_drop": j.after_drop} for j in res.jumps]
+    drops = [f"drop from {d.drop_height_m:.2f} m (fall {d.fall_s:.3f} s, g·t²/2) at {d.takeoff_s - t0:.2f} s" for d in res.drops]
+    return {"method": "free fall of the pelvis accelerometer; h = g·t²/8; drop jumps: contact time and RSI = h / contact", "jumps": rows,
+            "notes": res.notes + drops + (["take-off velocity height not computed (needs the pelvis sensor orientation)"] if rows else [])}
 
 
 def write_csv(section: dict[str, Any], out_dir: Path) -> list[Path]:
