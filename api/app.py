@@ -15,7 +15,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from api import errors
 from api.auth import AuthSettings
 from api.metrics import RequestCounter
-from api.routers import body, calibration, directory, events, health, metrics, sessions as sessions_routes, streams, suits
+from api.routers import body, calibration, directory, events, health, magcal, metrics, sessions as sessions_routes, streams, suits
 from api.static import mount_viewer
 from api.streaming import FrameHub
 from server.interface import RuntimeView, SessionService
@@ -60,7 +60,7 @@ def create_app(view: RuntimeView, *, sessions: SessionService | None = None, adm
     app.state.http_counts = {}
     errors.install(app)
 
-    for module in (health, directory, suits, calibration, body, events, streams, sessions_routes):  # sessions: 503 without a store
+    for module in (health, directory, suits, calibration, magcal, body, events, streams, sessions_routes):  # sessions: 503 without a store
         app.include_router(module.router, prefix=PREFIX)
     app.include_router(metrics.router)
     mount_viewer(app)

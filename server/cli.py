@@ -25,6 +25,7 @@ COMMAND_MODULES: list[str] = [
     "server.commands.reprocess",
     "server.commands.analyze",
     "server.commands.export",
+    "server.commands.magcal",
 ]
 
 

@@ -28,6 +28,10 @@ class CalibrationRefused(RuntimeError):
     """Calibration was refused (subject moving, sensor missing); ``str(err)`` says why."""
 
 
+class UnknownSegment(KeyError):
+    """The segment is not one of the suit's body model."""
+
+
 class TooManyMarkers(RuntimeError):
     """A marker was refused: the suit had as many markers in the last second as allowed."""
 
@@ -77,6 +81,23 @@ class RuntimeView(Protocol):
     def directory(self) -> Directory:
         """This server's id, every server and suit seen on the zenoh network with its owner and
         API URL (a cached view: no network round trip)."""
+
+    def magcal(self, suit: str, segment: str) -> dict[str, Any] | None:
+        """A segment's magnetometer calibration ``{"segment", "state" (applied | stale),
+        "clock_id", "calibration"}`` (``None``: none); raises UnknownSuit or UnknownSegment."""
+
+    def set_magcal(self, suit: str, segment: str, document: dict[str, Any]) -> dict[str, Any]:
+        """Install ``{"clock_id", "calibration"}`` (an entry of ``bodycap magcal``'s output) and
+        return it as :meth:`magcal` shows it.  Raises UnknownSuit, UnknownSegment or ValueError
+        (malformed, or made for another clock id than the node's), nothing stored then."""
+
+    def clear_magcal(self, suit: str, segment: str) -> bool:
+        """Remove a segment's magnetometer calibration; ``False``: it had none."""
+
+    def fit_magcal(self, suit: str, segment: str, seconds: float) -> dict[str, Any]:
+        """Fit a calibration from the segment's raw magnetometer rows of the last ``seconds``
+        (≤ 60) and install it (as :meth:`set_magcal`); raises UnknownSuit, UnknownSegment or
+        ValueError with the fit's refusal (nothing stored then)."""
 
 
 

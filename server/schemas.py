@@ -100,6 +100,9 @@ class SegmentStats(BaseModel):
                                                       "(drops['duplicate_source'])")
     health: FilterHealth | None = Field(default=None, description="the orientation filter's health; null "
                                                                   "until the filter has fused a sample")
+    magcal: Literal["applied", "stale"] | None = Field(
+        default=None, description="magnetometer calibration: applied to the samples, stale (made for another "
+                                  "clock id than the node's latest samples: not applied), or null (none)")
 
 
 class SuitStatus(BaseModel):

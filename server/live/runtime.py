@@ -15,6 +15,9 @@ in its own module:
 - :class:`server.live.sync.Markers` records labelled ``marker`` events (the API's :meth:`Runtime.mark`)
   and :class:`server.live.sync.SyncInput` those a trigger device publishes on ``bodycap/<suit>/sync``
   (with ``lsl_markers``, also on a Lab Streaming Layer stream: :mod:`server.live.lsl`);
+- :class:`server.live.magcal.MagCalStore` holds each segment's magnetometer calibration (bound
+  to its node's clock id), which the filter worker applies, and the recent raw magnetometer
+  rows to fit one from (:meth:`Runtime.fit_magcal`);
 - :class:`server.live.registry.Registry` holds the suit and segment state they share;
 - :class:`server.live.ownership.Ownership` (with a zenoh session) declares an owner token per
   suit this server fuses, stands by for suits another server owns, takes them over when their
@@ -39,12 +42,13 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import estimators
-from server.interface import FrameListener
+from server.interface import FrameListener, UnknownSegment
 from server.protocol import keys
 from server.live.calibration import LiveCalibration
 from server.live.config import LATENCY_BUCKETS_MS, NOMINAL_RATE_HZ, RuntimeConfig
 from server.live.frames import LazySkeletonFrame
 from server.live.ingest import Ingest, WorkQueue, undeclare_all
+from server.live.magcal import MagCalRefused, MagCalStore, fit_recent, parse_document
 from server.live.ownership import Ownership, generated_server_id
 from server.live.registry import Registry
 from server.live.sink import NULL_SINK
@@ -84,7 +88,8 @@ class Runtime:
         self.bank = estimators.FilterBank(NOMINAL_RATE_HZ, 0, **self.config.filter_params)
         self.registry = Registry(self.config, self.bank, sink)
         self.registry.attach(self.ingest)
-        self.worker = FilterWorker(self.config, self.queue, self.bank, self.registry, sink)
+        self.magcal_store = MagCalStore(sink)
+        self.worker = FilterWorker(self.config, self.queue, self.bank, self.registry, sink, self.magcal_store)
         self.ticker = FrameTicker(self.config, self.registry, sink)
         self.calibration = LiveCalibration(self.config, self.registry, sink)
         self.markers = Markers(self.registry, sink)
@@ -184,6 +189,9 @@ class Runtime:
     def suit(self, suit: str) -> SuitStatus:
         status = self.registry.status(suit, self.ingest.counters.snapshot(), time.monotonic())
         status.server_id = self.server_id
+        if self.magcal_store.active:
+            for seg in status.segments:
+                seg.magcal = self.magcal_store.state(suit, seg.name)
         return status
 
     def directory(self) -> Directory:
@@ -213,6 +221,52 @@ class Runtime:
 
     def mark(self, suit: str, label: str, time_s: float | None = None) -> dict:
         return self.markers.mark(suit, label, time_s)
+
+    def _magcal_target(self, suit: str, segment: str) -> int | None:
+        """The filter instance of a segment of ``suit``'s body model (``None``: no samples yet)."""
+        with self.registry.lock:
+            s = self.registry.require(suit)
+            if segment not in s.order:
+                raise UnknownSegment(f"suit {suit} has no segment {segment!r}; its body model has "
+                                     f"{', '.join(s.order)}")
+            seg = s.segments.get(segment)
+            return None if seg is None else seg.index
+
+    def magcal(self, suit: str, segment: str) -> dict | None:
+        self._magcal_target(suit, segment)
+        return self.magcal_store.shown(suit, segment)
+
+    def set_magcal(self, suit: str, segment: str, document: dict) -> dict:
+        index = self._magcal_target(suit, segment)
+        calibration, clock = parse_document(document)
+        return self._install_magcal(suit, segment, calibration, clock, index)
+
+    def _install_magcal(self, suit: str, segment: str, calibration, clock: int | None, index: int | None) -> dict:
+        live = self.ingest.clock_id(suit, segment)
+        if clock is None:
+            if live is None:
+                raise MagCalRefused(f"no clock id: the node of {suit}/{segment} has sent no samples yet and "
+                                    f"the document names none")
+            clock = live
+        elif live is not None and live != clock:
+            raise MagCalRefused(f"the calibration was made for clock id {clock}, the node of {suit}/{segment} "
+                                f"runs clock id {live} (it restarted, or another node took the segment): "
+                                f"fit it again")
+        calibration.clock_id = str(clock)
+        calibration.node_id = calibration.node_id or f"{suit}/{segment}"
+        self.magcal_store.install(suit, segment, calibration, clock, index)
+        log.info("suit %s: magnetometer calibration of %s installed (clock id %d)", suit, segment, clock)
+        return self.magcal_store.shown(suit, segment)
+
+    def clear_magcal(self, suit: str, segment: str) -> bool:
+        self._magcal_target(suit, segment)
+        return self.magcal_store.remove(suit, segment)
+
+    def fit_magcal(self, suit: str, segment: str, seconds: float) -> dict:
+        index = self._magcal_target(suit, segment)
+        clock = self.ingest.clock_id(suit, segment)
+        calibration = fit_recent(self.magcal_store, index, clock, float(seconds), f"{suit}/{segment}")
+        return self._install_magcal(suit, segment, calibration, clock, index)
 
     def _clock_of(self, suit: str, segment: str) -> tuple[int | None, object]:
         """``(clock id, clock aligner)`` of a segment's node (``None`` for what is not known)."""

@@ -12,8 +12,12 @@ the covariance across the gap (the process noise of the whole gap, orientation h
 next sample is fused as one of the nominal rate.  Stepping that sample with the gap as its
 ``dt`` instead would integrate its rate over the whole gap and weigh its measurements (noise
 scaled with ``dt``) as if they averaged the gap.  Shorter gaps are one ``dt`` of the next
-sample.  Outputs land in the segment's history (under the registry lock), then raw batches and
-the newest orientation of each go to the recording sink.
+sample.  Before each ``bank.step`` the magnetometer rows go through the runtime's
+``server.live.magcal.MagCalStore``: kept (raw) in its ring and corrected with each segment's
+calibration where the batch's clock id is the calibration's (installing or removing one restarts
+that segment's filter before its next step).  Outputs land in the segment's
+history (under the registry lock), then raw batches and the newest orientation of each go to the
+recording sink.
 
 Every ``HEALTH_EVENT_INTERVAL_S`` it reads each walked segment's filter health
 (``server.live.registry.filter_health``); a segment whose flags (at rest, accelerometer
@@ -50,6 +54,7 @@ from server.live.ingest import LivelinessItem, LogLimiter, WorkQueue
 from server.live.registry import CapacityError, Registry, filter_health, health_flags
 
 if TYPE_CHECKING:
+    from server.live.magcal import MagCalStore
     from server.interface import RecordingSink
 
 log = logging.getLogger(__name__)
@@ -59,8 +64,9 @@ class FilterWorker:
     """Fuses queued items into the registry's segments; counters are read by any thread."""
 
     def __init__(self, config: RuntimeConfig, queue: WorkQueue, bank: estimators.FilterBank,
-                 registry: Registry, sink: RecordingSink):
+                 registry: Registry, sink: RecordingSink, magcal: MagCalStore | None = None):
         self.config = config
+        self.magcal = magcal
         self.queue = queue
         self.bank = bank
         self.registry = registry
@@ -92,6 +98,8 @@ class FilterWorker:
                 next_sweep = now + SWEEP_INTERVAL_S
                 try:
                     self.registry.sweep(now)
+                    if self.magcal is not None:
+                        self.magcal.rebind(self._instances())
                 except Exception:
                     log.exception("registry sweep failed")
             if now >= next_health:
@@ -176,10 +184,38 @@ class FilterWorker:
             inst = np.concatenate([np.full(p[5], p[1].index, dtype=np.intp) for p in pending])
             rank = np.concatenate([p[4] + np.arange(p[5]) for p in pending])
             dt = np.concatenate([np.atleast_1d(p[2]) for p in pending])
+        one = len(pending) == len(inst)
         gyr = np.concatenate([p[0].batch.gyr for p in pending])
         acc = np.concatenate([p[0].batch.acc for p in pending])
         mag = np.concatenate([p[0].batch.mag if p[0].batch.mag is not None
                               else np.full((p[5], 3), np.nan) for p in pending])
+        mc = self.magcal
+        if mc is not None:
+            clock = None
+            active = mc.active  # read once: an API thread may install meanwhile
+            if active or not one:  # clock id (and node time) of every row
+                if one:
+                    clock = np.array([p[0].batch.clock_id for p in pending], dtype=np.int64)
+                else:
+                    clock = np.concatenate([np.full(p[5], p[0].batch.clock_id, dtype=np.int64) for p in pending])
+            rows, counts = mc.ring_rows(inst, rank)
+            if len(rows):
+                if one:  # row j is batch j
+                    kept = [pending[j][0].batch for j in rows.tolist()]
+                    t_rows = np.array([b.t_us[0] for b in kept], dtype=np.int64)
+                    c_rows = clock[rows] if clock is not None else \
+                        np.array([b.clock_id for b in kept], dtype=np.int64)
+                else:
+                    t_rows = np.concatenate([p[0].batch.t_us for p in pending])[rows]
+                    c_rows = clock[rows]
+                mc.record(inst[rows], counts, t_rows, c_rows, mag[rows])
+            if mc.waiting:
+                mc.bind_pending([(p[0].suit, p[0].segment, p[1].index) for p in pending])
+            resets = mc.take_resets()
+            if resets:  # a calibration was installed or removed: the filter starts again
+                self.bank.reset(resets)
+            if active:
+                mag = mc.correct(inst, clock, mag)
         t0 = time.perf_counter()
         out = np.empty((len(inst), 4))
         if max(ranks.values()) <= 1:
@@ -225,6 +261,13 @@ class FilterWorker:
             newest = times if n == 1 else float(times[-1])
             orientations(item.suit, newest, {item.segment: out[start + n - 1].copy()})
             start += n
+
+    def _instances(self) -> dict[int, tuple[str, str]]:
+        """Each filter instance in use → its ``(suit, segment)`` (walked and parked suits)."""
+        with self.registry.lock:
+            return {seg.index: (suit.name, seg.name)
+                    for table in (self.registry.suits, self.registry.parked)
+                    for suit in table.values() for seg in suit.segments.values()}
 
     def check_health(self) -> int:
         """Send a ``filter_health`` event for each segment of a walked suit whose health flags

@@ -4,6 +4,10 @@ From the raw samples of a session file (the exact wire bytes), with any estimato
 parameters: per segment sensor orientations (``estimators``), a calibration (recomputed from the
 recorded calibration events' windows, or the recorded calibration, or none), then segment
 orientations, joint positions and joint angles on a regular frame grid (``skeleton``).  The
+recorded magnetometer calibrations (the configuration's ``magcal``: segment → ``{"clock_id",
+"calibration"}``, as the live server kept them at the end of the recording) are applied to each
+segment's magnetometer samples before estimation — to the whole recording of the segment: the
+clock id is not checked offline (samples before the live installation are corrected too).  The
 result is a new session file in the offline layout (docs/sessions.md, "Files written offline":
 raw channels copied verbatim, no ``/pose``, ``/status`` on changes, fixed-point numbers), so
 replay, analyze and export work on it.
@@ -116,6 +120,27 @@ def nominal_rate(segs: dict[str, SegmentData]) -> float:
     return float(1e6 / _median(np.array(diffs)))
 
 
+def mag_calibrated(segs: dict[str, SegmentData], entries: Any) -> dict[str, SegmentData]:
+    """``segs`` with each recorded magnetometer calibration (``{segment: {"calibration": …}}``)
+    applied to its segment's ``mag``; a malformed entry is skipped."""
+    from dataclasses import replace
+
+    from estimators.magcal import MagCalibration
+
+    if not isinstance(entries, dict):
+        return segs
+    out = dict(segs)
+    for name, entry in entries.items():
+        if name not in out or not isinstance(entry, dict):
+            continue
+        try:
+            cal = MagCalibration.from_dict(entry.get("calibration"))
+        except (ValueError, TypeError, AttributeError):
+            continue
+        out[name] = replace(out[name], mag=cal.apply(out[name].mag))
+    return out
+
+
 def estimate(data: SessionData, method: str = "two-stage-ekf", params: dict | None = None, *,
              progress: Callable[[float], None] | None = None) -> Estimates:
     """Sensor orientations of every segment of the session."""
@@ -124,7 +149,8 @@ def estimate(data: SessionData, method: str = "two-stage-ekf", params: dict | No
     params = dict(params or {})
     if method not in estimators.METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(estimators.METHODS)}")
-    segs = {k: v for k, v in sorted(data.segments.items()) if len(v.t_us)}
+    segs = mag_calibrated({k: v for k, v in sorted(data.segments.items()) if len(v.t_us)},
+                          data.config.get("magcal"))
     rate = nominal_rate(segs)
     names = list(segs)
     times = {k: server_times(v) for k, v in segs.items()}

@@ -71,7 +71,7 @@ RECORD_ZSTD_LEVEL = 9
 # the live recording writes no /imu/<segment> (per-sample JSON of what /raw holds exactly)
 RECORD_IMU = False
 EVENT_KINDS = ("calibration", "node_join", "node_leave", "session_start", "session_stop", "note", "filter_health",
-               "marker")
+               "marker", "magcal")
 
 
 # ------------------------------------------------------------------------------------------

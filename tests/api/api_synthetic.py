@@ -3,9 +3,10 @@
 It implements :class:`server.interface.RuntimeView` with a thread producing frames at a fixed
 rate (segments swinging on sines) so the API can be exercised in isolation from the filter
 pipeline.  Its refusals are the real runtime's (unknown suit, unknown preset, a height outside
-the one range, calibration refused) — ``test_api_conformance.py`` holds it to
+the one range, calibration refused, magnetometer calibration refused) — ``test_api_conformance.py`` holds it to
 ``server.live.runtime.Runtime``.  One scripted difference: a T-pose is always refused (the
-subject is "moving"), so the API's 409 path has something to answer.  It must never be used by
+subject is "moving"), so the API's 409 path has something to answer; its nodes run clock id
+``SYNTHETIC_CLOCK_ID`` and send no magnetometer samples (a fit is refused: too few samples).  It must never be used by
 the server itself; end-to-end tests use the real runtime.
 """
 
@@ -17,7 +18,7 @@ import time
 
 from typing import Callable, get_args
 
-from server.interface import CalibrationRefused, FrameListener, UnknownSuit
+from server.interface import CalibrationRefused, FrameListener, UnknownSegment, UnknownSuit
 from server.schemas import (CalibrationPose, CalibrationReport, Directory,
                             DirectoryServer, DirectorySuit, JointAngles,
                             SegmentCalibrationQuality, SegmentPose, SegmentStats, SkeletonFrame, SuitStatus)
@@ -27,6 +28,7 @@ from skeleton.model import check_height, check_lengths, load_preset
 SEGMENTS = ("pelvis", "torso", "head", "upper_arm_l", "upper_arm_r", "forearm_l", "forearm_r",
             "hand_l", "hand_r", "thigh_l", "thigh_r", "shank_l", "shank_r", "foot_l", "foot_r")
 POSES = get_args(CalibrationPose)
+SYNTHETIC_CLOCK_ID = 1
 
 
 class SyntheticView:
@@ -45,6 +47,7 @@ class SyntheticView:
         from server.live.sync import MAX_PER_SECOND, RateLimit
 
         self._marks = RateLimit(MAX_PER_SECOND)
+        self._magcal: dict[tuple[str, str], dict] = {}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.server_id = "synthetic"
@@ -174,6 +177,46 @@ class SyntheticView:
         if self._marks.take(suit, time.monotonic()) > 0:
             raise sync.too_many(suit, self._marks.per_second)
         return {"suit": suit, "kind": "marker", "time": time_s, "data": {"label": label, "source": "api"}}
+
+    def _check_segment(self, suit: str, segment: str) -> None:
+        self._check(suit)
+        if segment not in self.segment_names:
+            raise UnknownSegment(f"suit {suit} has no segment {segment!r}")
+
+    def magcal(self, suit: str, segment: str) -> dict | None:
+        self._check_segment(suit, segment)
+        return self._magcal.get((suit, segment))
+
+    def set_magcal(self, suit: str, segment: str, document: dict) -> dict:
+        """The runtime's document checks (``server.live.magcal``) and its clock id check."""
+        from server.live.magcal import MagCalRefused, parse_document
+
+        self._check_segment(suit, segment)
+        calibration, clock = parse_document(document)
+        if clock is not None and clock != SYNTHETIC_CLOCK_ID:
+            raise MagCalRefused(f"the calibration was made for clock id {clock}, the node of {suit}/{segment} "
+                                f"runs clock id {SYNTHETIC_CLOCK_ID}")
+        shown = {"segment": segment, "state": "applied", "clock_id": SYNTHETIC_CLOCK_ID,
+                 "calibration": calibration.to_dict()}
+        self._magcal[(suit, segment)] = shown
+        return shown
+
+    def clear_magcal(self, suit: str, segment: str) -> bool:
+        self._check_segment(suit, segment)
+        return self._magcal.pop((suit, segment), None) is not None
+
+    def fit_magcal(self, suit: str, segment: str, seconds: float) -> dict:
+        import numpy as np
+
+        from estimators import magcal
+        from server.live.magcal import MagCalRefused
+
+        self._check_segment(suit, segment)
+        try:
+            calibration = magcal.fit(np.zeros((0, 3)))
+        except magcal.MagCalibrationError as exc:
+            raise MagCalRefused(str(exc)) from None
+        return self.set_magcal(suit, segment, {"clock_id": None, "calibration": calibration.to_dict()})
 
     def metrics(self) -> dict[str, float | dict[str, float]]:
         return {"samples_in_total": float(sum(self._seq.values()) * len(self.segment_names)),

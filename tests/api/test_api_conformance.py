@@ -18,7 +18,7 @@ import pytest
 from api_synthetic import SyntheticView
 
 import skeleton
-from server.interface import CalibrationRefused, RuntimeView, TooManyMarkers, UnknownSuit
+from server.interface import CalibrationRefused, RuntimeView, TooManyMarkers, UnknownSegment, UnknownSuit
 from server.live.runtime import Runtime, RuntimeConfig
 from server.protocol import keys, wire
 from server.schemas import MAX_HEIGHT_M, MIN_HEIGHT_M, CalibrationReport, Directory, SuitStatus
@@ -55,13 +55,19 @@ def view(request):
     return request.getfixturevalue(request.param)
 
 
+MAGCAL_DOC = {"clock_id": 1, "calibration": {"offset_ut": [10.0, -5.0, 2.0],
+                                             "matrix": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+                                             "field_norm_ut": 48.0}}
+
+
 def _parameters(method) -> list[tuple]:
     return [(p.name, p.kind, p.default) for p in inspect.signature(method).parameters.values()]
 
 
 def test_the_protocol_is_what_the_api_uses():
-    assert PROTOCOL_METHODS == ["add_frame_listener", "body", "body_lengths", "calibrate", "directory",
-                                "latest_frame", "mark", "metrics", "set_body", "suit", "suits"]
+    assert PROTOCOL_METHODS == ["add_frame_listener", "body", "body_lengths", "calibrate", "clear_magcal",
+                                "directory", "fit_magcal", "latest_frame", "magcal", "mark", "metrics",
+                                "set_body", "set_magcal", "suit", "suits"]
 
 
 @pytest.mark.parametrize("name", PROTOCOL_METHODS)
@@ -79,7 +85,11 @@ def test_both_views_have_each_protocol_method_with_its_parameters(name):
     lambda v: v.set_body("nosuch", "octopus", 1.7),
     lambda v: v.calibrate("nosuch", "n-pose"),
     lambda v: v.mark("nosuch", "jump"),
-], ids=["suit", "latest_frame", "body", "set_body", "set_body-bad-preset", "calibrate", "mark"])
+    lambda v: v.magcal("nosuch", "pelvis"),
+    lambda v: v.set_magcal("nosuch", "pelvis", MAGCAL_DOC),
+    lambda v: v.fit_magcal("nosuch", "pelvis", 10.0),
+], ids=["suit", "latest_frame", "body", "set_body", "set_body-bad-preset", "calibrate", "mark", "magcal",
+        "set_magcal", "fit_magcal"])
 def test_an_unknown_suit_is_refused_with_unknown_suit(view, call):
     with pytest.raises(UnknownSuit):
         call(view)
@@ -181,3 +191,35 @@ def test_the_directory_names_this_server_and_lists_its_suits_as_owned(view):
     entry = {d.suit: d for d in directory.suits}[SUIT]
     assert (entry.state, entry.owner) == ("owned", directory.server_id)
     assert view.suit(SUIT).server_id == directory.server_id
+
+
+def test_a_magnetometer_calibration_is_installed_shown_and_removed(view):
+    assert view.magcal(SUIT, "pelvis") is None
+    shown = view.set_magcal(SUIT, "pelvis", MAGCAL_DOC)
+    assert shown["segment"] == "pelvis" and shown["state"] == "applied" and shown["clock_id"] == 1
+    assert shown["calibration"]["offset_ut"] == [10.0, -5.0, 2.0]
+    assert view.magcal(SUIT, "pelvis")["clock_id"] == 1
+    assert view.clear_magcal(SUIT, "pelvis") is True
+    assert view.clear_magcal(SUIT, "pelvis") is False and view.magcal(SUIT, "pelvis") is None
+
+
+@pytest.mark.parametrize("document, reason", [
+    ({"clock_id": 7, "calibration": MAGCAL_DOC["calibration"]}, "clock id 7"),
+    ({"clock_id": 1, "calibration": {**MAGCAL_DOC["calibration"], "field_norm_ut": 500.0}}, "field norm"),
+    ({"clock_id": 1, "calibration": {**MAGCAL_DOC["calibration"], "matrix": [[1, 0, 0], [0, 1, 0]]}}, "matrix"),
+    ({"clock_id": 1}, "calibration"),
+], ids=["other-clock-id", "field-norm", "matrix-shape", "no-calibration"])
+def test_a_bad_magnetometer_calibration_is_refused_with_value_error_and_nothing_stored(view, document, reason):
+    with pytest.raises(ValueError, match=reason):
+        view.set_magcal(SUIT, "pelvis", document)
+    assert view.magcal(SUIT, "pelvis") is None
+
+
+def test_magnetometer_calibration_of_an_unknown_segment_or_a_fit_without_samples_is_refused(view):
+    with pytest.raises(UnknownSegment):
+        view.set_magcal(SUIT, "tentacle", MAGCAL_DOC)
+    with pytest.raises(UnknownSegment):
+        view.magcal(SUIT, "tentacle")
+    with pytest.raises(ValueError, match="samples"):
+        view.fit_magcal(SUIT, "pelvis", 10.0)
+    assert view.magcal(SUIT, "pelvis") is None

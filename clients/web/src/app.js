@@ -327,7 +327,12 @@ class SuitCard {
         : `the magnetometer has not corrected heading for ${h.heading_age_s.toFixed(0)} s`);
       const unobserved = h && h.heading_unobserved ? ` <strong class="unobserved" title="${why}; heading ` +
         `drifts with the gyroscope">heading unobserved</strong>` : '';
-      return `<tr><td><span class="dot s-${s.status}"></span></td><td>${s.name}</td><td>${state}${unobserved}</td>` +
+      // magnetometer calibration: applied, or stale (made for another clock id: the node restarted)
+      const magcal = s.magcal === 'applied' ? ' <span class="magcal" title="a magnetometer calibration corrects ' +
+        'this segment\'s samples">mag cal</span>'
+        : s.magcal === 'stale' ? ' <strong class="magcal-stale" title="the magnetometer calibration was made for ' +
+          'another node start (clock id): not applied; calibrate again">mag cal stale</strong>' : '';
+      return `<tr><td><span class="dot s-${s.status}"></span></td><td>${s.name}</td><td>${state}${unobserved}${magcal}</td>` +
              `<td>${s.sample_rate_hz.toFixed(0)}</td><td>${d}</td><td>${ms}</td></tr>`;
     }).join('');
   }
