@@ -42,7 +42,7 @@ def gait_section(data, series, angles: dict, angle_t: np.ndarray) -> tuple[dict[
     """``(json_section, plot_data)`` of a session: see the module docstring."""
     notes: list[str] = []
     out: dict[str, Any] = {"method": "zero-velocity stance detection on the foot gyroscopes; stance foot pinned",
-                           "notes": notes, "jumps": jump_section(data)}
+                           "notes": notes, "jumps": jump_section(data)}  # without feet: every flight is a jump
     if series is None or not len(series.t):
         notes.append("no orientation series: no gait analysis")
         return out, {}
@@ -56,6 +56,7 @@ def gait_section(data, series, angles: dict, angle_t: np.ndarray) -> tuple[dict[
         return out, {"t": t, "root": tr.root}
     res = gait_parameters(t, gyr)
     notes += res.notes
+    out["jumps"] = jump_section(data, res.events)
     feet: dict[str, Any] = {}
     for foot in FEET:
         ev = res.events.get(foot)
@@ -97,11 +98,33 @@ def gait_section(data, series, angles: dict, angle_t: np.ndarray) -> tuple[dict[
     return out, {"t": t, "root": tr.root, "events": res.events}
 
 
-def jump_section(data) -> dict[str, Any]:
-    """Jumps of the session from the pelvis's raw accelerometer (times from its first sample)."""
+ONE_FOOT_S = 0.1  # a landing within this of one foot's initial contact and not of the other's: one foot
+
+
+def _one_footed(landing_s: float, events: dict) -> bool:
+    """Whether the gait detector saw exactly one foot land at ``landing_s`` (a running step)."""
+    near = [ev is not None and ev.ic.size and bool(np.any(np.abs(ev.ic - landing_s) <= ONE_FOOT_S))
+            for ev in (events.get(f) for f in FEET)]
+    return sum(bool(n) for n in near) == 1
+
+
+def jump_section(data, events: dict | None = None) -> dict[str, Any]:
+    """Jumps of the session from the pelvis's raw accelerometer (times from its first sample).
+    With the feet's gait ``events``, a flight that lands on one foot (an initial contact of one
+    foot within ``ONE_FOOT_S`` of the landing, none of the other) is a running step, not a jump,
+    and a flight landing within ``2 × ONE_FOOT_S`` of the end cannot be judged: both are left out
+    and counted in the notes."""
     seg = data.segments.get("pelvis")
     res = detect_jumps(seg.time_s, seg.acc) if seg is not None and len(seg.time_s) > 2 else detect_jumps(np.zeros(0), None)
     t0 = float(seg.time_s[0]) if seg is not None and len(seg.time_s) else 0.0
+    steps = [j for j in res.jumps if events and _one_footed(j.landing_s, events)]
+    end = float(seg.time_s[-1]) if seg is not None and len(seg.time_s) else 0.0
+    late = [j for j in res.jumps if events and j not in steps and j.landing_s > end - 2 * ONE_FOOT_S]
+    res.jumps = [j for j in res.jumps if j not in steps and j not in late]
+    if steps:
+        res.notes.append(f"{len(steps)} flights landed on one foot (running steps): not counted as jumps")
+    if late:
+        res.notes.append(f"{len(late)} flight(s) landing at the end of the recording: the landing cannot be judged")
     rows = [{"takeoff_s": round(j.takeoff_s - t0, 4), "landing_s": round(j.landing_s - t0, 4), "flight_s": round(j.flight_s, 4),
              "height_flight_m": round(j.height_flight_m, 4), "contact_s": None if j.contact_s is None else round(j.contact_s, 4),
              "rsi": None if j.rsi is None else round(j.rsi, 3), "after_drop": j.after_drop} for j in res.jumps]
