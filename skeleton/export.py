@@ -87,6 +87,28 @@ def _fmt(x: float, digits: int) -> str:
     return f"{x:.{digits}f}"
 
 
+_ROWS_AT_ONCE = 4096  # rows formatted by one %-operation (bounds the temporary Python floats)
+
+
+def _format_rows(table: np.ndarray, row_format: str):
+    """The text of the rows of ``table`` (n, k), each ``row_format % row`` (``%.Nf`` fields give
+    the digits of :func:`_fmt`), a block of rows per %-operation."""
+    table = np.asarray(table, dtype=float)
+    for start in range(0, len(table), _ROWS_AT_ONCE):
+        block = table[start:start + _ROWS_AT_ONCE]
+        yield (row_format * len(block)) % tuple(block.ravel().tolist())
+
+
+def _fmt_column(col: np.ndarray, digits: int, empty: np.ndarray | None = None) -> list[str]:
+    """:func:`_fmt` of each value of ``col``; ``""`` where not finite or where ``empty``."""
+    col = np.asarray(col, dtype=float).reshape(-1)
+    cells = "".join(_format_rows(col[:, None], f"%.{digits}f\x00")).split("\x00")[:-1]
+    blank = ~np.isfinite(col) if empty is None else np.asarray(empty, dtype=bool)
+    for k in np.flatnonzero(blank).tolist():
+        cells[k] = ""
+    return cells
+
+
 def exact(x: float) -> str:
     """The shortest decimal that reads back as ``x`` (``0.01``, ``100.0``)."""
     return repr(float(x))
@@ -154,8 +176,8 @@ def write_bvh(target: str | Path | IO[str], model: BodyModel, q_segments: dict[s
     table = np.concatenate(channels, axis=1)
     with _text_out(target) as f:
         f.write("\n".join(lines) + "\n")
-        for row in table:
-            f.write(" ".join(_fmt(c, 4) for c in row) + "\n")
+        for text in _format_rows(table, " ".join(["%.4f"] * table.shape[1]) + "\n"):
+            f.write(text)
 
 
 def write_csv(target: str | Path | IO[str], t: np.ndarray, q_segments: dict[str, np.ndarray],
@@ -188,12 +210,12 @@ def write_csv(target: str | Path | IO[str], t: np.ndarray, q_segments: dict[str,
             arr = np.asarray(block)
             for k in range(arr.shape[1]):
                 col = arr[:, k]
-                columns.append(["" if not math.isfinite(v) else _fmt(v, 6) for v in col])
+                columns.append(_fmt_column(col, 6))
         else:
             q, st = block
             empty = np.isin(st, NO_DATA)
             for k in range(4):
-                columns.append(["" if e else _fmt(v, 6) for v, e in zip(q[:, k], empty)])
+                columns.append(_fmt_column(q[:, k], 6, empty))
             columns.append([str(v) for v in st])
     if markers is not None:
         if len(markers) != frames:
@@ -234,7 +256,7 @@ def write_status(target: str | Path | IO[str], t: np.ndarray, status: dict[str, 
             f.write(f"# {key}: {_metadata_value(value)}\n")
         w = csv.writer(f, lineterminator="\n")
         w.writerow(["time_s"] + [f"{name}_status" for name in cols])
-        w.writerows(zip([_fmt(v, 6) for v in t], *cols.values()))
+        w.writerows(zip(_fmt_column(t, 6, np.zeros(len(t), dtype=bool)), *cols.values()))
 
 
 def write_sto(target: str | Path | IO[str], t: np.ndarray, quats: dict[str, np.ndarray], rate_hz: float,
@@ -261,9 +283,8 @@ def write_sto(target: str | Path | IO[str], t: np.ndarray, quats: dict[str, np.n
         buf.write(f"{key}={_metadata_value(value)}\n")
     buf.write(f"DataRate={exact(rate_hz)}\nDataType=Quaternion\nversion=3\nOpenSimVersion={opensim_version}\nendheader\n")
     buf.write("\t".join(["time"] + names) + "\n")
-    arrays = list(q_in.values())
-    for k in range(frames):
-        cells = [_fmt(t[k], 6)] + [",".join(_fmt(c, 8) for c in q[k]) for q in arrays]
-        buf.write("\t".join(cells) + "\n")
+    table = np.concatenate([t[:, None]] + [np.asarray(q, dtype=float).reshape(frames, 4) for q in q_in.values()], axis=1)
+    for text in _format_rows(table, "\t".join(["%.6f"] + [",".join(["%.8f"] * 4)] * len(q_in)) + "\n"):
+        buf.write(text)
     with _text_out(target) as f:
         f.write(buf.getvalue())

@@ -1,6 +1,8 @@
 """Session exports: a session's segment orientations as BVH, CSV, OpenSim ``.sto`` or C3D.
 
-Every export is built from one uniform frame series (docs/skeleton.md, "Exports"):
+Every export is built from one uniform frame series (docs/skeleton.md, "Exports"), made from the
+recorded frames read as arrays (``server.session.load.load_frame_series``; :func:`series_from_frames`
+also takes ``load_session``'s frame documents):
 
 - **Grid.** ``t_k = t_0 + k / rate``, ``t_0`` the first frame, ``rate`` the recorded
   ``frame_rate_hz`` of the session's config, else the median frame interval rounded to a usual
@@ -208,22 +210,27 @@ def _resample_segment(t: np.ndarray, q: np.ndarray, st: np.ndarray, epoch: np.nd
 
 
 def series_from_frames(data, preset: str | None = None) -> Series:
-    """The session's recorded frames resampled onto the uniform grid."""
-    from server.session.body import session_model
+    """The session's recorded frames resampled onto the uniform grid.
 
-    frames = sorted(data.frames, key=lambda f: f.get("seq", 0)) if all("seq" in f for f in data.frames) else data.frames
-    t = np.array([f["time"] for f in frames], dtype=float)
-    seq = np.array([f["seq"] for f in frames]) if all("seq" in f for f in frames) else None
+    ``data``: a :class:`server.session.load.FrameSeries` (:func:`load_series` reads one), or
+    a ``SessionData`` of ``load_session`` (its frame documents are put into arrays first)."""
+    from server.session.body import session_model
+    from server.session.load import FrameSeries, frame_arrays
+
+    fs = data if isinstance(data, FrameSeries) else frame_arrays(data.frames)
+    t, seq = fs.t, fs.seq
     if not np.all(np.isfinite(t)):
         raise ExportError("frame times contain NaN or inf: the frames are not a time series")
     _check_clock(t, seq)
     # equal times: the later frame is a repeat of the tick
     keep = np.ones(len(t), dtype=bool)
     keep[1:] = np.diff(t) > 0
-    frames, t = [f for f, k in zip(frames, keep) if k], t[keep]
+    t, present = t[keep], fs.present[keep]
     if len(t) < 2:
         raise ExportError(f"the session has {len(t)} skeleton frame(s): at least 2 are needed for a time series")
-    recorded = sorted({s for f in frames for s in f.get("segments", {})})
+    q_all, p_all, codes = fs.q[keep], fs.p[keep], fs.status[keep]
+    col = {s: i for i, s in enumerate(fs.names)}
+    recorded = sorted(s for s in fs.names if present[:, col[s]].any())
     model = session_model(data.config, recorded, preset)
     config = data.config
     intervals = np.diff(t)
@@ -237,21 +244,19 @@ def series_from_frames(data, preset: str | None = None) -> Series:
     cal_times = np.array([c[0] for c in calibrations])
     epoch = np.searchsorted(cal_times, t, side="right")
     segments = [s for s in model.anatomical_order if s in recorded]
+    status_names = np.array(fs.status_names, dtype=object)
     q_out, s_out = {}, {}
     for s in segments:
-        q = np.tile([1.0, 0.0, 0.0, 0.0], (len(t), 1))
-        st = np.full(len(t), "missing", dtype=object)
-        for k, f in enumerate(frames):
-            sp = f.get("segments", {}).get(s)
-            if sp is not None:
-                q[k] = sp["orientation"]
-                st[k] = sp.get("status", "ok")
+        i = col[s]
+        here = present[:, i]
+        q = np.where(here[:, None], q_all[:, i], np.array([1.0, 0.0, 0.0, 0.0]))
+        st = np.where(here, status_names[codes[:, i]], "missing").astype(object)
         q_out[s], s_out[s] = _resample_segment(t, q, st, epoch, grid, period)
     no_data = [s for s in model.anatomical_order if s not in segments or not np.isin(s_out[s], DATA).any()]
     for s in no_data:
         q_out.pop(s, None)
         s_out.pop(s, None)
-    repeats = sum(1 for k in range(1, len(frames)) if frames[k].get("segments") == frames[k - 1].get("segments"))
+    repeats = _repeats(q_all, p_all, codes, present)
     rate_from = (f"the recorded frame rate {rate:g} Hz" if configured else
                  f"the rate of the median frame interval ({rate:g} Hz)")
     if repeats == 0 and np.all(np.abs(intervals - period) < 2e-6):
@@ -263,6 +268,19 @@ def series_from_frames(data, preset: str | None = None) -> Series:
                      f"exact repeats dropped, holes over {BRIDGE_S:g} s stale)")
     return Series(grid, q_out, s_out, rate, model, "recorded frames", resampled, calibrations, _events(data), no_data,
                   markers=_markers(data))
+
+
+def _repeats(q: np.ndarray, p: np.ndarray, codes: np.ndarray, present: np.ndarray) -> int:
+    """Frames that repeat the previous one: the same segments with the same orientations,
+    positions (NaN equal to NaN, as the documents' nulls) and statuses."""
+    if len(q) < 2:
+        return 0
+    def same(a: np.ndarray) -> np.ndarray:
+        return (a[1:] == a[:-1]) | (np.isnan(a[1:]) & np.isnan(a[:-1]))
+
+    here = present[1:]
+    seg = same(q).all(axis=2) & same(p).all(axis=2) & (codes[1:] == codes[:-1])
+    return int(np.sum(np.all(present[1:] == present[:-1], axis=1) & np.all(seg | ~here, axis=1)))
 
 
 def series_from_raw(data, preset: str | None = None) -> Series:
@@ -289,10 +307,16 @@ def series_from_raw(data, preset: str | None = None) -> Series:
 
 
 def load_series(path: Path, preset: str | None = None) -> Series:
-    from server.session.load import load_session
+    """The uniform series of a session file: its recorded frames (read as arrays,
+    ``server.session.load.load_frame_series``), else its raw samples reprocessed."""
+    from server.session.load import load_frame_series, load_session
 
-    data = load_session(path, frames=True, orientations=False)
-    series = series_from_frames(data, preset) if data.frames else series_from_raw(data, preset)
+    data = load_frame_series(path)
+    if not len(data):
+        data = load_session(path, frames=False, orientations=False)
+        series = series_from_raw(data, preset)
+    else:
+        series = series_from_frames(data, preset)
     series.suit = data.suit
     series.complete = data.complete
     return series
@@ -366,6 +390,20 @@ def export_session(path: Path, fmt: str, out: Path, preset: str | None = None, *
                    opensim_model: str | None = None, mapping: dict[str, str] | None = None,
                    opensim_model_file: str | None = None) -> ExportReport:
     """Write the export (and its companions); raises :class:`ExportError` for unusable input."""
+    if fmt not in FORMATS:
+        raise ExportError(f"unknown format {fmt!r}: choose {', '.join(FORMATS)}")
+    if (opensim_model or mapping) and fmt != "sto":
+        raise ExportError("--opensim-model and --map apply to --format sto only")
+    path = Path(path)
+    return export_series(load_series(path, preset), path.name, fmt, out, include_uncalibrated=include_uncalibrated,
+                         opensim_model=opensim_model, mapping=mapping, opensim_model_file=opensim_model_file)
+
+
+def export_series(series: Series, name: str, fmt: str, out: Path, *, include_uncalibrated: bool = False,
+                  opensim_model: str | None = None, mapping: dict[str, str] | None = None,
+                  opensim_model_file: str | None = None) -> ExportReport:
+    """:func:`export_session` of a loaded series (``name``: the session file's name, for the
+    metadata and the messages)."""
     from skeleton import export as writers
     from skeleton import opensim
 
@@ -373,20 +411,19 @@ def export_session(path: Path, fmt: str, out: Path, preset: str | None = None, *
         raise ExportError(f"unknown format {fmt!r}: choose {', '.join(FORMATS)}")
     if (opensim_model or mapping) and fmt != "sto":
         raise ExportError("--opensim-model and --map apply to --format sto only")
-    path, out = Path(path), Path(out)
-    series = load_series(path, preset)
+    out = Path(out)
     model = series.model
     notes: list[str] = []
     if series.no_data:
         notes.append(f"no data from {', '.join(series.no_data)} (left out)")
     if not series.q:
-        raise ExportError(f"{path.name}: no segment of body model {model.name!r} has data in this session")
+        raise ExportError(f"{name}: no segment of body model {model.name!r} has data in this session")
     if fmt in ("bvh", "c3d") and len(series.q) < 2:
-        raise ExportError(f"{path.name}: only {', '.join(series.q)} has data; a skeleton ({fmt}) needs at least two "
+        raise ExportError(f"{name}: only {', '.join(series.q)} has data; a skeleton ({fmt}) needs at least two "
                           f"segments with data (export csv or sto for one segment's orientations)")
     first = _first_calibrated(series)
     if first is None and not include_uncalibrated:
-        raise ExportError(f"{path.name}: no calibrated frame (the session was never calibrated), so there are no "
+        raise ExportError(f"{name}: no calibrated frame (the session was never calibrated), so there are no "
                           f"segment orientations; --include-uncalibrated exports the sensor orientations, "
                           f"flagged uncalibrated")
     start = 0 if include_uncalibrated else first
@@ -406,7 +443,7 @@ def export_session(path: Path, fmt: str, out: Path, preset: str | None = None, *
     t = series.t[rows]
     rel = t - t[0]
     if len(t) < 2:
-        raise ExportError(f"{path.name}: {len(t)} frame(s) after the first calibrated frame; nothing to export")
+        raise ExportError(f"{name}: {len(t)} frame(s) after the first calibrated frame; nothing to export")
     uncal = sum(int(np.sum(st == "uncalibrated")) for st in status.values())
     stale = sum(int(np.sum(np.isin(st, ("stale", "missing")))) for st in status.values())
     if include_uncalibrated and uncal:
@@ -415,7 +452,7 @@ def export_session(path: Path, fmt: str, out: Path, preset: str | None = None, *
         notes.append(f"{stale} segment-frames stale or missing (flagged, value held)")
     meta: dict[str, object] = {
         "bodycap_export": fmt,
-        "session": path.name + ("" if series.complete else " (truncated file)"),
+        "session": name + ("" if series.complete else " (truncated file)"),
         "suit": series.suit,
         "body_model": model.name,
         "source": series.source,
@@ -506,5 +543,5 @@ def export(path: Path, fmt: str, out: Path, preset: str | None = None, **options
     return report.frames, report.source
 
 
-__all__ = ["FORMATS", "ExportError", "ExportReport", "Series", "export", "export_session", "load_series",
+__all__ = ["FORMATS", "ExportError", "ExportReport", "Series", "export", "export_series", "export_session", "load_series",
            "sensible_rate", "series_from_frames", "series_from_raw"]

@@ -10,7 +10,9 @@ series.  Each format is exported from both by ``server.offline.export.export`` â
 ``bodycap export`` runs â€” into the same directory: wall time and process CPU time of each
 export alone, and the output's size.  From the raw-only file an export reprocesses the samples
 itself (``source`` ``reprocessed``); from the other it reads the recorded frames, as from a live
-recording.  A format whose library is missing (C3D needs ``ezc3d``) is reported as such.
+recording (``server.session.load.load_frame_series``: arrays).  Before the exports, the CPU time
+of reading that file's frames as arrays and as one document per frame (``load_session``) is
+printed side by side.  A format whose library is missing (C3D needs ``ezc3d``) is reported as such.
 
 This script only prints figures; it asserts nothing.
 """
@@ -48,9 +50,25 @@ def main() -> None:
         reprocess.run(raw_only, framed)
         print(f"reprocessed it into a file with the frame series in {time.perf_counter() - t0:.1f} s: "
               f"{framed.stat().st_size / 1e6:.1f} MB")
+        compare_loads(framed)
         for label, path in (("recorded frames", framed), ("raw samples only", raw_only)):
             print(f"\nexport of the file with {label}")
             export_all(export, path, Path(d), args.formats.split(","))
+
+
+def compare_loads(path: Path) -> None:
+    """CPU time of reading the recorded frames as arrays and as one document per frame."""
+    from server.session import load
+
+    c0 = time.process_time()
+    series = load.load_frame_series(path)
+    arrays = time.process_time() - c0
+    c0 = time.process_time()
+    data = load.load_session(path, frames=True, orientations=False)
+    documents = time.process_time() - c0
+    print(f"\nreading the {len(series)} frames: load_frame_series (arrays) {arrays:.2f} s CPU, "
+          f"load_session (a document per frame, and the raw samples) {documents:.2f} s CPU "
+          f"({documents / arrays:.1f}x); {len(data.frames)} documents")
 
 
 def export_all(export, path: Path, d: Path, formats: list[str]) -> None:
