@@ -353,6 +353,14 @@ class SuitSimulator:
             self._setup_run()
 
     # --- walking with planted feet --------------------------------------------------------------
+    def _from_n_pose(self, gait: np.ndarray, env: np.ndarray) -> np.ndarray:
+        """The pelvis path blended from the N-pose's standing height into ``gait`` by ``env``
+        (forward travel as in ``gait``)."""
+        pelvis = gait.copy()
+        stand = np.array([0.0, self._root_height])
+        pelvis[:, 1:] = np.where(env[:, None] >= 1.0, gait[:, 1:], stand + env[:, None] * (gait[:, 1:] - stand))
+        return pelvis
+
     def _leg_chains(self, idx: dict[str, int]) -> list[tuple[int, int, int, float, float]]:
         """(thigh, shank, foot, side +1 left / −1 right, phase shift) of each full leg under the root."""
         legs = []
@@ -600,12 +608,7 @@ class SuitSimulator:
         gait[:, 0] = self._stride * f * travel
         gait[:, 1] = self._run_sway(phi)
         gait[:, 2] = self._run_zc + self._run_height(tt)
-        if steady:
-            pelvis = gait
-        else:
-            pelvis = gait.copy()
-            pelvis[:, 1:] = np.where(env[:, None] >= 1.0, gait[:, 1:],
-                                     np.array([0.0, self._root_height]) + env[:, None] * (gait[:, 1:] - np.array([0.0, self._root_height])))
+        pelvis = gait if steady else self._from_n_pose(gait, env)
         legs = []
         r_root = self._steady_root_rotation(phi)
         limit = RUN_SWING_REACH * (self._l1 + self._l2)
@@ -710,12 +713,7 @@ class SuitSimulator:
         gait[:, 1] = 0.0085 * self.model.height_m * np.sin(phi)  # lateral sway over the stance foot
         gait[:, 2] = self._hip_coef[0] + sum(self._hip_coef[2 * h - 1] * np.cos(h * phi) + self._hip_coef[2 * h] * np.sin(h * phi)
                                              for h in range(1, HIP_HARMONICS + 1))
-        if steady:
-            pelvis = gait
-        else:
-            pelvis = gait.copy()
-            pelvis[:, 1:] = np.where(env[:, None] >= 1.0, gait[:, 1:],
-                                     np.array([0.0, self._root_height]) + env[:, None] * (gait[:, 1:] - np.array([0.0, self._root_height])))
+        pelvis = gait if steady else self._from_n_pose(gait, env)
         legs = []
         for _, _, _, sign, shift in self._legs:
             u = np.mod((phi + shift) / (2.0 * math.pi), 1.0)  # stride fraction, 0 = heel strike

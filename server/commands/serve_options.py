@@ -155,11 +155,15 @@ def body_config(args: argparse.Namespace, suit_presets: dict[str, str]) -> dict:
     return out
 
 
-def admission_config(args: argparse.Namespace) -> dict:
-    """The admission and bounds fields of ``RuntimeConfig`` from the options (ValueError if invalid)."""
-    for name in ("max_suits", "max_segments", "max_queue_mb"):
+def _require_positive(args: argparse.Namespace, *names: str) -> None:
+    for name in names:
         if getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+
+
+def admission_config(args: argparse.Namespace) -> dict:
+    """The admission and bounds fields of ``RuntimeConfig`` from the options (ValueError if invalid)."""
+    _require_positive(args, "max_suits", "max_segments", "max_queue_mb")
     if args.evict_after < 0:
         raise ValueError(f"--evict-after must be 0 (never) or positive, got {args.evict_after}")
     allowed = None if args.allow_suit is None else tuple(keys.check_name(s, "suit") for s in args.allow_suit)
@@ -193,9 +197,7 @@ def parse_filter_params(values: list[str]) -> dict[str, float | bool]:
 
 def tuning_config(args: argparse.Namespace) -> dict:
     """The filter, staleness, calibration, history and LSL fields of ``RuntimeConfig`` (ValueError if invalid)."""
-    for name in ("stale_after", "calibration_window", "history"):
-        if getattr(args, name) <= 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    _require_positive(args, "stale_after", "calibration_window", "history")
     if getattr(args, "lsl", False):
         from server.live.lsl import available
 

@@ -209,6 +209,18 @@ def _resample_segment(t: np.ndarray, q: np.ndarray, st: np.ndarray, epoch: np.nd
     return out_q, out_s
 
 
+def resampled_note(n: int, intervals: np.ndarray, period: float, rate: float, configured: bool, repeats: int) -> str:
+    """What the export says of ``n`` recorded frames: on the grid already, or resampled onto it."""
+    rate_from = (f"the recorded frame rate {rate:g} Hz" if configured else
+                 f"the rate of the median frame interval ({rate:g} Hz)")
+    if repeats == 0 and np.all(np.abs(intervals - period) < 2e-6):
+        return f"no: the {n} recorded frames are on a uniform grid at {rate_from}"
+    return (f"yes: {n} recorded frames (intervals {intervals.min() * 1e3:.2f}-"
+            f"{intervals.max() * 1e3:.1f} ms, {repeats} repeating the previous frame) resampled per "
+            f"segment onto a uniform grid at {rate_from} (slerp between the frames with data, "
+            f"exact repeats dropped, holes over {BRIDGE_S:g} s stale)")
+
+
 def series_from_frames(data, preset: str | None = None) -> Series:
     """The session's recorded frames resampled onto the uniform grid.
 
@@ -257,15 +269,7 @@ def series_from_frames(data, preset: str | None = None) -> Series:
         q_out.pop(s, None)
         s_out.pop(s, None)
     repeats = _repeats(q_all, p_all, codes, present)
-    rate_from = (f"the recorded frame rate {rate:g} Hz" if configured else
-                 f"the rate of the median frame interval ({rate:g} Hz)")
-    if repeats == 0 and np.all(np.abs(intervals - period) < 2e-6):
-        resampled = f"no: the {len(t)} recorded frames are on a uniform grid at {rate_from}"
-    else:
-        resampled = (f"yes: {len(t)} recorded frames (intervals {intervals.min() * 1e3:.2f}-"
-                     f"{intervals.max() * 1e3:.1f} ms, {repeats} repeating the previous frame) resampled per "
-                     f"segment onto a uniform grid at {rate_from} (slerp between the frames with data, "
-                     f"exact repeats dropped, holes over {BRIDGE_S:g} s stale)")
+    resampled = resampled_note(len(t), intervals, period, rate, configured, repeats)
     return Series(grid, q_out, s_out, rate, model, "recorded frames", resampled, calibrations, _events(data), no_data,
                   markers=_markers(data))
 

@@ -46,8 +46,23 @@ class SegmentData:
     bad_batches: int = 0
 
 
+class _SessionMeta:
+    """The suit and configuration of a loaded file, from its ``path`` and ``metadata``."""
+
+    path: Path
+    metadata: dict
+
+    @property
+    def suit(self) -> str:
+        return self.metadata.get(layout.META_SESSION, {}).get("suit") or self.path.stem.rsplit("_", 1)[0]
+
+    @property
+    def config(self) -> dict[str, Any]:
+        return layout.decode_meta(self.metadata.get(layout.META_CONFIG, {}))
+
+
 @dataclass
-class SessionData:
+class SessionData(_SessionMeta):
     path: Path
     metadata: dict[str, dict[str, str]]
     segments: dict[str, SegmentData]
@@ -58,13 +73,6 @@ class SessionData:
     read_error: str | None = None
     raw_messages: list | None = None        # (topic, Msg) of /raw (and /imu), with load_session(keep_raw=True)
 
-    @property
-    def suit(self) -> str:
-        return self.metadata.get(layout.META_SESSION, {}).get("suit") or self.path.stem.rsplit("_", 1)[0]
-
-    @property
-    def config(self) -> dict[str, Any]:
-        return layout.decode_meta(self.metadata.get(layout.META_CONFIG, {}))
 
 
 def load_session(path: Path, *, frames: bool = True, orientations: bool = True, keep_raw: bool = False,
@@ -270,7 +278,7 @@ STATUS_NAMES = ("ok", "uncalibrated", "stale", "missing")  # the first codes of 
 
 
 @dataclass
-class FrameSeries:
+class FrameSeries(_SessionMeta):
     """A session's recorded frames as arrays, ordered by frame ``seq`` (file order without it).
 
     ``status[k, i]`` indexes ``status_names`` (:data:`STATUS_NAMES` first, then any other
@@ -295,13 +303,6 @@ class FrameSeries:
     complete: bool = True
     read_error: str | None = None
 
-    @property
-    def suit(self) -> str:
-        return self.metadata.get(layout.META_SESSION, {}).get("suit") or self.path.stem.rsplit("_", 1)[0]
-
-    @property
-    def config(self) -> dict[str, Any]:
-        return layout.decode_meta(self.metadata.get(layout.META_CONFIG, {}))
 
     def __len__(self) -> int:
         return len(self.t)

@@ -65,15 +65,7 @@ def _series_from_documents(data, preset=None) -> export.Series:
         q_out.pop(s, None)
         s_out.pop(s, None)
     repeats = sum(1 for k in range(1, len(frames)) if frames[k].get("segments") == frames[k - 1].get("segments"))
-    rate_from = (f"the recorded frame rate {rate:g} Hz" if configured else
-                 f"the rate of the median frame interval ({rate:g} Hz)")
-    if repeats == 0 and np.all(np.abs(intervals - period) < 2e-6):
-        resampled = f"no: the {len(t)} recorded frames are on a uniform grid at {rate_from}"
-    else:
-        resampled = (f"yes: {len(t)} recorded frames (intervals {intervals.min() * 1e3:.2f}-"
-                     f"{intervals.max() * 1e3:.1f} ms, {repeats} repeating the previous frame) resampled per "
-                     f"segment onto a uniform grid at {rate_from} (slerp between the frames with data, "
-                     f"exact repeats dropped, holes over {export.BRIDGE_S:g} s stale)")
+    resampled = export.resampled_note(len(t), intervals, period, rate, configured, repeats)
     series = export.Series(grid, q_out, s_out, rate, model, "recorded frames", resampled, calibrations,
                            export._events(data), no_data, markers=export._markers(data))
     series.suit, series.complete = data.suit, data.complete

@@ -98,9 +98,7 @@ def test_with_the_filter_in_the_loop_30_m_of_running_within_5_percent(run30):
     gyr = np.stack([rec[s].gyr for s in names], axis=1)
     acc = np.stack([rec[s].acc for s in names], axis=1)
     mag = np.stack([rec[s].mag for s in names], axis=1)
-    est = np.empty(gyr.shape[:2] + (4,))
-    for k in range(len(gyr)):
-        est[k] = bank.step(idx, gyr[k], acc[k], mag[k])
+    est = bank.run(idx, gyr, acc, mag)["q"]  # the numbers of one step per row
     q = {s: est[:, i] for i, s in enumerate(names)}
     t = rec["pelvis"].t
     window = (t >= 1.0) & (t < 2.9)

@@ -64,9 +64,7 @@ def test_with_the_filter_in_the_loop_walk_30_m_within_the_limits(walk30):
     gyr = np.stack([rec[s].gyr for s in names], axis=1)
     acc = np.stack([rec[s].acc for s in names], axis=1)
     mag = np.stack([rec[s].mag for s in names], axis=1)
-    est = np.empty(gyr.shape[:2] + (4,))
-    for k in range(len(gyr)):
-        est[k] = bank.step(idx, gyr[k], acc[k], mag[k])
+    est = bank.run(idx, gyr, acc, mag)["q"]  # the numbers of one step per row
     q = {s: est[:, i] for i, s in enumerate(names)}
     t = rec["pelvis"].t
     window = (t >= N_POSE_S - 2.0) & (t < N_POSE_S - 0.1)

@@ -3,25 +3,12 @@
 // and the card shows the answer.  Prints one JSON line with the findings; exit 0 when the API
 // answered 201 and the card says so.  Usage: node tests/mark_check.mjs URL SUIT LABEL
 // It must never leave the browser or its profile directory behind.
-import { chromium } from 'playwright-core';
-import { mkdtempSync, rmSync } from 'node:fs';
-import { tmpdir } from 'node:os';
-import { join } from 'node:path';
+import { runCheck } from './browser_check.mjs';
 
 const [url, suit = 's1', label = 'mark'] = process.argv.slice(2);
-const executablePath = process.env.BODYCAP_CHROMIUM || '/usr/bin/chromium';
-const profile = mkdtempSync(join(tmpdir(), 'bodycap-chromium-'));
 const result = { url, suit, label, errors: [] };
-let context;
 
-try {
-  context = await chromium.launchPersistentContext(profile, {
-    executablePath, headless: true, viewport: { width: 1600, height: 900 },
-    args: ['--headless', '--no-sandbox', '--disable-gpu', '--disable-quic', '--no-first-run',
-           '--disable-background-networking', '--disable-component-update', '--disable-sync'],
-  });
-  const page = await context.newPage();
-  page.on('pageerror', (err) => result.errors.push(`pageerror: ${err.message}`));
+await runCheck(result, async (page) => {
   const response = await page.goto(url, { waitUntil: 'load', timeout: 20000 });
   result.pageStatus = response ? response.status() : null;
   const card = page.locator(`section[data-suit="${suit}"]`);
@@ -38,12 +25,4 @@ try {
   result.fieldAfter = await card.locator('.mark-label').inputValue();
   result.ok = result.pageStatus === 200 && result.markStatus === 201 && result.markText.includes(label) &&
               result.errors.length === 0;
-} catch (err) {
-  result.ok = false;
-  result.errors.push(`check failed: ${err.message}`);
-} finally {
-  if (context) await context.close().catch(() => {});
-  rmSync(profile, { recursive: true, force: true });
-}
-console.log(JSON.stringify(result));
-process.exit(result.ok ? 0 : 1);
+});

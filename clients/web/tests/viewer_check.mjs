@@ -3,16 +3,10 @@
 // a calibration click reaches the API.  Prints one JSON line with the findings; exit 0 when all
 // hold.  Usage: node tests/viewer_check.mjs URL SUIT SCREENSHOT.png
 // It must never leave the browser or its profile directory behind.
-import { chromium } from 'playwright-core';
-import { mkdtempSync, rmSync } from 'node:fs';
-import { tmpdir } from 'node:os';
-import { join } from 'node:path';
+import { runCheck } from './browser_check.mjs';
 
 const [url, suit = 's1', screenshot = 'viewer.png'] = process.argv.slice(2);
-const executablePath = process.env.BODYCAP_CHROMIUM || '/usr/bin/chromium';
-const profile = mkdtempSync(join(tmpdir(), 'bodycap-chromium-'));
 const result = { url, suit, errors: [] };
-let context;
 
 function sampleCanvas(id) {
   const source = document.getElementById(id);
@@ -33,14 +27,7 @@ function sampleCanvas(id) {
   return { width: copy.width, height: copy.height, nonBlank, signature };
 }
 
-try {
-  context = await chromium.launchPersistentContext(profile, {
-    executablePath, headless: true, viewport: { width: 1600, height: 900 },
-    args: ['--headless', '--no-sandbox', '--disable-gpu', '--disable-quic', '--no-first-run',
-           '--disable-background-networking', '--disable-component-update', '--disable-sync'],
-  });
-  const page = await context.newPage();
-  page.on('pageerror', (err) => result.errors.push(`pageerror: ${err.message}`));
+await runCheck(result, async (page) => {
   // a refused calibration (409) is an answer the page shows, not a page error
   page.on('console', (msg) => {
     if (msg.type() === 'error' && !/status of 409/.test(msg.text())) result.errors.push(`console: ${msg.text()}`);
@@ -75,12 +62,4 @@ try {
   result.screenshot = screenshot;
   result.ok = result.pageStatus === 200 && first.nonBlank > 1000 && second.nonBlank > 1000 && changed > 0 &&
               [200, 409].includes(result.calibrationStatus) && result.errors.length === 0;
-} catch (err) {
-  result.ok = false;
-  result.errors.push(`check failed: ${err.message}`);
-} finally {
-  if (context) await context.close().catch(() => {});
-  rmSync(profile, { recursive: true, force: true });
-}
-console.log(JSON.stringify(result));
-process.exit(result.ok ? 0 : 1);
+});
