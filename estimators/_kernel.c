@@ -3,9 +3,12 @@
  * in place on the bank's own numpy state arrays (loaded with ctypes, not imported), and
  * bodycap_bank_run: T such steps in one call, for whole recordings (no Python per sample).
  *
- * It is one of the filter's two copies: it implements exactly the arithmetic of the scalar
- * reference TwoStageEKF.update (estimators/ekf.py, which documents it and is the bank's fallback
- * where this library is not built), one instance at a time; the tests hold the two to 1e-9.
+ * It is one of the filter's two copies: it implements the arithmetic of the scalar reference
+ * TwoStageEKF.update (estimators/ekf.py, which documents it and is the bank's fallback where this
+ * library is not built), one instance at a time, with rewrites that change only the rounding:
+ * range checks on squared norms, series for the small rotations, normalisation of near-unit
+ * quaternions without a square root, and the covariance kept on its upper triangle.  The tests
+ * hold the two to 1e-9.
  * The state layout and the constants are defined in estimators/common.py; the tables below
  * repeat them and tests/estimators/test_layout.py holds them equal.  Per-instance parameters
  * come as arrays of length n (the Python side broadcasts scalars once).
@@ -78,12 +81,23 @@ const char *bodycap_kernel_layout(void)
 
 /* ------------------------------------------------------------------ helpers (numpy semantics) */
 
-static double norm3(const double *v) { return sqrt(((0.0 + v[0] * v[0]) + v[1] * v[1]) + v[2] * v[2]); }
+/* the step's small helpers are inlined: calls cost more than most of them compute */
+#if defined(__GNUC__) || defined(__clang__)
+#define HOT static inline __attribute__((always_inline))
+#else
+#define HOT static inline
+#endif
+
+HOT double sumsq3(const double *v) { return ((0.0 + v[0] * v[0]) + v[1] * v[1]) + v[2] * v[2]; }
+HOT double norm3(const double *v) { return sqrt(sumsq3(v)); }
+
+/* ‖v‖ < t without the square root (t > 0, or nothing is below it; NaN compares false) */
+HOT int norm_below(const double *v, double t) { return t > 0.0 && sumsq3(v) < t * t; }
 
 static double np_minimum(double a, double b) { return (isnan(a) || isnan(b)) ? NAN : (a < b ? a : b); }
 static double np_maximum(double a, double b) { return (isnan(a) || isnan(b)) ? NAN : (a > b ? a : b); }
 
-static void cross(const double *a, const double *b, double *out)
+HOT void cross(const double *a, const double *b, double *out)
 {
     double c0 = a[1] * b[2] - a[2] * b[1];
     double c1 = a[2] * b[0] - a[0] * b[2];
@@ -94,7 +108,7 @@ static void cross(const double *a, const double *b, double *out)
 }
 
 /* quaternion.multiply: out = p ⊗ q (out may alias) */
-static void qmul(const double *p, const double *q, double *out)
+HOT void qmul(const double *p, const double *q, double *out)
 {
     double pw = p[0], px = p[1], py = p[2], pz = p[3];
     double qw = q[0], qx = q[1], qy = q[2], qz = q[3];
@@ -105,9 +119,20 @@ static void qmul(const double *p, const double *q, double *out)
 }
 
 /* quaternion.normalize, in place */
-static void qnormalize(double *q)
+HOT void qnormalize(double *q)
 {
-    double n = sqrt((((0.0 + q[0] * q[0]) + q[1] * q[1]) + q[2] * q[2]) + q[3] * q[3]);
+    double n2 = (((0.0 + q[0] * q[0]) + q[1] * q[1]) + q[2] * q[2]) + q[3] * q[3];
+    if (fabs(n2 - 1.0) < 1e-8) {
+        /* a unit quaternion after one small rotation: 1/√n² = (3 − n²)/2 to within 3/8·(n²−1)²
+         * < 4e-17, below rounding, without the square root and the division */
+        double inv = 0.5 * (3.0 - n2);
+        q[0] *= inv;
+        q[1] *= inv;
+        q[2] *= inv;
+        q[3] *= inv;
+        return;
+    }
+    double n = sqrt(n2);
     if (!isfinite(n) || n < 1e-12) {
         q[0] = 1.0;
         q[1] = q[2] = q[3] = 0.0;
@@ -121,7 +146,7 @@ static void qnormalize(double *q)
 }
 
 /* quaternion.rotate: out = q ⊗ v ⊗ q* (out may alias v) */
-static void qrotate(const double *q, const double *v, double *out)
+HOT void qrotate(const double *q, const double *v, double *out)
 {
     double w = q[0];
     const double *u = q + 1;
@@ -138,22 +163,24 @@ static void qrotate(const double *q, const double *v, double *out)
 
 /*
  * quaternion.exp_map of a rotation vector.  The rotations of one sample are small: below half an
- * angle of 0.1 rad, cos(h) and sin(h)/(2h) come from their Taylor series to the h¹⁰ term
- * (truncation below 1e-20, i.e. libm's results to rounding) at a fraction of libm's cost.
+ * angle h of 0.1 rad, cos(h) and sin(h)/(2h) come from their Taylor series, to the h⁶ term below
+ * h = 0.01 and to the h¹⁰ term above (truncation below 3e-21, i.e. libm's results to rounding),
+ * at a fraction of libm's cost and without a square root.
  */
-static void qexp(const double *v, double *out)
+HOT void qexp(const double *v, double *out)
 {
-    double theta = norm3(v);
-    double half = 0.5 * theta;
+    double t2 = sumsq3(v);
     double k, c;
-    if (theta < 1e-6) {
-        k = 0.5 - theta * theta / 48.0;
-        c = cos(half);
-    } else if (half < 0.1) {
-        double h2 = half * half;
+    if (t2 < 4e-4) { /* h < 0.01: a filter correction, most rotations of one sample */
+        double h2 = 0.25 * t2;
+        c = 1.0 + h2 * (-1.0 / 2.0 + h2 * (1.0 / 24.0 + h2 * (-1.0 / 720.0)));
+        k = 0.5 * (1.0 + h2 * (-1.0 / 6.0 + h2 * (1.0 / 120.0 + h2 * (-1.0 / 5040.0))));
+    } else if (t2 < 0.04) { /* h < 0.1, decided on the square */
+        double h2 = 0.25 * t2;
         c = 1.0 + h2 * (-1.0 / 2.0 + h2 * (1.0 / 24.0 + h2 * (-1.0 / 720.0 + h2 * (1.0 / 40320.0 + h2 * (-1.0 / 3628800.0)))));
         k = 0.5 * (1.0 + h2 * (-1.0 / 6.0 + h2 * (1.0 / 120.0 + h2 * (-1.0 / 5040.0 + h2 * (1.0 / 362880.0 + h2 * (-1.0 / 39916800.0))))));
     } else {
+        double theta = sqrt(t2), half = 0.5 * theta;
         k = sin(half) / theta;
         c = cos(half);
     }
@@ -164,7 +191,7 @@ static void qexp(const double *v, double *out)
 }
 
 /* quaternion.to_matrix */
-static void qmatrix(const double *q, double r[3][3])
+HOT void qmatrix(const double *q, double r[3][3])
 {
     double w = q[0], x = q[1], y = q[2], z = q[3];
     r[0][0] = w * w + x * x - y * y - z * z;
@@ -257,33 +284,35 @@ static int initial_orientation(const double *acc, const double *mag, double *q)
 }
 
 /*
- * ekf._scalar_update (Joseph form, gain rows masked by keep) for an instance that takes the
- * measurement; an instance that does not take it is left untouched.
+ * ekf._scalar_update: the Joseph-form update with the gain's rows masked by keep (entries 0 or 1),
+ * in its closed form P'_ac = P_ac − P_ai P_ci / S (unchanged where keep_a = keep_c = 0), for an
+ * instance that takes the measurement; one that does not take it is left untouched.  The step
+ * keeps P symmetric by construction and works on its upper triangle (r ≤ c) only: this reads and
+ * writes nothing else.
  */
-static void scalar_update(double P[6][6], double *delta, int i, double sign, double innovation, double r,
-                          const double *keep)
+HOT void scalar_update(double P[6][6], double *delta, int i, double sign, double innovation, double r,
+                       const double *keep)
 {
-    double Pi[6], K[6], sK[6];
+    double Pi[6], v[6];
     int a, c;
     for (a = 0; a < 6; a++)
-        Pi[a] = P[a][i];
-    double S = P[i][i] + r;
-    double g = sign / S;
-    for (a = 0; a < 6; a++)
-        K[a] = g * Pi[a] * keep[a];
+        Pi[a] = a <= i ? P[a][i] : P[i][a];
+    double S = Pi[i] + r;
+    double inv = 1.0 / S;
+    double g = sign * inv;
     double nu = innovation - sign * delta[i];
-    for (a = 0; a < 6; a++)
-        delta[a] += K[a] * nu;
     for (a = 0; a < 6; a++) {
-        double u = S * K[a] - sign * Pi[a];
-        sK[a] = sign * K[a];
-        for (c = 0; c < 6; c++) /* P + (S K − s Pi) Kᵀ − s K Piᵀ, in this order */
-            P[a][c] = (P[a][c] + u * K[c]) - sK[a] * Pi[c];
+        delta[a] += ((g * Pi[a]) * keep[a]) * nu;
+        v[a] = Pi[a] * inv;
     }
+    for (a = 0; a < 6; a++)
+        for (c = a; c < 6; c++)
+            if (keep[a] != 0.0 || keep[c] != 0.0)
+                P[a][c] = P[a][c] - v[a] * Pi[c];
 }
 
 /* apply an error-state correction: q ← normalize(exp(δθ) ⊗ q), low-pass states follow, b += δb */
-static void apply_correction(const double *delta, double *q, double *z, double *b)
+HOT void apply_correction(const double *delta, double *q, double *z, double *b)
 {
     double rot[4];
     if (delta[0] == 0.0 && delta[1] == 0.0 && delta[2] == 0.0 && delta[3] == 0.0 && delta[4] == 0.0 &&
@@ -389,9 +418,10 @@ static int bank_step(int64_t n, int64_t k, const int64_t *idx, const double *gyr
         double *z = s_z + 6 * i; /* z1 (3), z2 (3) */
 
         /* validity and skip counting (FilterBank.step) */
-        double gn = norm3(g), an = norm3(a);
-        int valid = isfinite(gn) && isfinite(an) && isfinite(dt) && gn <= GYR_RANGE && an <= ACC_RANGE &&
-                    an > 1e-6 && dt >= MIN_DT && dt <= MAX_DT;
+        /* the range checks on squared norms (‖v‖ ≤ t ⇔ ‖v‖² ≤ t², no square root) */
+        double gs = sumsq3(g), as = sumsq3(a);
+        int valid = isfinite(gs) && isfinite(as) && isfinite(dt) && gs <= GYR_RANGE * GYR_RANGE &&
+                    as <= ACC_RANGE * ACC_RANGE && as > 1e-12 && dt >= MIN_DT && dt <= MAX_DT;
         double mn = m ? norm3(m) : NAN;
         int mag_ok = valid && isfinite(mn) && mn > 1e-6;
         if (!valid) {
@@ -456,7 +486,8 @@ static int bank_step(int64_t n, int64_t k, const int64_t *idx, const double *gyr
                 dg[r] = g[r] - gyr_lp[r];
                 da[r] = a[r] - acc_lp[r];
             }
-            int still = norm3(dg) < PRM(P_REST_GYR) && norm3(gyr_lp) < PRM(P_REST_GYR_MAX) && norm3(da) < PRM(P_REST_ACC);
+            int still = norm_below(dg, PRM(P_REST_GYR)) && norm_below(gyr_lp, PRM(P_REST_GYR_MAX)) &&
+                        norm_below(da, PRM(P_REST_ACC));
             double rest_t = still ? s_rest_t[i] + dt : 0.0;
             int at_rest = rest_t >= PRM(P_REST_TIME);
 
@@ -485,16 +516,17 @@ static int bank_step(int64_t n, int64_t k, const int64_t *idx, const double *gyr
             {
                 double qa = PRM(P_GYR_NOISE) * PRM(P_GYR_NOISE) * scale_proc;
                 double qb = estimate_bias ? PRM(P_BIAS_WALK) * PRM(P_BIAS_WALK) * scale_proc : 0.0 * scale_proc;
+                /* the upper triangle only (P is symmetric; scalar_update reads no other entry) */
                 for (r = 0; r < 3; r++)
                     for (c = 0; c < 3; c++) {
+                        P[r][3 + c] = B[r][c] + GC[r][c];
+                        if (c < r)
+                            continue;
                         double gbt = G[r][0] * B[c][0] + G[r][1] * B[c][1] + G[r][2] * B[c][2];
                         double bgt = B[r][0] * G[c][0] + B[r][1] * G[c][1] + B[r][2] * G[c][2];
                         double gcgt = GC[r][0] * G[c][0] + GC[r][1] * G[c][1] + GC[r][2] * G[c][2];
                         double eye = r == c ? 1.0 : 0.0;
-                        double bn = B[r][c] + GC[r][c];
                         P[r][c] = (((A[r][c] + gbt) + bgt) + gcgt) + qa * eye;
-                        P[r][3 + c] = bn;
-                        P[3 + c][r] = bn;
                         P[3 + r][3 + c] = C[r][c] + qb * eye;
                     }
             }
@@ -613,9 +645,9 @@ static int bank_step(int64_t n, int64_t k, const int64_t *idx, const double *gyr
 
             {
                 double *Pd = s_P + 36 * i;
-                for (r = 0; r < 6; r++)
-                    for (c = 0; c < 6; c++)
-                        Pd[6 * r + c] = 0.5 * (P[r][c] + P[c][r]);
+                for (r = 0; r < 6; r++) /* stored whole and symmetric, from the upper triangle */
+                    for (c = r; c < 6; c++)
+                        Pd[6 * r + c] = Pd[6 * c + r] = P[r][c];
             }
             for (r = 0; r < 3; r++) {
                 s_gyr_lp[3 * i + r] = gyr_lp[r];

@@ -154,20 +154,25 @@ def _rotate(q, v):
 
 
 def _scalar_update(P, delta, i, sign, innovation, r, keep):
-    """One scalar update with h = sign·e_i and gain rows masked by ``keep`` (Joseph form)."""
+    """One scalar update with h = sign·e_i and the gain's rows masked by ``keep`` (entries 0 or 1).
+
+    The Joseph form ``P' = (I − K h) P (I − K h)ᵀ + K r Kᵀ`` with ``K = keep ∘ P hᵀ / S`` and
+    ``S = h P hᵀ + r`` expands, for such masks, to ``P'_ac = P_ac − P_ai P_ci / S``, except where
+    ``keep_a = keep_c = 0`` (that entry stays): the same matrix in a third of the arithmetic.
+    """
     Pi = [P[a][i] for a in range(6)]
     S = P[i][i] + r
-    K = [sign / S * Pi[a] * keep[a] for a in range(6)]
+    inv = 1.0 / S
+    g = sign * inv
     nu = innovation - sign * delta[i]
     for a in range(6):
-        delta[a] += K[a] * nu
+        delta[a] += ((g * Pi[a]) * keep[a]) * nu
     for a in range(6):
-        sKa = sign * K[a]
-        Pia = Pi[a]
-        Ka = K[a]
+        va = Pi[a] * inv
         row = P[a]
         for c in range(6):
-            row[c] = row[c] - (sKa * Pi[c] + Pia * sign * K[c]) + S * (Ka * K[c])
+            if keep[a] or keep[c]:
+                row[c] = row[c] - va * Pi[c]
 
 
 def _propagate(P, G, qa, qb):

@@ -4,7 +4,8 @@
   beside ``vqf.VQF.updateBatch`` on the same recording, as a ratio (goal ≤ 1.0);
 - the FilterBank on both backends (the compiled C kernel when it is built, and the fallback
   without it: one scalar reference per instance, ``backend="python"``) for each bank size, per
-  segment-update (the live path steps every segment of every suit per sample);
+  segment-update (the live path steps every segment of every suit per sample; the bank's
+  construction and its first, initialising step are not timed);
 - the live per-sample step (``FilterBank.step``) with the kernel loaded by ``ctypes.CDLL`` (the
   GIL released during the call, what the bank uses) and by ``ctypes.PyDLL`` (the GIL kept).
 
@@ -49,6 +50,20 @@ def timed(fn, min_seconds: float) -> float:
             if clock() - t0 >= min_seconds:
                 break
         best = min(best, (clock() - t0) / reps)
+    return best
+
+
+def timed_inner(fn, min_seconds: float) -> float:
+    """:func:`timed` for a function that returns the CPU time of its own measured part."""
+    best = float("inf")
+    for _ in range(3):
+        spent, reps, t0 = 0.0, 0, clock()
+        while True:
+            spent += fn()
+            reps += 1
+            if clock() - t0 >= min_seconds:
+                break
+        best = min(best, spent / reps)
     return best
 
 
@@ -121,12 +136,17 @@ def main() -> None:
 
         for backend in backends:
 
-            def bank_run(g=g, a=a, m=m, idx=idx, dt=dt, n=n, steps=steps, backend=backend):
+            def bank_run(g=g, a=a, m=m, idx=idx, dt=dt, n=n, steps=steps, backend=backend) -> float:
+                # a server builds its bank once: construction and the first step (which only
+                # initialises every instance) are outside the timed part
                 bank = FilterBank(100.0, n, backend=backend)
-                for i in range(steps):
+                bank.step(idx, g[0], a[0], m[0], dt)
+                t0 = clock()
+                for i in range(1, steps):
                     bank.step(idx, g[i], a[i], m[i], dt)
+                return clock() - t0
 
-            per = timed(bank_run, args.seconds) / (steps * n) * 1e6
+            per = timed_inner(bank_run, args.seconds) / ((steps - 1) * n) * 1e6
             rows.append((f"FilterBank N={n} ({backend})", per))
 
     call_cost: list[tuple[str, float]] = []
