@@ -201,7 +201,8 @@ def _garbage() -> dict[str, list[bytes]]:
     nan = wire.encode_batch(99, 0, t, np.full((5, 3), np.nan), np.full((5, 3), np.nan), None)
     return {
         "truncated": [good[:10], good[:-7]],
-        "bad_magic": [b"XXXX" + good[4:], rng.bytes(1_000_000)],
+        "bad_magic": [b"XXXX" + good[4:], rng.bytes(1_000)],
+        "too_large": [rng.bytes(1_000_000)],
         "bad_crc": [good[:-1] + bytes([good[-1] ^ 0xFF])],
         "time_backwards": [backwards],
         "non_finite": [nan],

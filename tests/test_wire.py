@@ -12,6 +12,7 @@ import pytest
 
 from server.protocol.wire import (
     HEADER_SIZE,
+    MAX_PAYLOAD,
     MAX_SAMPLES,
     REASONS,
     StreamChecker,
@@ -190,7 +191,11 @@ def test_non_bytes_payloads_are_bad_type():
 def test_a_megabyte_of_random_bytes_is_rejected():
     rng = np.random.default_rng(1)
     assert reason_of(rng.integers(0, 256, 1 << 20, dtype=np.uint8).tobytes()) in REASONS
-    assert reason_of(b"BCAP\x01\x01\x00\x04" + bytes(1 << 20)) == "bad_count"
+    # longer than the largest batch: refused on its size before its header is read
+    assert reason_of(b"BCAP\x01\x01\x00\x04" + bytes(1 << 20)) == "too_large"
+    largest = MAX_PAYLOAD
+    assert reason_of(b"BCAP\x01\x01\x00\x04" + bytes(largest - 8)) != "too_large"  # at the limit: read
+    assert reason_of(b"BCAP\x01\x01\x00\x04" + bytes(largest - 7)) == "too_large"
 
 
 # --- non-finite values ----------------------------------------------------------------------

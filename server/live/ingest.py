@@ -291,7 +291,11 @@ class Ingest:
     # -- callbacks (zenoh threads) --------------------------------------------------------------
     def on_sample(self, sample: zenoh.Sample) -> None:
         try:
-            self.handle_payload(str(sample.key_expr), sample.payload.to_bytes(), time.time())
+            payload = sample.payload
+            if len(payload) > wire.MAX_PAYLOAD:  # refused before it is copied out of zenoh's buffers
+                self.handle_oversize(str(sample.key_expr), len(payload))
+                return
+            self.handle_payload(str(sample.key_expr), payload.to_bytes(), time.time())
         except Exception:  # never raise into zenoh; a bug here must be visible, not fatal
             log.exception("ingest failed on %s", sample.key_expr)
             self.counters.drop(("?", "?"), "internal_error")
@@ -415,6 +419,18 @@ class Ingest:
             for entry in checked:
                 self._enqueue(node, *entry)
         return ok
+
+    def handle_oversize(self, key: str, size: int) -> None:
+        """A payload longer than any batch (``size`` bytes): counted ``too_large`` as
+        :func:`wire.decode_batch` would refuse it — a drop of an admitted node, else a bounded
+        rejection — without admitting anything."""
+        node = self._node_of(key)
+        if node is None:
+            return
+        if node in self._streams:
+            self.counters.drop(node, "too_large")
+        else:
+            self.counters.reject(node, "too_large")
 
     def handle_payload(self, key: str, payload: bytes, recv_time: float) -> bool:
         """Admit, decode, validate and enqueue one payload; returns whether it was accepted."""

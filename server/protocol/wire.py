@@ -181,6 +181,8 @@ def decode_batch(payload) -> Batch:
     except (TypeError, ValueError) as err:
         raise WireError("bad_type", f"payload must be bytes-like, got {type(payload).__name__}") from err
     size = view.nbytes
+    if size > MAX_PAYLOAD:
+        raise WireError("too_large", f"{size} bytes exceeds the largest batch, {MAX_PAYLOAD} bytes")
     if size < HEADER_SIZE + CRC_SIZE:
         raise WireError("truncated", f"{size} bytes is shorter than the {HEADER_SIZE + CRC_SIZE}-byte minimum")
     magic, version, flags, count, clock_id, seq = HEADER.unpack_from(view, 0)
