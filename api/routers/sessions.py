@@ -8,7 +8,9 @@ never open session files itself except through the path the store returns.
 
 Heavy reads (analysis, comparison, export, file download) are rate-limited per token (per client
 address without one): a token bucket of :class:`HeavyRateLimit` (``app.state.heavy_rate_limit``,
-default 20 requests a minute), 429 with ``Retry-After`` beyond it.  Analyses, comparisons and
+default 20 requests a minute), 429 with ``Retry-After`` beyond it.  The listing has a bucket of
+its own (``app.state.list_rate_limit``, default 20 a second): cheap per call, it still runs in
+the live process, and clients looping on it would take the interpreter from the frame thread.  Analyses, comparisons and
 exports run as the service's jobs in child processes; the route waits for the job and kills it
 when the client disconnects.  ``/sessions/compare`` is declared before ``/sessions/{id}``, which
 would otherwise take ``compare`` for a session id.
@@ -53,7 +55,9 @@ SessionId = Annotated[str, Path(pattern=f"^{_ID}$", max_length=201,
 COMPARE_IDS_PATTERN = f"^{_ID}(,{_ID}){{1,{COMPARE_MAX_SESSIONS - 1}}}$"
 
 _OFF = {503: {"model": ErrorBody, "description": "this server does not record sessions"}}
-_ERR_LIST = {**ERR_READ, **_OFF}
+_ERR_LIST = {**ERR_READ, **_OFF,
+             429: {"model": ErrorBody, "description": "too many listings with this token: retry after "
+                   "Retry-After seconds"}}
 _ERR_START = {**ERR_ADMIN, **_OFF,
               503: {"model": ErrorBody, "description": "no recording: the session file cannot be created "
                     "(the OS reason in the message), too many suits recording, or no session store"},
@@ -137,27 +141,42 @@ class _Buckets:
         return wait
 
 
-def _buckets(request: Request) -> _Buckets:
+LIST_RATE_LIMIT = HeavyRateLimit(requests=20, per_s=1.0)
+
+
+def _buckets(request: Request, kind: str, default: HeavyRateLimit) -> _Buckets:
     state = request.app.state
-    limit = getattr(state, "heavy_rate_limit", None) or HeavyRateLimit()
-    buckets = getattr(state, "heavy_buckets", None)
+    limit = getattr(state, f"{kind}_rate_limit", None) or default
+    buckets = getattr(state, f"{kind}_buckets", None)
     if buckets is None or buckets.limit != limit:
-        buckets = state.heavy_buckets = _Buckets(limit)
+        buckets = _Buckets(limit)
+        setattr(state, f"{kind}_buckets", buckets)
     return buckets
+
+
+def _limit(request: Request, kind: str, default: HeavyRateLimit, what: str) -> None:
+    """429 with Retry-After when the caller's token (else address) is over ``kind``'s limit."""
+    token = token_from(request.headers, request.query_params)
+    key = ("token:" + hashlib.sha256(token.encode("utf-8", "surrogateescape")).hexdigest() if token
+           else "addr:" + (request.client.host if request.client else "?"))
+    buckets = _buckets(request, kind, default)
+    wait = buckets.take(key)
+    if wait > 0:
+        limit = buckets.limit
+        raise ApiError(429, "too_many_requests",
+                       f"more than {limit.requests} {what} in {limit.per_s:g} s with this token: "
+                       f"retry in {math.ceil(wait)} s",
+                       headers={"Retry-After": str(max(1, math.ceil(wait)))})
 
 
 async def heavy_limit(request: Request) -> None:
     """Dependency of the heavy read endpoints (after auth): 429 with Retry-After over the limit."""
-    token = token_from(request.headers, request.query_params)
-    key = ("token:" + hashlib.sha256(token.encode("utf-8", "surrogateescape")).hexdigest() if token
-           else "addr:" + (request.client.host if request.client else "?"))
-    wait = _buckets(request).take(key)
-    if wait > 0:
-        limit = _buckets(request).limit
-        raise ApiError(429, "too_many_requests",
-                       f"more than {limit.requests} heavy requests (analysis, comparison, export, file) in "
-                       f"{limit.per_s:g} s with this token: retry in {math.ceil(wait)} s",
-                       headers={"Retry-After": str(max(1, math.ceil(wait)))})
+    _limit(request, "heavy", HeavyRateLimit(), "heavy requests (analysis, comparison, export, file)")
+
+
+async def list_limit(request: Request) -> None:
+    """Dependency of the listing (after auth): its own bucket, :data:`LIST_RATE_LIMIT` by default."""
+    _limit(request, "list", LIST_RATE_LIMIT, "session listings")
 
 
 # ------------------------------------------------------------------------------------------
@@ -218,7 +237,8 @@ async def _finished(s, session_id: str, what: str) -> None:
 # ------------------------------------------------------------------------------------------
 
 @router.get("/sessions", response_model=list[SessionInfo], responses=_ERR_LIST,
-            dependencies=[Depends(require_read)], summary="Recorded and recording sessions, newest first")
+            dependencies=[Depends(require_read), Depends(list_limit)],
+            summary="Recorded and recording sessions, newest first")
 async def list_sessions(s: Sessions) -> list[SessionInfo]:
     return await run_in_threadpool(s.list_sessions)
 

@@ -113,3 +113,19 @@ def test_heavy_endpoints_answer_429_with_retry_after_past_the_limit_per_token(tm
         assert http.get(f"/sessions/{sid}/analysis", headers=reader).status_code == 429  # the same bucket
         assert http.get(f"/sessions/{sid}/file", headers=ADMIN).status_code == 200      # another token's
         assert http.get("/sessions", headers=reader).status_code == 200                 # listing is not heavy
+
+
+def test_the_listing_has_a_bucket_of_its_own_per_token(tmp_path):
+    with served(tmp_path / "sessions", read_token="reader") as (rec, _service, app, http):
+        app.state.list_rate_limit = HeavyRateLimit(requests=5, per_s=3600.0)
+        app.state.heavy_rate_limit = HeavyRateLimit(requests=1, per_s=3600.0)
+        reader = {"Authorization": "Bearer reader"}
+        for _ in range(5):
+            assert http.get("/sessions", headers=reader).status_code == 200
+        r = http.get("/sessions", headers=reader)
+        assert r.status_code == 429 and r.json()["error"] == "too_many_requests"
+        assert "session listings" in r.json()["message"] and int(r.headers["retry-after"]) >= 1
+        assert http.get("/sessions", headers=ADMIN).status_code == 200   # another token's bucket
+        # the heavy bucket is untouched by listings: its one request is still there
+        sid = simulated_session(rec.sessions_dir, suit="lst", duration_s=1.5, calibrate_at_s=None).stem
+        assert http.get(f"/sessions/{sid}/file", headers=reader).status_code == 200
