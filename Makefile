@@ -33,6 +33,15 @@ test: $(STAMP) web  # web: the viewer's npm packages for the browser test (skipp
 bench: $(STAMP)
 	$(PY) tests/bench/bench_filters.py
 
+.PHONY: bench-gaitmap
+GAITMAP_VENV ?= .venv-gaitmap
+bench-gaitmap:  # gait events of bodycap and gaitmap side by side (docs/benchmarks.md); gaitmap in its own venv, not a bodycap dependency
+	@test -f $(GAITMAP_VENV)/.installed-stamp || { $(PYTHON) -m venv $(GAITMAP_VENV) \
+	  && PYTHONWARNINGS=ignore $(GAITMAP_VENV)/bin/python -m pip install -q --upgrade pip \
+	  && PYTHONWARNINGS=ignore $(GAITMAP_VENV)/bin/python -m pip install -q . gaitmap==2.6.0 gaitmap-mad==2.6.0 \
+	  && touch $(GAITMAP_VENV)/.installed-stamp; }
+	$(GAITMAP_VENV)/bin/python tests/bench/bench_gait.py --events-only
+
 .PHONY: reliability
 reliability: $(STAMP)  # the whole reliability suite at full size (docs/reliability.md); `make test` runs its fast subset
 	BODYCAP_RELIABILITY=full $(PY) -m pytest -q -s tests/reliability

@@ -30,7 +30,8 @@ and ``cadence_spm`` set the walk (default 0.495 × height m/s at 108 steps/min).
 toe-off per foot), :attr:`SuitSimulator.stride_length_m`, ``speed_m_s``, ``cadence_spm``.
 
 Running (``run``): the same planted-foot inverse kinematics with a flight phase in every step
-(see :meth:`SuitSimulator._setup_run`); default 3 m/s (× height / 1.75 m) at 170 steps/min.
+(see :meth:`SuitSimulator._setup_run`); default 3 m/s (× height / 1.75 m) at 170 steps/min,
+knee ≈ 27° at contact, ≈ 42° at mid-stance, ≈ 26° at toe-off and ≈ 105° at its swing peak.
 Jumps: ``cmj`` and ``drop-jump`` (``box_height_m``, ``contact_time_s``, ``jump_height_m``) with
 their true events in :meth:`SuitSimulator.jump_events`.
 
@@ -60,14 +61,17 @@ CMJ_STAND_S, CMJ_PUSH_S, CMJ_LAND_S = 1.0, 0.8, 1.2
 CMJ_LAND_TAU_S = 0.1  # landing: the downward velocity dies away as τ·e^(−τ/T) (peak ≈ 5 g at 0.3 m)
 CMJ_TAKEOFF_DROP_M = 0.03  # the pelvis leaves the ground this far below standing (knees not locked)
 CMJ_FOOT_LAG_S = 0.02  # the feet leave (and meet) the ground smoothly over this time, lagging the pelvis
-RUN_CONTACT_M = 0.6  # running: the body travels this far over each stance foot (0.2 s at 3 m/s) ...
-RUN_MIN_CONTACT_S = 0.16  # ... but a contact lasts at least this long; the rest of the step is flight
-RUN_FORCE = (1.0, 1.0 / 3.0, 1.0 / 5.0)  # running: stance force profile, a flat-topped sine series
-RUN_STANCE_REACH = 0.96  # running: the stance leg's longest hip-ankle distance, share of its reach
+RUN_CONTACT_M = 0.54  # running: the body travels this far over each stance foot (0.18 s at 3 m/s) ...
+RUN_MIN_CONTACT_S = 0.18  # ... but a contact lasts at least this long; the rest of the step is flight
+RUN_FORCE = (1.0, 1.0, 0.6)  # running: stance force profile, an odd sine series peaking at loading and push-off
+RUN_STANCE_REACH = 0.975  # running: the stance leg's longest hip-ankle distance, share of its reach
 RUN_SWING_REACH = 0.985  # running: the swing foot target is drawn in to within this share of the reach ...
 RUN_REACH_SOFT_M = 0.01  # ... by a smooth limit this wide (m) ...
 RUN_PULL_RAMP = 0.06  # ... that fades in after toe-off and out before contact over this share of the swing
-RUN_SWING_LIFT = 0.30  # running: peak heel lift of the swing foot, per m of leg length
+RUN_FLOOR_RAMP = 0.02  # running: the swing knee's floor fades in after toe-off and out before contact over this share
+RUN_SWING_LIFT = 0.40  # running: peak heel lift of the swing foot, per m of leg length
+RUN_PELVIC_DROP_DEG = 10.0  # running: pelvic list at mid-stance, the swing side down (0 at contact and toe-off)
+RUN_PELVIC_TURN_DEG = 3.0  # running: pelvic rotation, the stance hip this far forward at contact, back at toe-off
 DROP_PERIOD_S = 6.0  # a drop jump every 6 s: step up on the box, stand, drop, contact, rebound, land
 DROP_RISE_S, DROP_STAND_S = 1.5, 1.0
 RAMP_S = 1.0  # blend from the N-pose into the motion
@@ -331,6 +335,7 @@ class SuitSimulator:
         self._field = np.asarray(earth_field_ut, dtype=float)
         self._noise_rng = np.random.default_rng(rng.integers(2**63))
         self._anchor = None
+        self._run_pelvis = False  # see _run_pelvis_angles
         self._legs: list = []
         if motion == "squat" and "foot_l" in idx:
             self._anchor_index = idx["foot_l"]
@@ -513,17 +518,32 @@ class SuitSimulator:
         (initial contact at stride fraction 0, toe-off at the duty factor ``D``), the two stances
         half a stride apart and shorter than a step, so every step ends in a flight with both feet
         off the ground.  The pelvis's vertical motion is that of a body in free fall in flight
-        and pushed, in stance, by a flat-topped force (a short odd sine series, ``RUN_FORCE``)
-        whose impulse turns the landing velocity into the take-off velocity; its height at
-        contact is the highest that keeps the stance ankle within ``RUN_STANCE_REACH`` of
-        the leg's reach throughout the stance, so the stance foot never slides.  That margin
-        leaves the leg room to stop lengthening after toe-off (the hips move away from a foot
-        that leaves the ground at rest) without the knee passing near full extension, where the
-        two-link solution turns abruptly; it costs mid-stance knee flexion (≈ 65° at 3 m/s)."""
+        and pushed, in stance, by a force (a short odd sine series, ``RUN_FORCE``) whose impulse
+        turns the landing velocity into the take-off velocity; its height at contact is the
+        highest that keeps the stance ankle within ``RUN_STANCE_REACH`` of the leg's reach
+        throughout the stance, so the stance foot never slides.  That margin leaves the leg room
+        to stop lengthening after toe-off (the hips move away from a foot that leaves the ground
+        at rest) without the knee passing near full extension, where the two-link solution turns
+        abruptly; the knee still stops extending within a few ms of toe-off, where the thigh and
+        shank sensors read their largest accelerations (≈ 30–35 g at 3 m/s).
+
+        With a rigid foot flat on the ground for the whole contact, the stance knee is set by
+        how far the hip sinks towards the planted ankle between contact and mid-stance; three
+        choices keep it in a runner's range (≈ 42° at mid-stance at 3 m/s, 170 steps/min): the
+        force peaks at loading and push-off (≈ 2× its mean at 14 % and 86 % of the contact,
+        0.65× at mid-stance), so the pelvis sinks less than under a flat-topped force; the
+        pelvis lists (``RUN_PELVIC_DROP_DEG``: the swing side drops, the stance hip rides up to
+        mid-stance) and turns a little (``RUN_PELVIC_TURN_DEG``: the stance hip forward at contact
+        and back at toe-off, towards the planted ankle); a contact of 0.54 m (0.18 s at 3 m/s).
+        The stance knee still deepens with speed, as the contact lasts at least 0.18 s (the
+        foot-flat detector of ``skeleton.gait`` needs 0.15 s), so its length grows with speed:
+        ≈ 47° at 3.5 m/s, 53° at 4 m/s, 65° at 5 m/s (docs/skeleton.md)."""
         f = self._freq
         step = 0.5 / f
         self._run_tc = min(max(RUN_CONTACT_M / self._speed, RUN_MIN_CONTACT_S), 0.8 * step)
         self._duty = self._run_tc * f
+        self._amp[0, 1:] = 0.0  # the pelvis's list and rotation follow the stances instead (_run_pelvis_angles)
+        self._run_pelvis = True
         self._stride = self._speed / f
         self._lift = RUN_SWING_LIFT * (self._l1 + self._l2)
         self._toe_pitch = math.radians(35.0)
@@ -549,10 +569,28 @@ class SuitSimulator:
             need.append(z[stance])
         self._run_zc = float(min(n.min() for n in need))
 
+    def _run_pelvis_angles(self, phi: np.ndarray) -> np.ndarray:
+        """The running pelvis's list and rotation (T, 3; root y, x, z angles, rad) at stride
+        phases ``phi``, added to its scripted angles: in each stance (stance progress σ) the pelvis
+        lists by ``RUN_PELVIC_DROP_DEG`` · 16 σ² (1 − σ)² towards the stance side (its hip up,
+        the swing side down) and turns from ``RUN_PELVIC_TURN_DEG`` (the stance hip forward) to
+        the opposite (hip back) along a smootherstep; in flight it holds still, so the pelvis
+        sensor reads free fall in flight."""
+        u = np.mod(phi / (2.0 * math.pi), 1.0)
+        side = np.where(u < 0.5, 1.0, -1.0)  # +1 from the left foot's contact to the right's
+        sigma = np.clip(np.mod(u, 0.5) / self._duty, 0.0, 1.0)
+        smooth = sigma ** 3 * (sigma * (6.0 * sigma - 15.0) + 10.0)
+        out = np.zeros(phi.shape + (3,))
+        out[..., 1] = side * math.radians(RUN_PELVIC_DROP_DEG) * 16.0 * (sigma * (1.0 - sigma)) ** 2
+        out[..., 2] = -side * math.radians(RUN_PELVIC_TURN_DEG) * (1.0 - 2.0 * smooth)
+        return out
+
     def _steady_root_rotation(self, phi: np.ndarray) -> np.ndarray:
         """Rotation matrices (T, 3, 3) of the root relative to the heading in the steady motion
         at phases ``phi``."""
         angles = self._mean[0] + np.sum(self._amp[0][None] * np.sin(self._hnum[0][None] * phi[:, None, None] + self._phase[0][None]), axis=-1)
+        if self._run_pelvis:
+            angles = angles + self._run_pelvis_angles(phi)
         half = 0.5 * angles * self._signs[0]
         elem = np.zeros(half.shape + (4,))
         elem[..., 0] = np.cos(half)
@@ -629,7 +667,11 @@ class SuitSimulator:
             x = np.clip(np.minimum(u - self._duty, 1.0 - u) / ((1.0 - self._duty) * RUN_PULL_RAMP), 0.0, 1.0)
             w = np.where(u >= self._duty, x ** 3 * (x * (6.0 * x - 15.0) + 10.0), 0.0)[:, None]
             ankle = hip + v * (1.0 + w * (drawn / dist - 1.0))
-            legs.append((ankle, pitch, np.zeros(tau.shape)))
+            # and the leg inverse kinematics keeps a swing knee off full extension (its smooth floor,
+            # see _leg_ik), faded in over RUN_FLOOR_RAMP of the swing: the target runs away from
+            # the hip faster after toe-off than the draw-in fades in
+            xf = np.clip(np.minimum(u - self._duty, 1.0 - u) / ((1.0 - self._duty) * RUN_FLOOR_RAMP), 0.0, 1.0)
+            legs.append((ankle, pitch, np.where(u >= self._duty, xf ** 3 * (xf * (6.0 * xf - 15.0) + 10.0), 0.0)))
         return pelvis, gait, legs
 
     # --- drop jumps ---------------------------------------------------------------------------------
@@ -773,6 +815,8 @@ class SuitSimulator:
         phi = 2.0 * math.pi * self._freq * (tau if steady else np.maximum(tau, 0.0))
         arg = self._hnum[None] * (phi[:, None, None, None] + self._shift[None, :, None, None]) + self._phase[None]
         angles = self._mean[None] + np.sum(self._amp[None] * np.sin(arg), axis=-1)
+        if self._run_pelvis:
+            angles[:, 0] += self._run_pelvis_angles(phi)
         if steady:
             env = 1.0
             dist = self._speed * (tau - 0.5 * RAMP_S)

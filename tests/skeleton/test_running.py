@@ -43,14 +43,38 @@ def test_the_run_has_flight_phases_and_running_knee_angles(run30):
     flight = steady & ~stance["foot_l"] & ~stance["foot_r"]
     assert flight.mean() > 0.1  # both feet off the ground between steps
     assert not np.any(stance["foot_l"] & stance["foot_r"] & steady)  # never double support
+    mid, stance_max, peak = _knee_profile(model, rec, ev)
+    print(f"\nrun: mid-stance knee {np.mean(mid):.1f}°, swing peak {np.mean(peak):.1f}°, flight {100 * flight[steady].mean():.0f} % of the time")
+    assert 20.0 <= np.min(mid) and np.max(mid) <= 45.0  # a runner's mid-stance knee
+    assert np.max(stance_max) <= 45.0  # and nowhere deeper in the stance
+    assert 90.0 <= np.min(peak) and np.max(peak) <= 130.0  # a running swing
+
+
+def _knee_profile(model, rec, ev) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Left knee flexion (°) per stride: at mid-stance (half-way from contact to toe-off), its
+    largest value in the stance, its peak in the swing."""
+    t = rec["pelvis"].t
     j = joint_angles(model, {s: c.q_segment for s, c in rec.items()})["knee_l"]
     knee = j.degrees[:, j.names.index("flexion")]
     ic, to = _pairs(ev["foot_l"])
-    mid = [np.interp(0.5 * (a + b), t, knee) for a, b in zip(ic, to)]
-    peak = [knee[(t > b) & (t < a)].max() for b, a in zip(to, ic[1:])]
-    print(f"\nrun: mid-stance knee {np.mean(mid):.1f}°, swing peak {np.mean(peak):.1f}°, flight {100 * flight[steady].mean():.0f} % of the time")
-    # mid-stance: more flexed than a runner's 20–45° (a rigid flat foot, see docs/skeleton.md)
-    assert 20.0 <= np.mean(mid) <= 70.0 and 90.0 <= np.mean(peak) <= 110.0
+    mid = np.array([np.interp(0.5 * (a + b), t, knee) for a, b in zip(ic, to)])
+    stance_max = np.array([knee[(t >= a) & (t <= b)].max() for a, b in zip(ic, to)])
+    peak = np.array([knee[(t > b) & (t < a)].max() for b, a in zip(to, ic[1:])])
+    return mid, stance_max, peak
+
+
+@pytest.mark.parametrize("speed, cadence", [(2.5, 160.0), (3.0, 180.0), (2.0, 150.0)])
+def test_the_stance_knee_stays_a_runners_at_other_speeds_and_cadences(speed, cadence):
+    model = load_preset("full_body", 1.75)
+    sim = SuitSimulator(model, "run", rate_hz=RATE, seed=3, speed_m_s=speed, cadence_spm=cadence)
+    rec = sim.read(int((STEADY_S + 5.0) * RATE))
+    assert sim.speed_m_s == pytest.approx(speed) and sim.cadence_spm == pytest.approx(cadence)
+    mid, stance_max, peak = _knee_profile(model, rec, sim.gait_events(rec["pelvis"].t[-1]))
+    print(f"\nrun {speed} m/s, {cadence:.0f} steps/min: mid-stance knee {mid.mean():.1f}°, stance max "
+          f"{stance_max.mean():.1f}°, swing peak {peak.mean():.1f}°")
+    assert mid.size >= 4
+    assert 20.0 <= mid.min() and mid.max() <= 45.0 and stance_max.max() <= 45.0
+    assert 90.0 <= peak.min() and peak.max() <= 130.0
 
 
 def test_translation_over_30_m_of_running_within_5_percent(run30):
