@@ -48,7 +48,9 @@ direction bins; a relative RMS residual above ``MAX_RESIDUAL_REL``.
 
 :class:`HardIronTracker` follows a slow drift of the offset online: each plausible sample
 (``|corrected|`` within ``norm_tol`` of the fitted norm) moves the offset by a bounded gradient
-step on the squared radial residual ``(|matrix·(m − o)| − norm)²``.
+step on the squared radial residual ``(|matrix·(m − o)| − norm)²``.  :func:`track_step` is the
+same step for many independent trackers at once (one row each, numpy over the rows) with each
+row's own ``dt``: the live server and reprocessing track with it.
 
 Never imports the server, the API or the skeleton.
 """
@@ -64,6 +66,10 @@ __all__ = [
     "MagCalibration",
     "MagCalibrationError",
     "HardIronTracker",
+    "track_step",
+    "TRACK_TIME_CONSTANT_S",
+    "TRACK_NORM_TOL",
+    "TRACK_MAX_DRIFT_UT_S",
     "direction_bins",
     "coverage",
     "MIN_SAMPLES",
@@ -100,6 +106,12 @@ FIELD_NORM_RANGE_UT = (20.0, 70.0)
 MAX_RESIDUAL_REL = 0.03
 """largest RMS of ``(|corrected| − norm) / norm`` accepted."""
 GAUSS_NEWTON_ITERATIONS = 5
+TRACK_TIME_CONSTANT_S = 60.0
+"""time constant (s) of the online hard-iron tracking (:class:`HardIronTracker`, :func:`track_step`)."""
+TRACK_NORM_TOL = 0.15
+"""a sample moves the tracked offset only when its corrected norm is within this share of the fitted norm."""
+TRACK_MAX_DRIFT_UT_S = 1.0
+"""the tracked offset moves at most this fast (µT/s)."""
 
 
 class MagCalibrationError(ValueError):
@@ -465,29 +477,30 @@ class HardIronTracker:
     ``g = 3 / (rate_hz · time_constant_s)`` — with directions spread over the sphere the offset
     error then decays with about ``time_constant_s`` — and the step bounded by
     ``max_drift_ut_s / rate_hz`` µT.  Non-finite samples give non-finite output and no update.
-    The matrix and norm stay those of the calibration.
+    The matrix and norm stay those of the calibration.  Each sample is one :func:`track_step` of
+    one tracker (the rule has one implementation).
     """
 
-    def __init__(self, calibration: MagCalibration, rate_hz: float, time_constant_s: float = 60.0,
-                 norm_tol: float = 0.15, max_drift_ut_s: float = 1.0):
+    def __init__(self, calibration: MagCalibration, rate_hz: float, time_constant_s: float = TRACK_TIME_CONSTANT_S,
+                 norm_tol: float = TRACK_NORM_TOL, max_drift_ut_s: float = TRACK_MAX_DRIFT_UT_S):
         if not rate_hz > 0 or not time_constant_s > 0:
             raise ValueError("rate_hz and time_constant_s must be positive")
         self.calibration = calibration
         self.rate_hz = float(rate_hz)
         self.time_constant_s = float(time_constant_s)
         self.norm_tol = float(norm_tol)
-        self.max_step_ut = float(max_drift_ut_s) / self.rate_hz
-        self._gain = 3.0 / (self.rate_hz * self.time_constant_s)
-        self._o = [float(v) for v in calibration.offset]
-        self._W = [[float(v) for v in row] for row in calibration.matrix]
-        self._norm = calibration.field_norm_ut
+        self.max_drift_ut_s = float(max_drift_ut_s)
+        self._o = np.array(calibration.offset, dtype=np.float64).reshape(1, 3)
+        self._W = np.asarray(calibration.matrix, dtype=np.float64).reshape(1, 3, 3)
+        self._norm = np.array([calibration.field_norm_ut], dtype=np.float64)
+        self._dt = np.array([1.0 / self.rate_hz])
         self.updates = 0
         """samples that moved the offset."""
 
     @property
     def offset(self) -> np.ndarray:
         """The current offset estimate (µT)."""
-        return np.array(self._o)
+        return self._o[0].copy()
 
     def current(self) -> MagCalibration:
         """The calibration with the tracked offset (quality figures those of the original fit)."""
@@ -496,36 +509,46 @@ class HardIronTracker:
                               residual_rel=c.residual_rel, spread=c.spread, samples=c.samples,
                               nonfinite=c.nonfinite, node_id=c.node_id, clock_id=c.clock_id)
 
-    def _step(self, mx: float, my: float, mz: float) -> tuple[float, float, float]:
-        o, W = self._o, self._W
-        y0, y1, y2 = mx - o[0], my - o[1], mz - o[2]
-        c0 = W[0][0] * y0 + W[0][1] * y1 + W[0][2] * y2
-        c1 = W[1][0] * y0 + W[1][1] * y1 + W[1][2] * y2
-        c2 = W[2][0] * y0 + W[2][1] * y1 + W[2][2] * y2
-        n = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
-        if not math.isfinite(n):
-            return (math.nan, math.nan, math.nan)
-        e = n - self._norm
-        if n > 0 and abs(e) <= self.norm_tol * self._norm:
-            k = self._gain * e / n
-            s0 = k * (W[0][0] * c0 + W[1][0] * c1 + W[2][0] * c2)
-            s1 = k * (W[0][1] * c0 + W[1][1] * c1 + W[2][1] * c2)
-            s2 = k * (W[0][2] * c0 + W[1][2] * c1 + W[2][2] * c2)
-            size = math.sqrt(s0 * s0 + s1 * s1 + s2 * s2)
-            if size > self.max_step_ut:
-                f = self.max_step_ut / size
-                s0, s1, s2 = s0 * f, s1 * f, s2 * f
-            o[0] += s0
-            o[1] += s1
-            o[2] += s2
-            self.updates += 1
-        return (c0, c1, c2)
+    def _step(self, m: np.ndarray) -> np.ndarray:
+        c, moved = track_step(self._o, self._W, self._norm, m.reshape(1, 3), self._dt,
+                              time_constant_s=self.time_constant_s, norm_tol=self.norm_tol,
+                              max_drift_ut_s=self.max_drift_ut_s)
+        self.updates += int(moved[0])
+        return c[0]
 
     def update(self, mag) -> np.ndarray:
         """Corrected sample(s), µT, same shape as ``mag`` ((3,) or (N,3))."""
-        m = np.asarray(mag, dtype=float)
+        m = np.asarray(mag, dtype=np.float64)
         if m.shape == (3,):
-            return np.array(self._step(float(m[0]), float(m[1]), float(m[2])))
+            return self._step(m)
         if m.ndim != 2 or m.shape[1] != 3:
             raise ValueError(f"mag must be (3,) or (N,3); got {m.shape}")
-        return np.array([self._step(a, b, c) for a, b, c in m.tolist()]).reshape(-1, 3)
+        return np.array([self._step(row) for row in m]).reshape(-1, 3)
+
+
+def track_step(offset: np.ndarray, matrix: np.ndarray, norm: np.ndarray, mag: np.ndarray, dt: np.ndarray, *,
+               time_constant_s: float = TRACK_TIME_CONSTANT_S, norm_tol: float = TRACK_NORM_TOL,
+               max_drift_ut_s: float = TRACK_MAX_DRIFT_UT_S) -> tuple[np.ndarray, np.ndarray]:
+    """One :class:`HardIronTracker` step of ``K`` independent trackers, one sample each.
+
+    ``offset`` (K,3) float64, updated in place; ``matrix`` (K,3,3), ``norm`` (K,) the calibrations'
+    matrices and field norms; ``mag`` (K,3) raw samples (µT); ``dt`` (K,) each sample's interval
+    (s), which sets its gain ``3·dt / time_constant_s`` and its step bound ``max_drift_ut_s·dt``
+    (with ``dt = 1 / rate_hz`` exactly :class:`HardIronTracker`'s rule).  Returns the samples
+    corrected with the offsets before the step (K,3) and which trackers moved (K,) bool; a
+    non-finite sample, or one whose corrected norm is implausible, moves nothing.
+    """
+    c = np.einsum("kij,kj->ki", matrix, mag - offset)
+    n = np.sqrt(np.einsum("ki,ki->k", c, c))
+    e = n - norm
+    with np.errstate(invalid="ignore"):
+        ok = (n > 0) & (np.abs(e) <= norm_tol * norm)
+    if ok.any():
+        dt = np.asarray(dt, dtype=np.float64)
+        k = np.where(ok, (3.0 / time_constant_s) * dt * e / np.where(ok, n, 1.0), 0.0)
+        s = np.einsum("kji,kj->ki", matrix, np.where(ok[:, None], c, 0.0)) * k[:, None]
+        size = np.sqrt(np.einsum("ki,ki->k", s, s))
+        limit = max_drift_ut_s * dt
+        s *= np.where(size > limit, limit / np.where(size > 0, size, 1.0), 1.0)[:, None]
+        offset += s
+    return c, ok

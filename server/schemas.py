@@ -31,7 +31,8 @@ class SegmentPose(BaseModel):
     )
     position: list[float] = Field(
         min_length=3, max_length=3,
-        description="position of the segment's proximal joint, metres, earth frame, root at the pelvis",
+        description="position of the segment's proximal joint, metres, earth frame; the root's (pelvis) is "
+                    "the body's place (see SkeletonFrame.translation)",
     )
     status: SegmentStatusName = Field(description="ok | stale | uncalibrated | missing")
 
@@ -52,6 +53,11 @@ class SkeletonFrame(BaseModel):
     time: float = Field(description="server time of the frame, seconds since the Unix epoch")
     segments: dict[str, SegmentPose]
     joints: dict[str, JointAngles] = Field(default_factory=dict)
+    translation: str | None = Field(
+        default=None,
+        description="how the root (the pelvis's position) is placed: from foot contacts (the stance foot "
+                    "pinned), or why it is kept fixed at (0, 0, root height); null where not stated",
+    )
 
 
 class SegmentOrientation(BaseModel):
@@ -103,6 +109,9 @@ class SegmentStats(BaseModel):
     magcal: Literal["applied", "stale"] | None = Field(
         default=None, description="magnetometer calibration: applied to the samples, stale (made for another "
                                   "clock id than the node's latest samples: not applied), or null (none)")
+    magcal_moved_ut: float | None = Field(
+        default=None, description="how far (µT) the magnetometer calibration's tracked hard-iron offset has moved "
+                                  "from the fitted one; null without a calibration or when it does not track")
 
 
 class SuitStatus(BaseModel):

@@ -16,10 +16,15 @@ Limits: a body model without both feet (``foot_l``/``foot_r`` below thighs and s
 recording without a gyroscope for both feet, keeps the fixed root ``(0, 0, root_height)`` and
 says so in :attr:`Translation.note`; a segment whose orientation is missing (NaN) mid-recording
 makes the root NaN there, never a guessed position.  Level ground is assumed (no stairs).
+
+:class:`OnlineTranslation` is the causal form the server runs on live frames, one frame at a
+time with bounded state (its docstring says how its stance detection differs).
 """
 
 from __future__ import annotations
 
+import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,6 +35,7 @@ from skeleton.model import BodyModel
 
 FEET = ("foot_l", "foot_r")
 GRAVITY = 9.81
+VELOCITY_BASELINE_S = 0.05  # OnlineTranslation: the span its root velocity is measured over
 
 
 @dataclass
@@ -144,3 +150,137 @@ def root_from_orientations(model: BodyModel, t: np.ndarray, q_segments: dict[str
         for k in np.flatnonzero(bad) if bad.any() else ():
             tr.root[k] = tr.root[k - 1] if k > 0 else last
     return tr
+
+
+class OnlineTranslation:
+    """The causal (live) form of :func:`root_translation`: fed one frame at a time, it returns
+    the pelvis position of that frame from that frame and the ones before it only.
+
+    :meth:`step` takes the frame time, both ankles relative to the root (the feet's proximal
+    joints from forward kinematics with the root at the origin, calibrated orientations) and the
+    feet's angular-rate norms (rad/s: the gyroscope norm at the frame time, NaN for a foot
+    without fresh data).  The anchor rules are those of :func:`root_translation`: the stance
+    foot's ankle pinned on the ground plane, the other foot taking over at its place one frame
+    earlier when the holder lifts, ballistic flight from the last velocity with both feet up,
+    never below the ground.
+
+    Stance detection differs from :func:`skeleton.gait.stance_mask` in being causal, with the
+    same thresholds: the norm is averaged over the last ``window_s`` (trailing, not centred),
+    and a run of still frames counts as stance only once it has lasted ``min_stance_s`` — a
+    contact is known 0.15 s after it began.  When no foot holds the ground at that moment the
+    anchor is placed where the foot was one frame before the run began (the same place the
+    offline form takes), from the root then, so the root of that frame on is what the offline
+    form gives; the frames during the wait were extrapolated (ballistic) and are not revised.
+    State is bounded: the smoothing window and the last ``min_stance_s + window_s`` of
+    positions, nothing that grows with the session.  Unlike the offline form a flight ends
+    after ``max_flight_s`` without a contact (a foot sensor gone stale, a stance the detector
+    misses for long): the root then stops moving horizontally instead of drifting on for as
+    long as the session lasts.
+
+    A model without both feet keeps the fixed root ``(0, 0, root_height)``: :attr:`available`
+    False, :attr:`note` says why.  A frame whose ankles are not finite holds the previous
+    position (a live frame never carries a guessed or a NaN root).
+    """
+
+    def __init__(self, model: BodyModel, rate_hz: float, *, threshold_rad_s: float = 0.06,
+                 window_s: float = 0.02, min_stance_s: float = 0.15, max_flight_s: float = 1.0):
+        missing = [f for f in FEET if f not in model]
+        self.available = not missing
+        self.note = ("from foot contacts (stance foot pinned)" if self.available else
+                     f"fixed: the body model has no {' or '.join(missing)}")
+        self.root_height = float(model.root_height)
+        self.ground = standing_ankle_height(model) if self.available else 0.0
+        self.threshold = float(threshold_rad_s)
+        self.min_stance_s = float(min_stance_s)
+        self.max_flight_s = float(max_flight_s)
+        self._contact_t = 0.0
+        n = max(1, int(round(window_s * rate_hz)))
+        self._norms = (deque(maxlen=n), deque(maxlen=n))
+        self._still_since: list[float | None] = [None, None]  # time of the first still frame of the run
+        self.stance = [False, False]
+        self.anchor: int = -1           # the foot holding the ground (-1 none)
+        self._spot = (0.0, 0.0, 0.0)    # world position of its ankle
+        self.pos = (0.0, 0.0, self.root_height)
+        self._vel = (0.0, 0.0, 0.0)
+        self._contact = False           # a contact was ever made (flight needs one)
+        self._last_t: float | None = None
+        keep = int(math.ceil((min_stance_s + window_s) * rate_hz)) + 4
+        self._past = deque(maxlen=keep)  # (t, root, ankles) of the recent frames
+        self.steps = 0
+
+    def step(self, t: float, ankle_l, ankle_r, rate_l: float, rate_r: float) -> tuple[float, float, float]:
+        """The root ``(x, y, z)`` m of the frame at time ``t`` (s, non-decreasing)."""
+        self.steps += 1
+        if not self.available:
+            return self.pos
+        t = float(t)
+        dt = 0.0 if self._last_t is None else max(0.0, t - self._last_t)
+        self._last_t = t
+        ankles = (tuple(map(float, ankle_l)), tuple(map(float, ankle_r)))
+        finite = all(math.isfinite(v) for a in ankles for v in a)
+        confirmed = [False, False]
+        for i, rate in enumerate((rate_l, rate_r)):
+            rate = float(rate)
+            win = self._norms[i]
+            win.append(rate if math.isfinite(rate) else 1e9)
+            if sum(win) / len(win) < self.threshold:
+                if self._still_since[i] is None:
+                    self._still_since[i] = t
+                was = self.stance[i]
+                self.stance[i] = t - self._still_since[i] >= self.min_stance_s - 1e-9
+                confirmed[i] = self.stance[i] and not was
+            else:
+                self._still_since[i] = None
+                self.stance[i] = False
+        if not finite:  # hold: no anchor taken or moved on a frame without the leg chain
+            self._past.clear()
+            return self.pos
+        if self.anchor >= 0 and not self.stance[self.anchor]:
+            self.anchor = -1
+        if self.anchor < 0 and any(self.stance):
+            if all(self.stance):
+                i = 0 if ankles[0][2] <= ankles[1][2] else 1
+            else:
+                i = 0 if self.stance[0] else 1
+            if confirmed[i] and self._past:
+                # the contact began min_stance_s ago: pin the foot where it was a frame before
+                # that, from the root of that frame (as the offline form does at the onset)
+                since = self._still_since[i]
+                before = [p for p in self._past if p[0] < since]
+                _tb, root_b, ank_b = before[-1] if before else self._past[0]
+            elif self._past:
+                _tb, root_b, ank_b = self._past[-1]
+            else:
+                root_b, ank_b = self.pos, ankles
+            a = ank_b[i]
+            self._spot = (root_b[0] + a[0], root_b[1] + a[1], self.ground)
+            self.anchor = i
+        if self.anchor >= 0:
+            a = ankles[self.anchor]
+            new = (self._spot[0] - a[0], self._spot[1] - a[1], self._spot[2] - a[2])
+            # the chain's velocity (the anchored foot is at rest: the root moves as its ankle
+            # moves back), over VELOCITY_BASELINE_S so that a frame repeating the one before
+            # (a live tick between two samples) does not read as a stop; no jump from the anchor
+            then = None
+            for entry in reversed(self._past):
+                then = entry
+                if t - entry[0] >= VELOCITY_BASELINE_S:
+                    break
+            if then is not None and t > then[0]:
+                p, span = then[2][self.anchor], t - then[0]
+                self._vel = ((p[0] - a[0]) / span, (p[1] - a[1]) / span, (p[2] - a[2]) / span)
+            self.pos = new
+            self._contact = True
+            self._contact_t = t
+        elif self._contact and dt > 0:  # flight: ballistic from the last contact, never below the ground
+            vx, vy, vz = self._vel
+            if t - self._contact_t > self.max_flight_s:  # no contact for too long: stop, do not drift
+                vx = vy = 0.0
+            vz -= GRAVITY * dt
+            x, y, z = self.pos[0] + vx * dt, self.pos[1] + vy * dt, self.pos[2] + vz * dt
+            lowest = min(ankles[0][2], ankles[1][2])
+            if z + lowest < self.ground:
+                z, vz = self.ground - lowest, 0.0
+            self.pos, self._vel = (x, y, z), (vx, vy, vz)
+        self._past.append((t, self.pos, ankles))
+        return self.pos

@@ -324,3 +324,172 @@ def test_a_calibration_follows_its_segment_not_its_filter_instance():
     store.bind_pending([(SUIT, SEG, 3)])  # its segment's next batch, on instance 3
     np.testing.assert_allclose(store.correct(np.array([3]), clock, mag), [[10.0, 1.0, 2.0]])
     assert store.take_resets() == [0, 3] and store.take_resets() == []
+
+
+# --- live hard-iron tracking ------------------------------------------------------------------------
+
+CLEAN = "upper_arm_r"  # a node whose offset stays
+
+
+def feed_many(rt, parts, recv0, start, stop, batch=10):
+    """Samples ``start:stop`` of each ``(segment, sensor, clock id)`` as payloads of ``batch``
+    samples, one drain per batch index (every segment in it); each segment's newest output and
+    the index of its last sample after each drain."""
+    outputs = {segment: [] for segment, _, _ in parts}
+    t_first = parts[0][1].t_us[0]
+    for a in range(start, stop, batch):
+        sl = slice(a, min(stop, a + batch))
+        for segment, s, clock in parts:
+            p = wire.encode_batch(clock, a, s.t_us[sl], s.gyr[sl], s.acc[sl], s.mag[sl])
+            assert rt.ingest.handle_payload(keys.imu(SUIT, segment), p, recv0 + (s.t_us[sl][-1] - t_first) * 1e-6)
+        rt.process(rt.queue.drain(0.0))
+        suit = rt.registry.require(SUIT)
+        for segment, _, _ in parts:
+            outputs[segment].append((sl.stop - 1, suit.segments[segment].history.latest.copy()))
+    return outputs
+
+
+def window_heading_rmse(outputs, sensor, start_s, stop_s):
+    keep = [(k, q) for k, q in outputs if start_s * RATE <= k < stop_s * RATE]
+    return heading_rmse_deg(np.array([q for _, q in keep]), sensor.q[[k for k, _ in keep]])
+
+
+CAL_S, RAMP_END_S, END_S = 30.0, 180.0, 380.0
+
+
+def test_the_installed_offset_follows_a_slow_drift_live_and_in_reprocessing(live, tmp_path, distorted):
+    """Three nodes on one real runtime and API: two with the same slowly drifting hard-iron
+    offset — one calibration tracking, one installed with ``"track": false`` — and a clean one."""
+    rt, rec, client = live
+    rng, S, o = distorted
+    n = int(END_S * RATE)
+    drifting = Sensor(rng, n, S, o, rms_rad_s=1.0)
+    t = np.arange(n) / RATE
+    drift = np.array([4.0, -3.0, 2.5]) * np.clip((t - CAL_S) / (RAMP_END_S - CAL_S), 0.0, 1.0)[:, None]
+    drifting.mag = drifting.mag + drift  # 5.6 µT over 150 s after the calibration movement, then held
+    clean = Sensor(rng, n, S, o, rms_rad_s=1.0)
+    parts = [(SEG, drifting, 5), (STILL, drifting, 6), (CLEAN, clean, 7)]
+    t0 = time.time()
+    k0 = int(CAL_S * RATE)
+    feed_many(rt, parts, t0, 0, k0)
+
+    def url(segment):
+        return f"/api/v1/suits/{SUIT}/segments/{segment}/magcal"
+
+    shown = {}
+    for segment in (SEG, CLEAN):
+        r = client.post(url(segment) + "/fit", params={"seconds": 25}, headers=ADMIN)
+        assert r.status_code == 200, r.text
+        shown[segment] = r.json()
+    fixed_doc = {"clock_id": 6, "calibration": shown[SEG]["calibration"], "track": False}
+    r = client.put(url(STILL), json=fixed_doc, headers=ADMIN)
+    assert r.status_code == 200, r.text
+    assert r.json()["track"] is False
+    r = client.put(url(STILL), json={**fixed_doc, "track": "no"}, headers=ADMIN)
+    assert r.status_code == 422
+    # at installation the tracked offset is the fitted one: nothing jumps
+    for segment in (SEG, CLEAN):
+        doc = shown[segment]
+        assert doc["track"] is True and doc["tracked_updates"] == 0 and doc["tracked_moved_ut"] == 0.0
+        assert doc["offset_tracked_ut"] == doc["calibration"]["offset_ut"]
+    fitted = np.array(shown[SEG]["calibration"]["offset_ut"])
+    assert np.linalg.norm(fitted - o) < 0.5
+
+    out = feed_many(rt, parts, t0 + 1.0, k0, n)
+    got = {segment: client.get(url(segment)).json() for segment, _, _ in parts}
+    status = {s["name"]: s for s in client.get(f"/api/v1/suits/{SUIT}").json()["segments"]}
+    truth = o + drift[-1]
+    tracked = np.array(got[SEG]["offset_tracked_ut"])
+    err = float(np.linalg.norm(tracked - truth))
+    moved_clean = got[CLEAN]["tracked_moved_ut"]
+    print(f"tracked offset {err:.3f} µT from the drifted truth (drift {np.linalg.norm(drift[-1]):.2f} µT); "
+          f"clean node moved {moved_clean:.3f} µT; updates {got[SEG]['tracked_updates']}")
+    assert err < 0.5, (tracked, truth)
+    assert got[SEG]["tracked_updates"] > 0.9 * (n - k0)
+    assert status[SEG]["magcal_moved_ut"] == pytest.approx(got[SEG]["tracked_moved_ut"])
+    assert abs(status[SEG]["magcal_moved_ut"] - np.linalg.norm(drift[-1])) < 0.5
+    assert moved_clean < 0.3
+    assert got[STILL]["offset_tracked_ut"] == got[STILL]["calibration"]["offset_ut"]
+    assert status[STILL]["magcal_moved_ut"] is None and status[STILL]["magcal"] == "applied"
+
+    # heading: settled after the installation's filter restart, and at the end better than the
+    # calibration that does not track
+    after_install = window_heading_rmse(out[SEG], drifting, CAL_S + 8.0, CAL_S + 30.0)
+    end_tracked = window_heading_rmse(out[SEG], drifting, END_S - 100.0, END_S)
+    end_fixed = window_heading_rmse(out[STILL], drifting, END_S - 100.0, END_S)
+    end_clean = window_heading_rmse(out[CLEAN], clean, END_S - 100.0, END_S)
+    print(f"heading RMSE: after install {after_install:.2f}°, last 100 s tracked {end_tracked:.2f}°, "
+          f"not tracked {end_fixed:.2f}°, clean {end_clean:.2f}°")
+    assert after_install < 1.5 and end_clean < 1.5
+    assert end_tracked < 1.5 and end_tracked < end_fixed / 2, (end_tracked, end_fixed)
+
+    # recorded: track events for the drifting tracked segment, at least 0.5 µT apart; reprocessing
+    # tracks again from the fitted offset and ends where the live server ended
+    rec.close()
+    path = next(tmp_path.glob(f"{SUIT}_*.mcap"))
+    data = load_session(path, frames=False, orientations=False)
+    track_events = [e["data"] for e in data.events if e["kind"] == "magcal" and e["data"]["action"] == "track"]
+    by_seg = {segment: [d for d in track_events if d["segment"] == segment] for segment, _, _ in parts}
+    assert len(by_seg[SEG]) >= 5 and not by_seg[STILL]
+    offsets = np.array([d["offset_tracked_ut"] for d in by_seg[SEG]])
+    assert np.all(np.linalg.norm(np.diff(offsets, axis=0), axis=1) >= 0.5 - 1e-9)
+    assert data.config["magcal"][SEG]["track"] is True and data.config["magcal"][STILL]["track"] is False
+    from server.offline import reprocess
+
+    est = reprocess.estimate(data)
+    offline = np.array(est.magcal_tracked[SEG]["offset_tracked_ut"])
+    agree = float(np.linalg.norm(offline - tracked))
+    offline_heading = heading_rmse_deg(est.q[SEG][-int(100 * RATE):], drifting.q[-int(100 * RATE):])
+    print(f"offline tracked offset {agree:.3f} µT from the live one; offline heading RMSE last 100 s "
+          f"{offline_heading:.2f}°")
+    assert agree < 0.2 and STILL not in est.magcal_tracked
+    assert offline_heading < 1.5
+    notes = reprocess.magcal_notes(data, est)
+    assert any(SEG in line and "last live record" in line for line in notes)
+
+
+def test_tracking_in_drains_of_many_ranks_is_the_sequential_rule_and_restarts_from_the_fit():
+    """The store's tracking over drains of several rows per instance equals one tracker per
+    instance stepped sample after sample; a clock-id change and a new installation restart it
+    from the fitted offset; ``track=False`` keeps the fitted one."""
+    from estimators import magcal
+    from server.live.magcal import MagCalStore
+    from server.live.sink import NULL_SINK
+
+    rng = np.random.default_rng(8)
+    S, o = distortion(rng, symmetric=True)
+    q, _ = hand_turned(rng, 3000, RATE)
+    cal = magcal.fit(field_in_sensor(q) @ S.T + o + rng.normal(0.0, 0.3, (3000, 3)))
+    shift = np.array([3.0, -2.0, 1.0])
+    raw = field_in_sensor(q) @ S.T + o + shift + rng.normal(0.0, 0.3, (3000, 3))
+    store = MagCalStore(NULL_SINK)
+    store.install(SUIT, SEG, cal, 5, 0)
+    store.install(SUIT, STILL, cal, 5, 1)
+    store.install(SUIT, CLEAN, cal, 5, 2, track=False)
+    ref = [magcal.HardIronTracker(cal, RATE) for _ in range(2)]
+    # a drain: 7 rows of instance 0, 3 of instance 1, 5 of instance 2, interleaved at random
+    k = [0, 0, 0]
+    for _ in range(100):
+        inst = rng.permutation(np.repeat(np.arange(3), (7, 3, 5)))
+        rank = np.array([np.count_nonzero(inst[:j] == inst[j]) for j in range(len(inst))])
+        mag = np.array([raw[k[i] + r] for i, r in zip(inst, rank)])
+        for i, count in enumerate((7, 3, 5)):
+            k[i] += count
+        out = store.correct(inst, np.full(len(inst), 5), mag, rank, np.full(len(inst), 1.0 / RATE))
+        for i in range(2):
+            np.testing.assert_allclose(out[inst == i], ref[i].update(mag[inst == i]), atol=1e-9)
+        np.testing.assert_allclose(out[inst == 2], cal.apply(mag[inst == 2]), atol=1e-9)
+    shown = store.shown(SUIT, SEG)
+    np.testing.assert_allclose(shown["offset_tracked_ut"], ref[0].offset, atol=1e-9)
+    assert shown["tracked_updates"] == ref[0].updates and shown["tracked_moved_ut"] > 0.2
+    np.testing.assert_allclose(store.shown(SUIT, STILL)["offset_tracked_ut"], ref[1].offset, atol=1e-9)
+    assert store.shown(SUIT, CLEAN)["offset_tracked_ut"] == cal.to_dict()["offset_ut"]
+    assert store.moved(SUIT, CLEAN) is None and store.moved(SUIT, SEG) == shown["tracked_moved_ut"]
+    # a row of another clock id: not corrected, the tracking starts again from the fit
+    one = raw[:1]
+    np.testing.assert_array_equal(store.correct(np.array([0]), np.array([9]), one, np.array([0]), np.array([0.01])), one)
+    assert store.state(SUIT, SEG) == "stale" and store.moved(SUIT, SEG) == 0.0
+    # a new installation starts from its fitted offset
+    assert store.moved(SUIT, STILL) > 0.05
+    store.install(SUIT, STILL, cal, 5, 1)
+    assert store.moved(SUIT, STILL) == 0.0 and store.shown(SUIT, STILL)["tracked_updates"] == 0

@@ -3,7 +3,8 @@
 ``GET`` shows it (with its state: applied, or stale when the node's samples carry another clock
 id), ``PUT`` installs an entry of ``bodycap magcal``'s output, ``DELETE`` removes it, ``POST
 .../magcal/fit?seconds=N`` fits one from the segment's live magnetometer samples of the last N s
-and installs it.  A refusal (malformed document, another clock id than the node's, a calibration
+and installs it.  While applied, the offset follows a slow drift unless the entry says ``"track":
+false``; ``GET`` shows the tracked offset.  A refusal (malformed document, another clock id than the node's, a calibration
 movement that was not enough) answers 422 with the reason; nothing is stored then.
 """
 
@@ -12,7 +13,7 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Depends, Query
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, StrictBool
 
 from api.auth import require_admin, require_read
 from api.deps import ERR_ADMIN, ERR_SUIT, SegmentName, SuitName, View
@@ -47,11 +48,20 @@ class MagCalEntry(BaseModel):
     clock_id: int | None = Field(default=None, ge=0, lt=2**32,
                                  description="clock id of the node it was made for (null: the node's current one)")
     calibration: MagCalibrationDoc
+    track: StrictBool = Field(default=True, description="the hard-iron offset follows a slow drift while applied "
+                                                  "(docs/accuracy.md, \"Magnetometer calibration\")")
 
 
 class MagCalState(MagCalEntry):
     segment: str
     state: Literal["applied", "stale"]
+    offset_tracked_ut: list[float] | None = Field(default=None, min_length=3, max_length=3,
+                                                  description="the hard-iron offset applied, µT: the fitted one "
+                                                              "followed by the tracking")
+    tracked_moved_ut: float | None = Field(default=None, description="distance of offset_tracked_ut from the "
+                                                                     "fitted offset_ut, µT")
+    tracked_updates: int = Field(default=0, ge=0, description="samples that moved the tracked offset since it "
+                                                              "started (installation or clock-id change)")
 
 
 def _call(fn, *args):

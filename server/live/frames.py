@@ -18,13 +18,21 @@ Pieces, each usable on its own (tests, benchmarks, offline tools):
   and a :class:`LazySkeletonFrame` over them, encoded once per frame and shared by every
   consumer; no pydantic model is built per frame unless a consumer reads its segments;
   :meth:`FrameAssembler.grid_frames` gives the recorded frames as arrays (:class:`GridFrame`).
+  A suit given a live translation (``SuitInput.translation``, a
+  :class:`skeleton.translation.OnlineTranslation`) has its root placed by it from the frame's
+  ankles and the feet's angular rates (:meth:`SegmentHistory.rate_at`), stepped once per frame in
+  the order given; the frame's ``translation`` field says how the root is placed.
 
 This module does arithmetic only: it must never touch zenoh, threads, the filter bank or ``api``.
+
+Long file: one job — turning segment outputs into frames — whose pieces (history, calibration
+matrices, JSON template, batched assembly) share the frame's layout and are tested together.
 """
 
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,6 +50,8 @@ _SERIALIZE = SkeletonFrame.__pydantic_serializer__.to_json
 Q_DECIMALS = 6
 POS_DECIMALS = 5
 ANGLE_DECIMALS = 3
+
+_ORIGIN = np.zeros(3)
 
 # what SegmentHistory.sample says of an orientation at a time
 DATA, NO_DATA_YET, HELD = 0, 1, 2
@@ -208,6 +218,37 @@ class SegmentHistory:
         u[bracket] = (grid[bracket] - t0[bracket]) / (t1[bracket] - t0[bracket])
         return q0, q1, u, state.astype(np.int8)
 
+    def rate_at(self, t: float) -> float:
+        """Norm of the gyroscope (rad/s) at time ``t``: linear between the two outputs around it,
+        the newest held after it (NaN while empty) — what the live stance detector reads."""
+        start, end = self._start, self._end
+        if end == start:
+            return float("nan")
+        if t >= self.last_t or end - start == 1:
+            g = self._g[end - 1]
+        else:
+            i = int(np.searchsorted(self._t[start:end], t, side="right"))
+            if i == 0:
+                g = self._g[start]
+            else:
+                t0, t1 = self._t[start + i - 1], self._t[start + i]
+                u = 0.0 if t1 <= t0 else (t - t0) / (t1 - t0)
+                g = self._g[start + i - 1] + (self._g[start + i] - self._g[start + i - 1]) * u
+        return math.sqrt(float(g[0]) ** 2 + float(g[1]) ** 2 + float(g[2]) ** 2)
+
+    def rates_at(self, grid: np.ndarray) -> np.ndarray:
+        """:meth:`rate_at` of many times (n,)."""
+        times, gyros = self.times, self.gyros
+        m = len(times)
+        if m == 0:
+            return np.full(len(grid), np.nan)
+        i = np.searchsorted(times, grid, side="right")
+        i0, i1 = np.clip(i - 1, 0, m - 1), np.clip(i, 0, m - 1)
+        span = times[i1] - times[i0]
+        u = np.clip((grid - times[i0]) / np.where(span > 0, span, 1.0), 0.0, 1.0) * (span > 0)
+        g = gyros[i0] + (gyros[i1] - gyros[i0]) * u[:, None]
+        return np.sqrt((g * g).sum(axis=1))
+
     def resample(self, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Orientations (slerp) and gyroscope (linear) at the times ``grid`` (held at the ends)."""
         times = self.times
@@ -294,7 +335,12 @@ class SuitInput:
     q_sensor: np.ndarray              # (len(names), 4) their sensor orientations at the frame time
     status: dict[str, str]            # every segment of the model → status name
     mounts: MountMap | None           # calibration, or None
-    root_position: tuple[float, float, float] | None = None
+    root_position: tuple[float, float, float] | None = None  # fixed root (default (0, 0, root_height))
+    # the live root: a skeleton.translation.OnlineTranslation stepped with this frame (its root
+    # replaces root_position), with the feet's angular-rate norms (rad/s, NaN: no fresh data)
+    translation: object | None = None
+    foot_rate: tuple[float, float] = (float("nan"), float("nan"))
+    translation_note: str | None = None  # the frame's ``translation`` field
 
 
 class LazySkeletonFrame(SkeletonFrame):
@@ -387,6 +433,19 @@ class AssembledFrame:
     status: dict[str, str] | None = None
 
 
+_NOTES: dict[str | None, str] = {}
+
+
+def _note_literal(note: str | None) -> str:
+    """The JSON of a frame's ``translation`` note (a handful of distinct strings: cached)."""
+    lit = _NOTES.get(note)
+    if lit is None:
+        lit = json.dumps(note, ensure_ascii=False)
+        if len(_NOTES) < 64:
+            _NOTES[note] = lit
+    return lit
+
+
 def _lit(value) -> str:
     """A JSON literal for a template (``%`` escaped for %-formatting)."""
     return json.dumps(value, separators=(",", ":")).replace("%", "%%")
@@ -416,7 +475,7 @@ class FrameEncoder:
                             for n in self.names)
             js = ",".join(f'{_lit(j)}:{{"convention":{_lit(c)},"names":{_lit(list(names))},"degrees":['
                           + ",".join([a] * len(names)) + "]}" for j, c, names in joints)
-            t = '{"suit":"%s","seq":%d,"time":%r,"segments":{' + segs + '},"joints":{' + js + '}}'
+            t = '{"suit":"%s","seq":%d,"time":%r,"segments":{' + segs + '},"joints":{' + js + '},"translation":%s}'
             if len(self._templates) < 256:
                 self._templates[joints] = t
         return t
@@ -459,6 +518,7 @@ class FrameAssembler:
         self._plans: dict[tuple, tuple[str, np.ndarray]] = {}
         self._cols: dict[tuple[str, ...], list[int]] = {}
         self._encoder = FrameEncoder(self.names)
+        self._feet = (self.col["foot_l"], self.col["foot_r"]) if {"foot_l", "foot_r"} <= set(self.col) else None
 
     def build(self, suits: list[SuitInput]) -> list[AssembledFrame]:
         if not suits:
@@ -483,7 +543,7 @@ class FrameAssembler:
             rows = self._columns(s.names)
             if finite_qp[k] and finite_deg[k, dcols].all() and not self.pydantic_encoding:
                 data = (template % (s.suit, int(s.seq), float(s.time), *table[k].ravel().tolist(),
-                                    *deg[k, dcols].tolist())).encode()
+                                    *deg[k, dcols].tolist(), _note_literal(s.translation_note))).encode()
                 frame = LazySkeletonFrame.from_json(s.suit, int(s.seq), float(s.time), data)
             else:  # NaN/inf somewhere: pydantic's own encoding (null) — rare, exact
                 frame, data = self._pydantic_frame(s, k, qr, pr, deg, allowed)
@@ -525,10 +585,30 @@ class FrameAssembler:
         if not complete:  # segments without data inherit their parent's orientation
             q_all = self.kinematics.fill_missing(q_kin, have[:, self._to_kin])[:, self._from_kin]
         q_kin = unit_or_nan(q_kin)
-        root = suits[0].root_position
-        positions = self.kinematics.positions(q_kin, root)[:, self._from_kin]
+        if any(s.translation is not None for s in suits):  # the live root: the chain first, then the root
+            positions = self.kinematics.positions(q_kin, _ORIGIN)[:, self._from_kin]
+            positions += self._roots(suits, positions)[:, None, :]
+        else:
+            roots = [s.root_position for s in suits]
+            root = None if all(r is None for r in roots) else np.array(
+                [self.kinematics.default_root if r is None else r for r in roots], dtype=np.float64)
+            positions = self.kinematics.positions(q_kin, root)[:, self._from_kin]
         deg = self.kinematics.angles(q_kin)  # (n, J, 3), joints in self._jnames order
         return q_all, positions, deg
+
+    def _roots(self, suits: list[SuitInput], rel: np.ndarray) -> np.ndarray:
+        """Each suit's root (n, 3): its translation stepped with the ankles of ``rel`` (the
+        positions with the root at the origin), else its fixed root; in list order, so frames of
+        one suit given in time order step its translation in time order."""
+        roots = np.empty((len(suits), 3))
+        feet = self._feet
+        for k, s in enumerate(suits):
+            tr = s.translation
+            if tr is not None and feet is not None:
+                roots[k] = tr.step(s.time, rel[k, feet[0]], rel[k, feet[1]], *s.foot_rate)
+            else:
+                roots[k] = self.kinematics.default_root if s.root_position is None else s.root_position
+        return roots
 
     def _joint_table(self, allowed: frozenset) -> tuple[tuple, np.ndarray]:
         """``((name, convention, angle names), …)`` of the allowed joints and their angle columns."""
@@ -575,7 +655,8 @@ class FrameAssembler:
                 joint_json[j.name] = {"convention": j.convention, "names": list(j.names),
                                       "degrees": deg[k, start:start + w].tolist()}
             start += w
-        doc = {"suit": s.suit, "seq": s.seq, "time": s.time, "segments": seg_json, "joints": joint_json}
+        doc = {"suit": s.suit, "seq": s.seq, "time": s.time, "segments": seg_json, "joints": joint_json,
+               "translation": s.translation_note}
         frame = _VALIDATE(doc)
         return frame, _SERIALIZE(frame)
 

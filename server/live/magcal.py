@@ -14,6 +14,18 @@ installation without the restart, below 1° with it).  A calibration is never ca
 id: a restarted node may have been remounted, and a soft-iron matrix of another sensor would
 bend the field instead of straightening it.
 
+While a calibration is applied, its hard-iron offset follows a slow drift (unless installed with
+``"track": false``): each corrected row steps the segment's offset by
+``estimators.magcal.track_step`` — the rule of ``HardIronTracker`` (time constant 60 s, samples
+whose corrected norm is within 15 % of the fitted one, at most 1 µT/s) with the row's own
+interval, at most ``TRACK_MAX_DT_S``; the rows of a drain are stepped rank after rank (one
+numpy call per rank over every instance holding such a row).  The tracked offset starts at the
+fitted one on every installation and again when rows of another clock id arrive; it stays with
+the segment when the segment's filter instance changes.  :meth:`MagCalStore.shown` and
+:meth:`MagCalStore.moved` show it; each time it has moved ``TRACK_RECORD_UT`` from its last
+record, a ``magcal`` event with ``action: "track"`` records it, at most once a second of server
+time per segment (``TRACK_RECORD_MIN_S``; the recorded configuration keeps the fitted calibration).
+
 The ring keeps, per filter instance, every ``RING_STRIDE``-th finite magnetometer row (at
 100 Hz: 25 rows/s) with its node time and clock id, ``RING_ROWS`` rows at most (60 s at
 100 Hz; 20 bytes a row, 30 kB a segment).  :meth:`MagCalStore.fit` fits the rows of the
@@ -31,6 +43,7 @@ This module must never touch zenoh, the filter bank or ``api``.
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -44,6 +57,14 @@ if TYPE_CHECKING:
 RING_STRIDE = 4
 RING_ROWS = 1500
 MAX_FIT_S = 60.0
+TRACK_RECORD_UT = 0.5
+"""a tracked offset that moved this far (µT) since its last record is recorded again."""
+TRACK_RECORD_MIN_S = 1.0
+"""and at most once in this many seconds of server time per segment (a node whose timestamps run
+fast moves its offset fast too: this bounds what it can make the recording hold)."""
+TRACK_MAX_DT_S = 0.1
+"""a row's interval counts at most this much in the tracking step (the worker's dt after a bridged gap
+is already one nominal interval)."""
 
 
 class MagCalRefused(ValueError):
@@ -56,16 +77,21 @@ class Entry:
     clock_id: int
     index: int | None = None    # the filter instance it is bound to (None: not yet seen)
     stale: bool = False         # the last rows of its segment came from another clock id
+    track: bool = True          # the hard-iron offset follows a slow drift (module docstring)
+    tracked: np.ndarray | None = None  # the tracked offset while not bound to an instance (None: the fitted one)
+    updates: int = 0            # samples that moved the tracked offset (while not bound)
 
     def document(self) -> dict[str, Any]:
-        return {"clock_id": self.clock_id, "calibration": self.calibration.to_dict()}
+        return {"clock_id": self.clock_id, "calibration": self.calibration.to_dict(), "track": self.track}
 
 
 def parse_document(document: Any) -> tuple[magcal.MagCalibration, int | None]:
-    """``{"clock_id": int | null, "calibration": MagCalibration.to_dict()}`` → (calibration, clock
-    id); :class:`MagCalRefused` on anything else."""
+    """``{"clock_id": int | null, "calibration": MagCalibration.to_dict(), "track": bool}`` →
+    (calibration, clock id); :class:`MagCalRefused` on anything else.  ``track`` (default true)
+    is read by :func:`parse_track`."""
     if not isinstance(document, dict) or not isinstance(document.get("calibration"), dict):
         raise MagCalRefused('expected {"clock_id": ..., "calibration": {...}} (an entry of bodycap magcal\'s output)')
+    parse_track(document)
     clock = document.get("clock_id", document["calibration"].get("clock_id"))
     if isinstance(clock, str) and clock.isdigit():
         clock = int(clock)
@@ -86,6 +112,16 @@ def parse_document(document: Any) -> tuple[magcal.MagCalibration, int | None]:
     return cal, (None if clock is None else int(clock))
 
 
+def parse_track(document: dict) -> bool:
+    """The document's ``track`` switch (absent or null: on); :class:`MagCalRefused` if not a bool."""
+    track = document.get("track")
+    if track is None:
+        return True
+    if not isinstance(track, bool):
+        raise MagCalRefused(f"track must be true or false, got {track!r}")
+    return track
+
+
 class MagCalStore:
     """The calibrations and rings of one runtime (module docstring); safe from any thread."""
 
@@ -97,9 +133,16 @@ class MagCalStore:
         # per filter instance: the applied correction (grown with the instances seen)
         self._on = np.zeros(0, dtype=bool)
         self._clock = np.zeros(0, dtype=np.int64)
-        self._offset = np.zeros((0, 3))
+        self._offset = np.zeros((0, 3))     # applied (tracked) offset
         self._matrix = np.zeros((0, 3, 3))
         self._stale = np.zeros(0, dtype=bool)
+        # per filter instance: the hard-iron tracking (module docstring)
+        self._track = np.zeros(0, dtype=bool)
+        self._fitted = np.zeros((0, 3))     # the calibration's own offset
+        self._norm = np.zeros(0)
+        self._updates = np.zeros(0, dtype=np.int64)
+        self._noted = np.zeros((0, 3))      # the tracked offset last recorded
+        self._noted_at = np.zeros(0)        # and when (time.monotonic; −inf: never)
         # per filter instance: the ring of raw rows
         self._seen = np.zeros(0, dtype=np.int64)
         self._ring_mag = np.zeros((0, RING_ROWS, 3), dtype=np.float32)
@@ -118,6 +161,12 @@ class MagCalStore:
         self._offset = np.concatenate([self._offset, np.zeros((extra, 3))])
         self._matrix = np.concatenate([self._matrix, np.broadcast_to(np.eye(3), (extra, 3, 3))])
         self._stale = np.concatenate([self._stale, np.zeros(extra, dtype=bool)])
+        self._track = np.concatenate([self._track, np.zeros(extra, dtype=bool)])
+        self._fitted = np.concatenate([self._fitted, np.zeros((extra, 3))])
+        self._norm = np.concatenate([self._norm, np.zeros(extra)])
+        self._updates = np.concatenate([self._updates, np.zeros(extra, dtype=np.int64)])
+        self._noted = np.concatenate([self._noted, np.zeros((extra, 3))])
+        self._noted_at = np.concatenate([self._noted_at, np.full(extra, -np.inf)])
         self._seen = np.concatenate([self._seen, np.zeros(extra, dtype=np.int64)])
         self._ring_mag = np.concatenate([self._ring_mag, np.full((extra, RING_ROWS, 3), np.nan, dtype=np.float32)])
         self._ring_t = np.concatenate([self._ring_t, np.zeros((extra, RING_ROWS), dtype=np.int64)])
@@ -138,16 +187,26 @@ class MagCalStore:
         entry.index = index
         self._on[index] = True
         self._clock[index] = entry.clock_id
-        self._offset[index] = entry.calibration.offset
+        fitted = entry.calibration.offset
+        self._offset[index] = fitted if entry.tracked is None else entry.tracked
         self._matrix[index] = entry.calibration.matrix
         self._stale[index] = False
+        self._track[index] = entry.track
+        self._fitted[index] = fitted
+        self._norm[index] = entry.calibration.field_norm_ut
+        self._updates[index] = entry.updates
+        self._noted[index] = self._offset[index]
+        self._noted_at[index] = -np.inf
         self._unbound.discard(key)
         self._resets.add(index)
 
     def _unbind(self, entry: Entry, reset: bool = False) -> None:
         if entry.index is not None and entry.index < len(self._on):
+            entry.tracked = self._offset[entry.index].copy()  # kept for the segment's next instance
+            entry.updates = int(self._updates[entry.index])
             self._on[entry.index] = False
             self._stale[entry.index] = False
+            self._track[entry.index] = False
             if reset:
                 self._resets.add(entry.index)
         entry.index = None
@@ -171,9 +230,17 @@ class MagCalStore:
     def active(self) -> bool:
         return bool(self.entries)
 
-    def correct(self, inst: np.ndarray, clock: np.ndarray, mag: np.ndarray) -> np.ndarray:
+    def correct(self, inst: np.ndarray, clock: np.ndarray, mag: np.ndarray, rank: np.ndarray | None = None,
+                dt: np.ndarray | None = None) -> np.ndarray:
         """``mag`` (rows of instances ``inst``, batches of clock ids ``clock``) with the
-        calibration of each row's instance applied where its clock id matches (a new array)."""
+        calibration of each row's instance applied where its clock id matches (a new array).
+
+        With ``rank`` (each row's position among its instance's rows, as :meth:`ring_rows`) and
+        ``dt`` (each row's interval, s) the offsets of tracking calibrations follow the rows
+        (``estimators.magcal.track_step``, one call per rank: every instance at most once in it);
+        without them the offsets stay.  Rows of another clock id reset their instance's tracked
+        offset to the fitted one."""
+        notes = []
         with self.lock:
             n = len(self._on)
             if n == 0:
@@ -186,13 +253,83 @@ class MagCalStore:
             rows = np.flatnonzero(on)
             idx = inst[rows]
             match = clock[rows] == self._clock[idx]
-            self._stale[idx[~match]] = True
+            if not match.all():
+                other = idx[~match]
+                self._stale[other] = True
+                self._offset[other] = self._fitted[other]  # a clock-id change: tracking starts again
+                self._noted[other] = self._fitted[other]
+                self._updates[other] = 0
             self._stale[idx[match]] = False
             use, ui = rows[match], idx[match]
             out = mag.copy()
             if len(use):
-                out[use] = np.einsum("nij,nj->ni", self._matrix[ui], mag[use] - self._offset[ui])
-            return out
+                tracked = self._track[ui] if rank is not None and dt is not None else np.zeros(len(ui), dtype=bool)
+                if not tracked.all():
+                    fixed, fi = use[~tracked], ui[~tracked]
+                    out[fixed] = np.einsum("nij,nj->ni", self._matrix[fi], mag[fixed] - self._offset[fi])
+                if tracked.any():
+                    self._track_rows(use[tracked], ui[tracked], rank, dt, mag, out)
+                    notes = self._due_notes(np.unique(ui[tracked]))
+        for suit, segment, data in notes:
+            self.sink.event(suit, "magcal", {"segment": segment, "action": "track", **data})
+        return out
+
+    def _track_rows(self, rows: np.ndarray, idx: np.ndarray, rank: np.ndarray, dt: np.ndarray,
+                    mag: np.ndarray, out: np.ndarray) -> None:
+        """Correct ``rows`` (of instances ``idx``) into ``out`` while stepping their trackers, rank
+        after rank (the lock held)."""
+        if not rank[rows].any():  # one row per instance (one-sample payloads): one step
+            offset = self._offset[idx]
+            out[rows], moved = magcal.track_step(offset, self._matrix[idx], self._norm[idx], mag[rows],
+                                                 np.clip(dt[rows], 0.0, TRACK_MAX_DT_S))
+            self._offset[idx] = offset
+            self._updates[idx] += moved
+            return
+        units, local = np.unique(idx, return_inverse=True)
+        order = np.lexsort((local, rank[rows]))  # by rank, then instance: each rank's rows in instance order
+        rows, local = rows[order], local[order]
+        step_dt = np.clip(dt[rows], 0.0, TRACK_MAX_DT_S)
+        m = mag[rows]
+        offset, matrix, norm = self._offset[units], self._matrix[units], self._norm[units]
+        corrected = np.empty((len(rows), 3))
+        moved = np.zeros(len(rows), dtype=bool)
+        cuts = np.flatnonzero(np.diff(rank[rows])) + 1
+        u = len(units)
+        for a, b in zip([0, *cuts.tolist()], [*cuts.tolist(), len(rows)]):
+            if b - a == u:  # every instance in this rank (the usual case): the local arrays as they are
+                corrected[a:b], moved[a:b] = magcal.track_step(offset, matrix, norm, m[a:b], step_dt[a:b])
+            else:
+                sel = local[a:b]
+                o = offset[sel]
+                corrected[a:b], moved[a:b] = magcal.track_step(o, matrix[sel], norm[sel], m[a:b], step_dt[a:b])
+                offset[sel] = o
+        out[rows] = corrected
+        self._offset[units] = offset
+        self._updates[units] += np.bincount(local, weights=moved, minlength=u).astype(np.int64)
+
+    def _due_notes(self, idx: np.ndarray) -> list[tuple[str, str, dict]]:
+        """Tracked offsets of instances ``idx`` that moved ``TRACK_RECORD_UT`` since their last
+        record: ``(suit, segment, event data)`` to record (the lock held)."""
+        now = time.monotonic()
+        far = ((np.linalg.norm(self._offset[idx] - self._noted[idx], axis=1) >= TRACK_RECORD_UT)
+               & (now - self._noted_at[idx] >= TRACK_RECORD_MIN_S))
+        if not far.any():
+            return []
+        due = set(idx[far].tolist())
+        notes = []
+        for (suit, segment), entry in self.entries.items():
+            if entry.index in due:
+                i = entry.index
+                self._noted[i] = self._offset[i]
+                self._noted_at[i] = now
+                notes.append((suit, segment, {"clock_id": entry.clock_id, **self._tracking(i)}))
+        return notes
+
+    def _tracking(self, index: int) -> dict[str, Any]:
+        offset = self._offset[index]
+        return {"offset_tracked_ut": [float(v) for v in offset],
+                "tracked_moved_ut": float(np.linalg.norm(offset - self._fitted[index])),
+                "tracked_updates": int(self._updates[index])}
 
     def ring_rows(self, inst: np.ndarray, rank: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Which rows of a step go to the rings: ``(row indices, their sample counts)`` — every
@@ -238,9 +375,10 @@ class MagCalStore:
 
     # -- API threads ---------------------------------------------------------------------------
     def install(self, suit: str, segment: str, calibration: magcal.MagCalibration, clock_id: int,
-                index: int | None) -> Entry:
-        """Install (replacing any) and record it; ``index``: the segment's instance, if it has one."""
-        entry = Entry(calibration, int(clock_id))
+                index: int | None, track: bool = True) -> Entry:
+        """Install (replacing any) and record it; ``index``: the segment's instance, if it has one;
+        ``track``: the offset follows a slow drift (starting from the fitted one)."""
+        entry = Entry(calibration, int(clock_id), track=bool(track))
         with self.lock:
             old = self.entries.get((suit, segment))
             if old is not None:
@@ -283,11 +421,30 @@ class MagCalStore:
             return "applied"
 
     def shown(self, suit: str, segment: str) -> dict | None:
-        """The entry with its state (``GET``), ``None`` without a calibration."""
+        """The entry with its state and its tracked offset (``GET``), ``None`` without a calibration."""
         state = self.state(suit, segment)
         with self.lock:
             entry = self.entries.get((suit, segment))
-            return None if entry is None else {"segment": segment, "state": state, **entry.document()}
+            if entry is None:
+                return None
+            return {"segment": segment, "state": state, **entry.document(), **self._entry_tracking(entry)}
+
+    def moved(self, suit: str, segment: str) -> float | None:
+        """How far (µT) the segment's tracked offset is from the fitted one (``None``: no
+        calibration, or one that does not track)."""
+        with self.lock:
+            entry = self.entries.get((suit, segment))
+            if entry is None or not entry.track:
+                return None
+            return self._entry_tracking(entry)["tracked_moved_ut"]
+
+    def _entry_tracking(self, entry: Entry) -> dict[str, Any]:
+        if entry.index is not None and entry.index < len(self._on) and self._on[entry.index]:
+            return self._tracking(entry.index)
+        offset = entry.calibration.offset if entry.tracked is None else entry.tracked
+        return {"offset_tracked_ut": [float(v) for v in offset],
+                "tracked_moved_ut": float(np.linalg.norm(offset - entry.calibration.offset)),
+                "tracked_updates": entry.updates}
 
     def recent(self, index: int, clock_id: int, seconds: float) -> np.ndarray:
         """The ring's rows of ``clock_id`` within the last ``seconds`` of node time (float64)."""

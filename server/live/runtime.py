@@ -48,7 +48,7 @@ from server.live.calibration import LiveCalibration
 from server.live.config import LATENCY_BUCKETS_MS, NOMINAL_RATE_HZ, RuntimeConfig
 from server.live.frames import LazySkeletonFrame
 from server.live.ingest import Ingest, WorkQueue, undeclare_all
-from server.live.magcal import MagCalRefused, MagCalStore, fit_recent, parse_document
+from server.live.magcal import MagCalRefused, MagCalStore, fit_recent, parse_document, parse_track
 from server.live.ownership import Ownership, generated_server_id
 from server.live.registry import Registry
 from server.live.sink import NULL_SINK
@@ -192,6 +192,7 @@ class Runtime:
         if self.magcal_store.active:
             for seg in status.segments:
                 seg.magcal = self.magcal_store.state(suit, seg.name)
+                seg.magcal_moved_ut = self.magcal_store.moved(suit, seg.name)
         return status
 
     def directory(self) -> Directory:
@@ -239,9 +240,10 @@ class Runtime:
     def set_magcal(self, suit: str, segment: str, document: dict) -> dict:
         index = self._magcal_target(suit, segment)
         calibration, clock = parse_document(document)
-        return self._install_magcal(suit, segment, calibration, clock, index)
+        return self._install_magcal(suit, segment, calibration, clock, index, parse_track(document))
 
-    def _install_magcal(self, suit: str, segment: str, calibration, clock: int | None, index: int | None) -> dict:
+    def _install_magcal(self, suit: str, segment: str, calibration, clock: int | None, index: int | None,
+                        track: bool = True) -> dict:
         live = self.ingest.clock_id(suit, segment)
         if clock is None:
             if live is None:
@@ -254,7 +256,7 @@ class Runtime:
                                 f"fit it again")
         calibration.clock_id = str(clock)
         calibration.node_id = calibration.node_id or f"{suit}/{segment}"
-        self.magcal_store.install(suit, segment, calibration, clock, index)
+        self.magcal_store.install(suit, segment, calibration, clock, index, track)
         log.info("suit %s: magnetometer calibration of %s installed (clock id %d)", suit, segment, clock)
         return self.magcal_store.shown(suit, segment)
 

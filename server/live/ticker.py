@@ -11,6 +11,13 @@ to the zenoh publishers (pose every frame, per-segment orientations at
 
 A suit gets frames while any segment is fresh, plus one frame showing everything stale.
 
+**Root translation.**  Frames of a suit whose body model has both feet and whose leg chain
+(pelvis down to the feet) is calibrated carry the pelvis placed from foot contacts, causally
+(:class:`skeleton.translation.OnlineTranslation`, one per suit for the live frames and one for
+the recorded series, fed the feet's gyroscope norm at the frame time, fresh data only); a new
+one starts, at ``(0, 0, root_height)``, whenever the calibration or the body model changes.
+Otherwise the root is fixed; each frame's ``translation`` says which and why.
+
 **Recorded frames** (:meth:`FrameTicker.record`, run after each tick's live frames) are another
 series made by the same assembler: one frame per suit at every time ``t_k = t_0 + k / rate`` of
 the recording grid (:class:`RecordingGrid`, integer ns of the server clock), computed once and
@@ -49,6 +56,7 @@ from server.live.config import FRAME_BACKLOG_S, RECORDING_MAX_DELAY_S, RuntimeCo
 from server.live.frames import DATA, HELD, NO_DATA_YET, SuitInput, slerp_many
 from server.live.registry import Registry, Suit
 from server.live.sink import NullSink
+from skeleton.translation import FEET, OnlineTranslation
 
 if TYPE_CHECKING:
     from server.interface import RecordingSink
@@ -57,7 +65,11 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 MAX_RECORDED_PER_TICK = 500  # grid times computed by one tick at most (catching up after a stall)
+UNCALIBRATED_LEGS = "fixed until the legs are calibrated (foot contacts need calibrated leg orientations)"
 _STATUS_OF_STATE = {HELD: "stale", NO_DATA_YET: "missing"}
+_FRESH = ("ok", "uncalibrated")
+_NAN = float("nan")
+_NO_RATES = (_NAN, _NAN)
 
 
 class RecordingGrid:
@@ -117,6 +129,38 @@ class FrameTicker:
         self.recorded_late = 0  # (segment, grid time) stale only because its samples came later than the delay
         self.record_time_s = 0.0
         self._recording: dict[str, _SuitRecording] = {}
+        # the live root per suit: suit → (assembler, mounts, OnlineTranslation or None, note), one
+        # table for the live frames and one for the recorded series (two time series)
+        self._live_translation: dict[str, tuple] = {}
+        self._recorded_translation: dict[str, tuple] = {}
+
+    def _translation(self, table: dict, suit: str, assembler, mounts, calibrated) -> tuple:
+        """``(OnlineTranslation or None, note)`` of a suit's frames under ``mounts``: a fresh one
+        whenever the body model or the calibration changes (another heading frame, another leg
+        chain); none (a fixed root) without both feet or before the leg chain is calibrated."""
+        entry = table.get(suit)
+        if entry is not None and entry[0] is assembler and entry[1] is mounts:
+            return entry[2], entry[3]
+        model = assembler.model
+        if not all(f in model for f in FEET):
+            tr, note = None, OnlineTranslation(model, 1.0).note  # its reason: no feet
+        else:
+            legs = set()
+            for foot in FEET:
+                name = foot
+                while name is not None:
+                    legs.add(name)
+                    name = assembler.parent.get(name)
+            if mounts is None or not legs <= set(calibrated):
+                tr, note = None, UNCALIBRATED_LEGS
+            else:
+                tr = OnlineTranslation(model, self.config.frame_rate_hz)
+                note = tr.note
+        if len(table) > len(self.registry.suits) + 16:  # forget suits that are gone
+            for name in [n for n in table if n not in self.registry.suits]:
+                del table[name]
+        table[suit] = (assembler, mounts, tr, note)
+        return tr, note
 
     def add_listener(self, listener: FrameListener) -> Callable[[], None]:
         """Call ``listener(frame, json)`` on every frame; returns the function removing it."""
@@ -192,9 +236,15 @@ class FrameTicker:
                 if not (any_fresh or suit.last_had_fresh):
                     continue
                 suit.last_had_fresh = any_fresh
+                translation = self._translation(self._live_translation, suit.name, suit.assembler, suit.mounts,
+                                                calibrated)
+                rates = _NO_RATES
+                if translation[0] is not None:  # the feet's angular rate at the frame time (fresh only)
+                    rates = tuple(segments[f].history.rate_at(frame_time) if status.get(f) in _FRESH
+                                  else _NAN for f in FEET)
                 # copies: the worker may overwrite the rings once the lock is released
                 entry = (suit, names, np.array(q0s).reshape(-1, 4), np.array(q1s).reshape(-1, 4), us, status,
-                         suit.seq, suit.mounts)
+                         suit.seq, suit.mounts, translation, rates)
                 suit.seq += 1
                 groups.setdefault(id(suit.assembler), []).append(entry)  # one per body model
         made = []
@@ -202,9 +252,9 @@ class FrameTicker:
             q = slerp_many(np.concatenate([e[2] for e in entries]), np.concatenate([e[3] for e in entries]),
                            np.array([u for e in entries for u in e[4]], dtype=np.float64))
             inputs, start = [], 0
-            for suit, names, _q0, _q1, _u, status, seq, mounts in entries:
+            for suit, names, _q0, _q1, _u, status, seq, mounts, (translation, note), rates in entries:
                 inputs.append(SuitInput(suit.name, seq, now_wall, names, q[start:start + len(names)], status,
-                                        mounts))
+                                        mounts, translation=translation, foot_rate=rates, translation_note=note))
                 start += len(names)
             assembler = entries[0][0].assembler
             for (suit, *_rest), assembled in zip(entries, assembler.build(inputs)):
@@ -287,14 +337,22 @@ class FrameTicker:
             if n_t == 1 and names:
                 q0s, q1s = [np.stack(q0s)], [np.stack(q1s)]
                 us, states = [np.array(us)], np.array(states, dtype=np.int8)[:, None]
-            per_suit.append((suit, rec, ks, t_ns, names, q0s, q1s, us, states, streaming))
+            # the feet's angular rate at the grid times where they have data (the live root)
+            rates = np.full((len(FEET), n_t), np.nan)
+            calibrated_ever = any(c[1] is not None for c in rec.calibrations)
+            for r, foot in enumerate(FEET):
+                if calibrated_ever and foot in names:
+                    i = names.index(foot)
+                    rates[r] = suit.segments[foot].history.rates_at(t_s)
+                    rates[r][np.asarray(states[i]).reshape(-1) != DATA] = np.nan
+            per_suit.append((suit, rec, ks, t_ns, names, q0s, q1s, us, states, streaming, rates))
         self.next_k = last + 1
         return per_suit
 
     def _emit_recorded(self, per_suit: list, t_start: float) -> list:
         """Assemble the gathered grid times (outside the lock) and hand the frames to the sink."""
         groups: dict[int, tuple] = {}
-        for suit, rec, ks, t_ns, names, q0s, q1s, us, states, streaming in per_suit:
+        for suit, rec, ks, t_ns, names, q0s, q1s, us, states, streaming, rates in per_suit:
             n_t = len(t_ns)
             assembler = suit.assembler
             if names:
@@ -322,8 +380,12 @@ class FrameTicker:
                         present.append(i)
                 rows = (q[:, j] if len(present) == len(names) else q[present, j]) if present else np.zeros((0, 4))
                 entry = groups.setdefault(id(assembler), (assembler, [], []))
+                translation, note = self._translation(self._recorded_translation, suit.name, assembler, mounts,
+                                                      calibrated)
                 entry[1].append(SuitInput(suit.name, k, t_ns[j] / 1e9, [names[i] for i in present], rows, status,
-                                          mounts))
+                                          mounts, translation=translation,
+                                          foot_rate=(float(rates[0, j]), float(rates[1, j])),
+                                          translation_note=note))
                 entry[2].append(t_ns[j])
             while len(rec.calibrations) > 1 and rec.calibrations[1][0] <= t_ns[-1]:
                 rec.calibrations.pop(0)

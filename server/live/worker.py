@@ -15,7 +15,8 @@ scaled with ``dt``) as if they averaged the gap.  Shorter gaps are one ``dt`` of
 sample.  Before each ``bank.step`` the magnetometer rows go through the runtime's
 ``server.live.magcal.MagCalStore``: kept (raw) in its ring and corrected with each segment's
 calibration where the batch's clock id is the calibration's (installing or removing one restarts
-that segment's filter before its next step).  Outputs land in the segment's
+that segment's filter before its next step; the calibration's hard-iron offset follows the rows,
+given their rank and ``dt``).  Outputs land in the segment's
 history (under the registry lock), then raw batches and the newest orientation of each go to the
 recording sink.
 
@@ -215,7 +216,7 @@ class FilterWorker:
             if resets:  # a calibration was installed or removed: the filter starts again
                 self.bank.reset(resets)
             if active:
-                mag = mc.correct(inst, clock, mag)
+                mag = mc.correct(inst, clock, mag, rank, dt)
         t0 = time.perf_counter()
         out = np.empty((len(inst), 4))
         if max(ranks.values()) <= 1:

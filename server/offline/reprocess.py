@@ -7,7 +7,9 @@ orientations, joint positions and joint angles on a regular frame grid (``skelet
 recorded magnetometer calibrations (the configuration's ``magcal``: segment → ``{"clock_id",
 "calibration"}``, as the live server kept them at the end of the recording) are applied to each
 segment's magnetometer samples before estimation — to the whole recording of the segment: the
-clock id is not checked offline (samples before the live installation are corrected too).  The
+clock id is not checked offline (samples before the live installation are corrected too), with
+the hard-iron offset tracked as live (``server.offline.magcal``; the report compares the final
+tracked offset with the last one recorded live).  The
 result is a new session file in the offline layout (docs/sessions.md, "Files written offline":
 raw channels copied verbatim, no ``/pose``, ``/status`` on changes, fixed-point numbers), so
 replay, analyze and export work on it.
@@ -35,6 +37,7 @@ from typing import Any, Callable
 import numpy as np
 
 from estimators import quaternion as quat
+from server.offline.magcal import mag_calibrated, magcal_notes
 from server.session import layout
 from server.session.body import session_model
 from server.session.load import SegmentData, SessionData, load_session
@@ -94,6 +97,7 @@ class Estimates:
     gyr: dict[str, np.ndarray]
     rate_hz: float
     skipped: dict[str, int] = field(default_factory=dict)
+    magcal_tracked: dict[str, dict] = field(default_factory=dict)  # segment → tracked offset at its end
 
 
 def _dt(t_us: np.ndarray, rate_hz: float) -> np.ndarray:
@@ -120,27 +124,6 @@ def nominal_rate(segs: dict[str, SegmentData]) -> float:
     return float(1e6 / _median(np.array(diffs)))
 
 
-def mag_calibrated(segs: dict[str, SegmentData], entries: Any) -> dict[str, SegmentData]:
-    """``segs`` with each recorded magnetometer calibration (``{segment: {"calibration": …}}``)
-    applied to its segment's ``mag``; a malformed entry is skipped."""
-    from dataclasses import replace
-
-    from estimators.magcal import MagCalibration
-
-    if not isinstance(entries, dict):
-        return segs
-    out = dict(segs)
-    for name, entry in entries.items():
-        if name not in out or not isinstance(entry, dict):
-            continue
-        try:
-            cal = MagCalibration.from_dict(entry.get("calibration"))
-        except (ValueError, TypeError, AttributeError):
-            continue
-        out[name] = replace(out[name], mag=cal.apply(out[name].mag))
-    return out
-
-
 def estimate(data: SessionData, method: str = "two-stage-ekf", params: dict | None = None, *,
              progress: Callable[[float], None] | None = None) -> Estimates:
     """Sensor orientations of every segment of the session."""
@@ -149,9 +132,10 @@ def estimate(data: SessionData, method: str = "two-stage-ekf", params: dict | No
     params = dict(params or {})
     if method not in estimators.METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(estimators.METHODS)}")
-    segs = mag_calibrated({k: v for k, v in sorted(data.segments.items()) if len(v.t_us)},
-                          data.config.get("magcal"))
+    segs = {k: v for k, v in sorted(data.segments.items()) if len(v.t_us)}
     rate = nominal_rate(segs)
+    tracked: dict[str, dict] = {}
+    segs = mag_calibrated(segs, data.config.get("magcal"), rate, tracked)
     names = list(segs)
     times = {k: server_times(v) for k, v in segs.items()}
     out = {}
@@ -164,7 +148,7 @@ def estimate(data: SessionData, method: str = "two-stage-ekf", params: dict | No
             out[name] = estimators.estimate(seg.gyr, seg.acc, mag, rate, method=method, **params)
             if progress:
                 progress((i + 1) / len(segs))
-    return Estimates(names, times, out, {k: v.gyr for k, v in segs.items()}, rate, skipped)
+    return Estimates(names, times, out, {k: v.gyr for k, v in segs.items()}, rate, skipped, tracked)
 
 
 def _bank_estimate(segs, rate, params, progress):
@@ -519,6 +503,7 @@ def _run(src, out, method, params, calibration, frame_rate_hz, body, height_m, c
     t = time.perf_counter()
     model = session_model(data.config, est.segments, body, height_m)
     steps, notes = calibrate(data, est, model, calibration)
+    notes += magcal_notes(data, est)
     rate = float(frame_rate_hz or data.config.get("frame_rate_hz") or 100.0)
     series = frames(est, model, steps, rate)
     seconds["calibrate+kinematics"] = time.perf_counter() - t

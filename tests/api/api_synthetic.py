@@ -189,7 +189,7 @@ class SyntheticView:
 
     def set_magcal(self, suit: str, segment: str, document: dict) -> dict:
         """The runtime's document checks (``server.live.magcal``) and its clock id check."""
-        from server.live.magcal import MagCalRefused, parse_document
+        from server.live.magcal import MagCalRefused, parse_document, parse_track
 
         self._check_segment(suit, segment)
         calibration, clock = parse_document(document)
@@ -197,7 +197,7 @@ class SyntheticView:
             raise MagCalRefused(f"the calibration was made for clock id {clock}, the node of {suit}/{segment} "
                                 f"runs clock id {SYNTHETIC_CLOCK_ID}")
         shown = {"segment": segment, "state": "applied", "clock_id": SYNTHETIC_CLOCK_ID,
-                 "calibration": calibration.to_dict()}
+                 "calibration": calibration.to_dict(), "track": parse_track(document)}
         self._magcal[(suit, segment)] = shown
         return shown
 

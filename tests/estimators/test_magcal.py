@@ -340,6 +340,31 @@ def test_tracker_step_is_bounded():
     assert np.linalg.norm(tracker.offset - cal.offset) <= 10.0 + 1e-9
 
 
+def test_track_step_is_the_trackers_rule_for_many_trackers_at_once():
+    rng, S, o, cal, b = tracking_setup(25, 40.0)
+    raw = read(rng, b, S, o + np.array([2.0, -1.0, 0.5]))
+    raw[100] = np.nan
+    raw[200] *= 2.0  # implausible: no update
+    trackers = [magcal.HardIronTracker(cal, 50.0, time_constant_s=5.0),
+                magcal.HardIronTracker(cal, 50.0, time_constant_s=60.0, max_drift_ut_s=1.0 / 12.0)]
+    expected = [tr.update(raw) for tr in trackers]
+    offset = np.tile(cal.offset, (2, 1))
+    matrix = np.tile(cal.matrix, (2, 1, 1))
+    norm = np.full(2, cal.field_norm_ut)
+    moves = np.zeros(2, dtype=int)
+    out = np.empty((len(raw), 2, 3))
+    for j, m in enumerate(raw):
+        # dt enters the gain 3·dt/τ and the bound max_drift·dt: the first tracker's τ = 5 s and
+        # 1 µT/s at 50 Hz are dt = 0.24 s with τ = 60 s and 1/12 µT/s
+        out[j], moved = magcal.track_step(offset, matrix, norm, np.tile(m, (2, 1)), np.array([0.24, 0.02]),
+                                          time_constant_s=60.0, max_drift_ut_s=1.0 / 12.0)
+        moves += moved
+    np.testing.assert_allclose(offset[1], trackers[1].offset, atol=1e-12)
+    np.testing.assert_allclose(out[:, 1], expected[1], atol=1e-9, equal_nan=True)
+    assert moves[1] == trackers[1].updates == len(raw) - 2
+    np.testing.assert_allclose(offset[0], trackers[0].offset, atol=1e-9)
+
+
 # --- heading of the two-stage EKF ---------------------------------------------------------------
 
 

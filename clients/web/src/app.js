@@ -2,6 +2,8 @@
 // colours, rate/drop/latency figures, calibration buttons, a marker button and a joint-angle plot.
 // It only talks to the bodycap HTTP API (docs/api.md); it must never hold more than the newest
 // frame per suit (frames are acknowledged as they are drawn, so the server sends only fresh ones).
+// The body is drawn where the frame puts it (the pelvis from foot contacts: it walks across the
+// grid, the camera follows); "keep centred" draws it with its pelvis over the origin instead.
 import * as THREE from 'three';
 import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
 
@@ -12,6 +14,7 @@ const TOKEN = localStorage.getItem('bodycap_token');
 const STATUS_COLOURS = { ok: 0x3fb950, uncalibrated: 0xd29922, stale: 0x8b949e, missing: 0xf85149 };
 const PLOT_COLOURS = ['#58a6ff', '#f778ba', '#3fb950', '#d29922'];
 const PLOT_SECONDS = 10;
+const GRID_CELL_M = 0.5;  // the ground grid: 6 m across, 0.5 m cells, moved in whole cells under the body
 
 // Segment geometry of the skeleton presets (skeleton/presets/*.json): parent, axis in the
 // segment frame from proximal to distal joint, length as a fraction of body height.
@@ -23,7 +26,9 @@ const SEGMENTS = {
   thigh_r: ['pelvis', [0, 0, -1], 0.245], shank_r: ['thigh_r', [0, 0, -1], 0.246], foot_r: ['shank_r', [1, 0, 0], 0.152],
 };
 
-window.bodycap = { frames: {}, calibrations: [], markers: [], renders: 0 };  // read by tests and curious users
+// read by tests and curious users: roots = the newest frame's pelvis position per suit, drawn = where
+// it was drawn (the same, or over the origin when kept centred)
+window.bodycap = { frames: {}, calibrations: [], markers: [], renders: 0, roots: {}, drawn: {} };
 
 function authHeaders(extra = {}) {
   return TOKEN ? { ...extra, Authorization: `Bearer ${TOKEN}` } : extra;
@@ -53,6 +58,7 @@ class SkeletonView {
     const grid = new THREE.GridHelper(6, 12, 0x30363d, 0x1c2128);
     grid.rotation.x = Math.PI / 2;  // into the x-y (ground) plane
     this.scene.add(grid);
+    this.grid = grid;
     this.scene.add(new THREE.AxesHelper(0.3));
     this.scene.add(new THREE.HemisphereLight(0xffffff, 0x223344, 2.0));
     const sun = new THREE.DirectionalLight(0xffffff, 1.5);
@@ -98,14 +104,20 @@ class SkeletonView {
     mesh.material.color.setHex(STATUS_COLOURS[status] ?? 0xffffff);
   }
 
-  update(frame, heightM) {
+  // draws the frame; centred: shifted so its pelvis is over the origin; returns the drawn root
+  update(frame, heightM, centred) {
     const proximal = {}, distal = {};
+    const rootSeg = frame.segments.pelvis || Object.values(frame.segments)[0];
+    const shift = new THREE.Vector3();
+    if (centred && rootSeg && rootSeg.position.every(Number.isFinite)) {
+      shift.set(-rootSeg.position[0], -rootSeg.position[1], 0);
+    }
     for (const [name, seg] of Object.entries(frame.segments)) {
       const [w, x, y, z] = seg.orientation;
       const q = new THREE.Quaternion(x, y, z, w);
       const geometry = SEGMENTS[name] || [null, [0, 0, 1], 0.06];
       const axis = new THREE.Vector3(...geometry[1]).applyQuaternion(q);
-      proximal[name] = new THREE.Vector3(...seg.position);
+      proximal[name] = new THREE.Vector3(...seg.position).add(shift);
       distal[name] = proximal[name].clone().addScaledVector(axis, geometry[2] * heightM);
     }
     const seen = new Set();
@@ -125,12 +137,16 @@ class SkeletonView {
     }
     for (const [key, mesh] of this.bones) mesh.visible = mesh.visible && seen.has(key);
     const root = proximal.pelvis || Object.values(proximal)[0];
-    if (root) {  // follow the subject smoothly
+    if (root && Number.isFinite(root.x) && Number.isFinite(root.y)) {  // follow the subject smoothly
       const target = new THREE.Vector3(root.x, root.y, Math.max(0.5, root.z));
-      const shift = target.clone().sub(this.controls.target).multiplyScalar(0.05);
-      this.controls.target.add(shift);
-      this.camera.position.add(shift);
+      const step = target.clone().sub(this.controls.target).multiplyScalar(0.05);
+      this.controls.target.add(step);
+      this.camera.position.add(step);
+      // the grid stays fixed on the ground, moved by whole cells to stay under the body
+      this.grid.position.set(Math.round(root.x / GRID_CELL_M) * GRID_CELL_M,
+                             Math.round(root.y / GRID_CELL_M) * GRID_CELL_M, 0);
     }
+    return root ? [root.x, root.y, root.z] : null;
   }
 
   render() {
@@ -230,6 +246,8 @@ class SuitCard {
       button.addEventListener('click', () => this.calibrate(button));
     }
     this.$('.mark-form').addEventListener('submit', (e) => { e.preventDefault(); this.mark(); });
+    this.centred = this.$('.keep-centred');
+    this.centred.addEventListener('change', () => { this.drawnSeq = -1; });
     this.connect();
   }
 
@@ -339,8 +357,16 @@ class SuitCard {
 
   draw() {
     if (this.frame && this.frame.seq !== this.drawnSeq) {
-      this.view.update(this.frame, this.heightM);
-      this.drawnSeq = this.frame.seq;
+      const frame = this.frame;
+      const drawn = this.view.update(frame, this.heightM, this.centred.checked);
+      this.drawnSeq = frame.seq;
+      const pelvis = frame.segments.pelvis;
+      window.bodycap.roots[this.name] = pelvis ? pelvis.position : null;
+      window.bodycap.drawn[this.name] = drawn;
+      // how the root is placed: from foot contacts, or why it stays fixed (no feet, not calibrated)
+      const note = frame.translation ? `root: ${frame.translation}` : '';
+      const out = this.$('.root-note');
+      if (out.textContent !== note) out.textContent = note;
     }
     this.view.render();
     this.plot.draw();
