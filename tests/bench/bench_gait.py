@@ -13,6 +13,10 @@ also holds ``gaitmap`` and ``gaitmap-mad``, which are not dependencies of bodyca
 2. Analysis time: a ``--minutes`` simulated 15-segment walking session (recorded through the
    Recorder into a temporary directory) through ``server.offline.analyze.analyze`` — wall time
    and process CPU time of the analysis alone.
+3. Live translation cost: ``skeleton.translation.OnlineTranslation.step`` per frame on a
+   simulated 60 s walk (ankles from forward kinematics), CPU time of the measuring thread, beside
+   ``skeleton.forward_kinematics`` of one frame (a reference for scale: the live frames use a
+   batched plan over all suits, cheaper per frame), as a ratio.
 
 gaitmap's input: the foot sensor frame it expects (FSF: x towards the toes, y to the left, z up,
 the accelerometer reading +g on z at rest) is the simulated foot segment's own frame, so each
@@ -160,11 +164,46 @@ def analysis_time(minutes: float) -> None:
               f"cadence {g.get('cadence_spm')}, translation {g.get('translation')}")
 
 
+def translation_cost() -> None:
+    from skeleton import forward_kinematics, load_preset
+    from skeleton.simulate import SuitSimulator
+    from skeleton.translation import FEET, OnlineTranslation
+
+    rate = 100.0
+    model = load_preset("full_body", 1.75)
+    rec = SuitSimulator(model, "walk", rate_hz=rate, seed=3, n_pose_s=3.0).read(int(63 * rate))
+    t = rec["pelvis"].t
+    q = {s: c.q_segment for s, c in rec.items()}
+    rel = forward_kinematics(model, q, root_position=(0.0, 0.0, 0.0))
+    ankles = {f: rel[f] for f in FEET}
+    rates = {f: np.linalg.norm(rec[f].gyr, axis=1) for f in FEET}
+    n = len(t)
+    best_tr = best_fk = float("inf")
+    for _ in range(3):
+        tr = OnlineTranslation(model, rate)
+        c0 = time.thread_time()
+        for k in range(n):
+            tr.step(t[k], ankles["foot_l"][k], ankles["foot_r"][k], rates["foot_l"][k], rates["foot_r"][k])
+        best_tr = min(best_tr, (time.thread_time() - c0) / n)
+        c0 = time.thread_time()
+        for k in range(0, n, 10):  # a tenth of the frames: forward kinematics of one frame
+            forward_kinematics(model, {s: v[k] for s, v in q.items()}, root_position=(0.0, 0.0, 0.0))
+        best_fk = min(best_fk, (time.thread_time() - c0) / len(range(0, n, 10)))
+    print(f"live translation: OnlineTranslation.step {best_tr * 1e6:.1f} µs per frame per suit; forward "
+          f"kinematics of one 15-segment frame {best_fk * 1e6:.1f} µs; ratio {best_tr / best_fk:.2f} "
+          f"({n} frames, best of 3, thread CPU time)")
+
+
 if __name__ == "__main__":
     ap = argparse.ArgumentParser()
     ap.add_argument("--minutes", type=float, default=10.0)
     ap.add_argument("--events-only", action="store_true", help="the event accuracy part alone")
+    ap.add_argument("--translation-only", action="store_true", help="the live translation cost alone")
     args = ap.parse_args()
+    if args.translation_only:
+        translation_cost()
+        raise SystemExit(0)
     event_accuracy()
     if not args.events_only:
         analysis_time(args.minutes)
+        translation_cost()
