@@ -26,6 +26,7 @@ COMMAND_MODULES: list[str] = [
     "server.commands.analyze",
     "server.commands.export",
     "server.commands.magcal",
+    "server.commands.body",
 ]
 
 

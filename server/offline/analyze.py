@@ -270,7 +270,7 @@ def _angle_stats(rate_hz: float, joint: str, convention: str, names: list[str], 
     return out
 
 
-def _series(data, notes: list[str], body: str | None = None):
+def analysis_series(data, notes: list[str], body: str | None = None):
     """``(series, source, FrameSeries)`` of the session (series None when it has no usable frames).
 
     Frames on the grid are used as recorded.  Irregular frames of a file with raw samples (a
@@ -412,7 +412,7 @@ def analyze(path: Path, body: str | None = None) -> Analysis:
     if not data.complete:
         notes.append("the file has no summary (interrupted recording): analysed up to its last complete "
                      "chunk; `bodycap sessions recover` makes it a valid file")
-    series, source, info = _series(data, notes, body)
+    series, source, info = analysis_series(data, notes, body)
     joints: list[AngleStats] = []
     angles: dict = {}
     conventions: dict[str, str] = {}

@@ -26,7 +26,7 @@ from skeleton.translation import FEET, root_translation
 CURVE_JOINTS = ("hip", "knee", "ankle")  # first (sagittal) angle of each, per side
 
 
-def _foot_gyr(data, series, foot: str) -> np.ndarray | None:
+def foot_gyr(data, series, foot: str) -> np.ndarray | None:
     """The foot's raw gyroscope on the grid ``series.t`` (NaN where its frames are not ok)."""
     seg = data.segments.get(foot)
     if seg is None or len(seg.time_s) < 2 or foot not in series.q:
@@ -47,7 +47,7 @@ def gait_section(data, series, angles: dict, angle_t: np.ndarray) -> tuple[dict[
         notes.append("no orientation series: no gait analysis")
         return out, {}
     model, t = series.model, series.t
-    gyr = {f: _foot_gyr(data, series, f) if f in model else None for f in FEET}
+    gyr = {f: foot_gyr(data, series, f) if f in model else None for f in FEET}
     q = {s: v for s, v in series.q.items()}
     tr = root_translation(model, t, q, gyr)
     out["translation"] = {"available": tr.available, "note": tr.note}

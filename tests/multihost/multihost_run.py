@@ -5,7 +5,9 @@
 (``bodycap serve``: peer mode, listening on their own address, connected to the router, HTTP
 on, recording, ``--server-id`` = the namespace's role), ``bodycap node sim`` (client mode with
 ``deploy/zenoh/node-client.json5``, through the proxy) and ``observer.py``; :meth:`Run.bring_up`
-does it in order, waiting for each to answer.  :class:`Observed` reads the observer's JSON lines;
+does it in order, waiting for each to answer.  With ``BODYCAP_MULTIHOST_LEASE_MS`` set, the
+servers run with that zenoh lease (``transport.link.tx.lease``, through a ``--zenoh-config``
+file) instead of zenoh's 10 s default.  :class:`Observed` reads the observer's JSON lines;
 :func:`read_recordings` reads every session file (recovering the truncated ones with
 ``bodycap sessions recover``) through ``server.session.load`` and the ``mcap`` reader.
 """
@@ -13,6 +15,7 @@ does it in order, waiting for each to answer.  :class:`Observed` reads the obser
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -191,10 +194,17 @@ class Run:
         self.procs["proxy"].stdin.flush()
 
     def serve(self, name: str, suits: str) -> subprocess.Popen:
+        extra: list[str] = []
+        lease_ms = os.environ.get("BODYCAP_MULTIHOST_LEASE_MS")
+        if lease_ms:  # the servers' zenoh lease (docs/reliability.md, "Multi-host"): a config file
+            conf = self.tmp / f"{name}-zenoh.json5"
+            conf.write_text(json.dumps({"mode": "peer", "scouting": {"multicast": {"enabled": False}},
+                                        "transport": {"link": {"tx": {"lease": int(lease_ms)}}}}))
+            extra = ["--zenoh-config", str(conf)]
         self.procs[name] = self.lab.bodycap(
             name, "serve", "--zenoh-listen", f"tcp/{self.ip[name]}:{PEER_PORT}", "--zenoh-connect", self.router_ep,
             "--http", f"{self.ip[name]}:{HTTP_PORT}", "--server-id", name, "--suits", suits,
-            "--sessions", str(self.tmp / name), "--min-stream", "0.3", log=self.log(name))
+            "--sessions", str(self.tmp / name), "--min-stream", "0.3", *extra, log=self.log(name))
         return self.procs[name]
 
     def standby(self, name: str):
