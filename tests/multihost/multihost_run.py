@@ -6,7 +6,7 @@
 on, recording, ``--server-id`` = the namespace's role), ``bodycap node sim`` (client mode with
 ``deploy/zenoh/node-client.json5``, through the proxy) and ``observer.py``; :meth:`Run.bring_up`
 does it in order, waiting for each to answer.  With ``BODYCAP_MULTIHOST_LEASE_MS`` set, the
-servers run with that zenoh lease (``transport.link.tx.lease``, through a ``--zenoh-config``
+servers and the router run with that zenoh lease (``transport.link.tx.lease``, through a config
 file) instead of zenoh's 10 s default.  :class:`Observed` reads the observer's JSON lines;
 :func:`read_recordings` reads every session file (recovering the truncated ones with
 ``bodycap sessions recover``) through ``server.session.load`` and the ``mcap`` reader.
@@ -177,7 +177,7 @@ class Run:
         self._routers += 1
         name = "router" if self._routers == 1 else f"router{self._routers}"
         proc = self.procs["router"] = self.lab.bodycap("router", "router", "--listen", self.router_ep,
-                                                       log=self.log(name))
+                                                       *self._lease_config(name, "router"), log=self.log(name))
         assert wait_until(lambda: _log_has(self.log(name), "listening on") or proc.poll() is not None, START_S)
         assert proc.poll() is None, self.logs(name)
         return proc
@@ -193,14 +193,19 @@ class Run:
         self.procs["proxy"].stdin.write(line + "\n")
         self.procs["proxy"].stdin.flush()
 
-    def serve(self, name: str, suits: str) -> subprocess.Popen:
-        extra: list[str] = []
+    def _lease_config(self, name: str, mode: str, option: str = "--config") -> list[str]:
+        """``[option, FILE]``: a zenoh config with ``BODYCAP_MULTIHOST_LEASE_MS`` as the lease, when
+        that is set (docs/reliability.md, "Multi-host"); else nothing (zenoh's 10 s default)."""
         lease_ms = os.environ.get("BODYCAP_MULTIHOST_LEASE_MS")
-        if lease_ms:  # the servers' zenoh lease (docs/reliability.md, "Multi-host"): a config file
-            conf = self.tmp / f"{name}-zenoh.json5"
-            conf.write_text(json.dumps({"mode": "peer", "scouting": {"multicast": {"enabled": False}},
-                                        "transport": {"link": {"tx": {"lease": int(lease_ms)}}}}))
-            extra = ["--zenoh-config", str(conf)]
+        if not lease_ms:
+            return []
+        conf = self.tmp / f"{name}-zenoh.json5"
+        conf.write_text(json.dumps({"mode": mode, "scouting": {"multicast": {"enabled": False}},
+                                    "transport": {"link": {"tx": {"lease": int(lease_ms)}}}}))
+        return [option, str(conf)]
+
+    def serve(self, name: str, suits: str) -> subprocess.Popen:
+        extra = self._lease_config(name, "peer", "--zenoh-config")
         self.procs[name] = self.lab.bodycap(
             name, "serve", "--zenoh-listen", f"tcp/{self.ip[name]}:{PEER_PORT}", "--zenoh-connect", self.router_ep,
             "--http", f"{self.ip[name]}:{HTTP_PORT}", "--server-id", name, "--suits", suits,
