@@ -9,12 +9,12 @@ import math
 import numpy as np
 import pytest
 
-import estimators
 from estimators import quaternion as quat
 from skeleton import calibrate, forward_kinematics, load_preset
 from skeleton.rotations import yaw_quaternion
 from skeleton.simulate import SuitSimulator
 from skeleton.translation import FEET, OnlineTranslation, root_translation
+from tests.skeleton.helpers import fused
 
 RATE = 100.0
 N_POSE_S = 3.0
@@ -30,10 +30,15 @@ def walk30():
     return model, sim, rec
 
 
+def _chain(model, q, rec):
+    """The online form's inputs: ankles relative to the root from the chain, the feet's gyroscope norms."""
+    rel = forward_kinematics(model, q, root_position=(0.0, 0.0, 0.0))
+    return rel, {f: np.linalg.norm(rec[f].gyr, axis=1) for f in FEET}
+
+
 def _online(model, t, q, rec) -> tuple[np.ndarray, OnlineTranslation]:
     """The online form fed frame by frame: ankles from the chain, the feet's gyroscope norms."""
-    rel = forward_kinematics(model, q, root_position=(0.0, 0.0, 0.0))
-    rates = {f: np.linalg.norm(rec[f].gyr, axis=1) for f in FEET}
+    rel, rates = _chain(model, q, rec)
     tr = OnlineTranslation(model, RATE)
     root = np.array([tr.step(t[k], rel["foot_l"][k], rel["foot_r"][k], rates["foot_l"][k], rates["foot_r"][k])
                      for k in range(len(t))])
@@ -67,11 +72,7 @@ def test_true_orientations_the_online_root_walks_30_m_as_the_offline_one(walk30)
 
 def test_with_the_filter_in_the_loop_the_online_root_meets_the_offline_limits(walk30):
     model, sim, rec = walk30
-    names = list(rec)
-    bank = estimators.FilterBank(RATE, len(names))
-    est = bank.run(np.arange(len(names)), *(np.stack([getattr(rec[s], c) for s in names], axis=1)
-                                           for c in ("gyr", "acc", "mag")))["q"]
-    q = {s: est[:, i] for i, s in enumerate(names)}
+    q = fused(rec, RATE)
     t = rec["pelvis"].t
     window = (t >= N_POSE_S - 2.0) & (t < N_POSE_S - 0.1)
     cal = calibrate(model, "n-pose", {s: v[window] for s, v in q.items()}, {s: rec[s].gyr[window] for s in rec})
@@ -115,12 +116,11 @@ def test_a_frame_without_the_leg_chain_holds_the_previous_root(walk30):
     model, _sim, rec = walk30
     t = rec["pelvis"].t
     q = {s: c.q_segment for s, c in rec.items()}
-    rel = forward_kinematics(model, q, root_position=(0.0, 0.0, 0.0))
+    rel, rates = _chain(model, q, rec)
     tr = OnlineTranslation(model, RATE)
     k0 = int(8.0 * RATE)
     for k in range(k0):
-        last = tr.step(t[k], rel["foot_l"][k], rel["foot_r"][k], np.linalg.norm(rec["foot_l"].gyr[k]),
-                       np.linalg.norm(rec["foot_r"].gyr[k]))
+        last = tr.step(t[k], rel["foot_l"][k], rel["foot_r"][k], rates["foot_l"][k], rates["foot_r"][k])
     held = tr.step(t[k0], (np.nan,) * 3, rel["foot_r"][k0], np.nan, 0.0)
     assert held == last and all(math.isfinite(v) for v in held)
     after = tr.step(t[k0 + 1], rel["foot_l"][k0 + 1], rel["foot_r"][k0 + 1], 0.0, 0.0)
@@ -162,13 +162,13 @@ def test_without_contacts_for_over_a_second_the_root_stops_instead_of_drifting(w
     model, _sim, rec = walk30
     t = rec["pelvis"].t
     q = {s: c.q_segment for s, c in rec.items()}
-    rel = forward_kinematics(model, q, root_position=(0.0, 0.0, 0.0))
+    rel, rates = _chain(model, q, rec)
     tr = OnlineTranslation(model, RATE)
     k0 = int(10.0 * RATE)
     path = []
     for k in range(k0 + int(4.0 * RATE)):
-        rates = (np.linalg.norm(rec["foot_l"].gyr[k]), np.linalg.norm(rec["foot_r"].gyr[k])) if k < k0 else (np.nan,) * 2
-        path.append(tr.step(t[k], rel["foot_l"][k], rel["foot_r"][k], *rates))
+        rate = (rates["foot_l"][k], rates["foot_r"][k]) if k < k0 else (np.nan,) * 2
+        path.append(tr.step(t[k], rel["foot_l"][k], rel["foot_r"][k], *rate))
     path = np.array(path)
     late = path[k0 + int(1.2 * RATE):]
     assert np.ptp(late[:, 0]) < 1e-9 and np.ptp(late[:, 1]) < 1e-9  # held horizontally

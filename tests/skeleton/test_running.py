@@ -112,18 +112,11 @@ def test_gait_events_of_the_run_within_20_ms(run30):
 
 
 def test_with_the_filter_in_the_loop_30_m_of_running_within_5_percent(run30):
-    import estimators
     from skeleton import calibrate
+    from tests.skeleton.helpers import fused
 
     model, sim, rec = run30
-    names = list(rec)
-    bank = estimators.FilterBank(RATE, len(names))
-    idx = np.arange(len(names))
-    gyr = np.stack([rec[s].gyr for s in names], axis=1)
-    acc = np.stack([rec[s].acc for s in names], axis=1)
-    mag = np.stack([rec[s].mag for s in names], axis=1)
-    est = bank.run(idx, gyr, acc, mag)["q"]  # the numbers of one step per row
-    q = {s: est[:, i] for i, s in enumerate(names)}
+    q = fused(rec, RATE)
     t = rec["pelvis"].t
     window = (t >= 1.0) & (t < 2.9)
     cal = calibrate(model, "n-pose", {s: v[window] for s, v in q.items()}, {s: rec[s].gyr[window] for s in rec})

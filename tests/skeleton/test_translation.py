@@ -7,12 +7,12 @@ import math
 import numpy as np
 import pytest
 
-import estimators
 from estimators import quaternion as quat
 from skeleton.rotations import yaw_quaternion
 from skeleton import calibrate, load_preset
 from skeleton.simulate import SuitSimulator
 from skeleton.translation import root_translation
+from tests.skeleton.helpers import fused
 
 RATE = 100.0
 N_POSE_S = 3.0
@@ -58,14 +58,7 @@ def test_true_orientations_walk_30_m_within_the_limits(walk30):
 
 def test_with_the_filter_in_the_loop_walk_30_m_within_the_limits(walk30):
     model, sim, rec = walk30
-    names = list(rec)
-    bank = estimators.FilterBank(RATE, len(names))
-    idx = np.arange(len(names))
-    gyr = np.stack([rec[s].gyr for s in names], axis=1)
-    acc = np.stack([rec[s].acc for s in names], axis=1)
-    mag = np.stack([rec[s].mag for s in names], axis=1)
-    est = bank.run(idx, gyr, acc, mag)["q"]  # the numbers of one step per row
-    q = {s: est[:, i] for i, s in enumerate(names)}
+    q = fused(rec, RATE)
     t = rec["pelvis"].t
     window = (t >= N_POSE_S - 2.0) & (t < N_POSE_S - 0.1)
     cal = calibrate(model, "n-pose", {s: v[window] for s, v in q.items()}, {s: rec[s].gyr[window] for s in rec})
